@@ -1,0 +1,205 @@
+"""The zonal taxi domain (thesis §2.1.1, §5.6.1, §6.4.1, appendix A.1).
+
+Local state: the zone z of a free taxi, or with the busy-state extension the pair (z, c),
+c = periods until the taxi is free again (``max_busy_periods = C``; ``C = 0`` is exactly the
+thesis model). State index ``c * Z + z``, so the free states come first.
+Action slots: slot 0 stays, slot k >= 1 moves to the k-th neighbour of the zone; a busy taxi
+has only slot 0 (keep driving). Global component ``d_t[z, z'']``: passengers per period.
+
+Within a period a free taxi drives to its chosen zone z' (``nhat[z'] = sum_z n_sa[z, z']``
+taxis arrive there), gets a passenger with probability ``min(d_t[z'] / nhat[z'], 1)``
+(eq. A.1), then ends the period in ``z'' ~ d_t[z', z''] / d_t[z']`` (A.2) earning
+``pbar[z', z'']``, otherwise stays in z' (A.3). Moving z -> z' costs ``cost[z, z']``.
+Local reward A.4 (trip revenue A.5 minus move cost), global QoS reward A.6.
+
+Knows nothing about learning or SUMO; imports numpy and scipy only.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.stats import truncnorm
+
+from ..domain import Domain
+from ..scenario import Scenario, busy_periods
+
+
+class TaxiDomain(Domain):
+    """The taxi city of a :class:`~cdec_sumo.scenario.Scenario` as a collective domain."""
+
+    def __init__(self, scenario: Scenario):
+        self.scenario = scen = scenario
+        self.n_zones = Z = scen.n_zones
+        self.max_busy = C = scen.max_busy_periods
+        self.n_states = Z * (C + 1)
+        self.n_actions = 1 + max((len(n) for n in scen.neighbors), default=0)
+        self.horizon = scen.horizon
+        self.fleet_size = scen.fleet_size
+        S, A = self.n_states, self.n_actions
+
+        # target[i, j]: zone that action slot j of state i drives to (-1: invalid slot).
+        self.target = np.full((S, A), -1, int)
+        for z in range(Z):
+            self.target[z, 0] = z
+            for k, nb in enumerate(scen.neighbors[z]):
+                self.target[z, k + 1] = nb
+        for c in range(1, C + 1):
+            self.target[c * Z : (c + 1) * Z, 0] = np.arange(Z)
+        self.valid = self.target >= 0
+        self.zone_of_state = np.tile(np.arange(Z), C + 1)
+        self.busy_of_state = np.repeat(np.arange(C + 1), Z)
+
+        self.slot_zone = np.where(self.valid, self.target, 0)  # safe gather index
+        free_valid = self.valid.copy()
+        free_valid[Z:] = False
+        self._free_valid = free_valid
+        # One-hot of the target zone per (state, slot) of a free taxi: nhat = n_sa @ arrive.
+        self._arrive = np.zeros((S * A, Z))
+        rows = np.flatnonzero(free_valid.ravel())
+        self._arrive[rows, self.target.ravel()[rows]] = 1.0
+        self._busy_next = busy_periods(scen)  # [Z, Z] extra busy periods of a trip
+        # Transition group of each (state, slot): the target zone, or "still busy" for busy states.
+        self._group = self.slot_zone.copy()
+        self._group[Z:, :] = np.arange(Z, S)[:, None]
+        self.fare = scen.fare
+        self.move_cost = scen.move_cost
+        # cost[i, j] of each (state, slot): the empty drive of a free taxi.
+        self._slot_cost = np.where(free_valid, scen.move_cost[self.zone_of_state[:, None], self.slot_zone], 0.0)
+
+        self.state_labels = [
+            scen.zone_ids[z] if c == 0 else f"{scen.zone_ids[z]}+{c}"
+            for c in range(C + 1) for z in range(Z)
+        ]
+        self.action_labels = [
+            [scen.zone_ids[self.target[i, j]] if self.valid[i, j] else "-" for j in range(A)]
+            for i in range(S)
+        ]
+        self.obs_dim = Z + (C + 1 if C else 0) + 2 * A + self.horizon
+
+    # ------------------------------------------------------------------ helpers
+    def state_index(self, zone: np.ndarray, busy: np.ndarray | int = 0) -> np.ndarray:
+        return np.minimum(busy, self.max_busy) * self.n_zones + zone
+
+    def zone_demand(self, d_t: np.ndarray) -> np.ndarray:
+        """``d_t[z] = sum_z'' d_t[z, z'']``: [B, Z]."""
+        return d_t.sum(-1)
+
+    def incoming(self, n_sa: np.ndarray) -> np.ndarray:
+        """``nhat[z'] = sum_z n_sa[z, z']`` of free taxis: [B, Z]."""
+        return n_sa.reshape(n_sa.shape[0], -1) @ self._arrive
+
+    def _pickup(self, n_sa: np.ndarray, d_t: np.ndarray):
+        dz = self.zone_demand(d_t).astype(float)
+        nhat = self.incoming(n_sa)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            p_pick = np.where(nhat > 0, np.minimum(dz / nhat, 1.0), (dz > 0).astype(float))  # eq. A.1
+            q = np.where(dz[..., None] > 0, d_t / dz[..., None], 0.0)  # destination split, eq. A.2
+        return dz, nhat, p_pick, q
+
+    def mean_fare(self, d_t: np.ndarray) -> np.ndarray:
+        """Mean fare of a trip starting in each zone, ``sum_z'' d[z,z'']/d[z] pbar[z,z'']``: [B, Z]."""
+        dz = self.zone_demand(d_t).astype(float)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return np.where(dz > 0, (d_t * self.fare).sum(-1) / dz, 0.0)
+
+    # ------------------------------------------------------------------ Domain
+    def initial_distribution(self) -> np.ndarray:
+        b0 = np.zeros(self.n_states)
+        b0[: self.n_zones] = self.scenario.initial
+        return b0
+
+    def sample_global(self, rng: np.random.Generator, batch: int) -> np.ndarray:
+        """Demand ``d`` [B, H, Z, Z] (int): expected OD demand times ``v_z ~ N^(1, sigma_z)`` on [0, 2]."""
+        scen = self.scenario
+        H, Z = self.horizon, self.n_zones
+        sigma = np.broadcast_to(scen.sigma, (batch, H, Z))
+        v = np.ones((batch, H, Z))
+        noisy = sigma > 1e-9
+        if noisy.any():
+            s = sigma[noisy]
+            v[noisy] = truncnorm.rvs(-1.0 / s, 1.0 / s, loc=1.0, scale=s, random_state=rng)
+        lam = scen.demand_mean[None] * v[..., None]
+        if scen.demand_sampling == "poisson":
+            return rng.poisson(lam).astype(np.int32)
+        return np.floor(lam + rng.random(lam.shape)).astype(np.int32)
+
+    def observation(self, n_s: np.ndarray, d_t: np.ndarray, t: int) -> np.ndarray:
+        """Own zone (one-hot), busy level, free taxis and demand of each slot's zone / M, period."""
+        B, Z, S, A, M = n_s.shape[0], self.n_zones, self.n_states, self.n_actions, self.fleet_size
+        parts = [np.broadcast_to(np.eye(Z)[self.zone_of_state], (B, S, Z))]
+        if self.max_busy:
+            parts.append(np.broadcast_to(np.eye(self.max_busy + 1)[self.busy_of_state], (B, S, self.max_busy + 1)))
+        free = n_s[:, :Z].astype(float)
+        dz = self.zone_demand(d_t).astype(float)
+        parts.append(np.where(self.valid, free[:, self.slot_zone], 0.0) / M)
+        parts.append(np.where(self.valid, dz[:, self.slot_zone], 0.0) / M)
+        period = np.zeros((B, S, self.horizon))
+        period[..., min(t, self.horizon - 1)] = 1.0
+        parts.append(period)
+        return np.concatenate(parts, axis=-1)
+
+    def transition_groups(self, n_sa: np.ndarray, d_t: np.ndarray, t: int):
+        """``P_l`` in shared form: (L [B, G, S], key [S, A]) with ``P_l[b, i, j] = L[b, key[i, j]]``.
+
+        Group z' < Z is "drove to zone z'"; with busy states, group Z + s is "busy in state s".
+        """
+        B, Z, S = n_sa.shape[0], self.n_zones, self.n_states
+        _, _, p_pick, q = self._pickup(n_sa, d_t)
+        # land[b, z', s']: where a free taxi that drove to z' is at the next period.
+        # Groups: Z "drove to z'" groups, then one per busy state.
+        free = np.zeros((B, Z, S))
+        dest_state = self._busy_next * Z + np.arange(Z)[None, :]  # [Z, Z] state after trip z'->z''
+        # Distinct z'' give distinct states, so a plain scatter (no accumulation) is exact.
+        flat = (np.arange(Z)[:, None] * S + dest_state).ravel()
+        free.reshape(B, -1)[:, flat] = (p_pick[..., None] * q).reshape(B, -1)
+        free[:, np.arange(Z), np.arange(Z)] += 1.0 - p_pick  # eq. A.3: no passenger, stay in z'
+        land = np.zeros((B, S, S))
+        land[:, :Z] = free
+        busy = np.arange(Z, S)
+        land[:, busy, busy - Z] = 1.0  # a busy taxi has one period less to go
+        return land, self._group
+
+    def transition(self, n_sa: np.ndarray, d_t: np.ndarray, t: int) -> np.ndarray:
+        L, key = self.transition_groups(n_sa, d_t, t)
+        return L[:, key]  # [B, S, A, S]
+
+    def local_reward(self, n_sa: np.ndarray, d_t: np.ndarray, t: int) -> np.ndarray:
+        """eq. A.4: ``-cost[z, z'] + min(d[z']/nhat[z'], 1) * mean fare of z'`` per free (z, slot)."""
+        _, _, p_pick, _ = self._pickup(n_sa, d_t)
+        gain = (p_pick * self.mean_fare(d_t))[:, self.slot_zone]
+        return np.where(self._free_valid, gain, 0.0) - self._slot_cost
+
+    def global_reward(self, n_sa: np.ndarray, d_t: np.ndarray, t: int) -> np.ndarray:
+        """eq. A.6: ``sum_z w_z min(0, nhat[z] - alpha d[z])`` over the QoS zones."""
+        scen = self.scenario
+        if scen.qos_weight == 0:
+            return np.zeros(n_sa.shape[0])
+        dz = self.zone_demand(d_t)
+        gap = np.minimum(0.0, self.incoming(n_sa) - scen.qos_alpha * dz)
+        return scen.qos_weight * (gap * scen.qos_zones).sum(-1)
+
+    # ------------------------------------------------------------------ KPIs
+    def period_kpis(self, n_sa: np.ndarray, d_t: np.ndarray) -> dict[str, np.ndarray]:
+        """Per-period fleet KPIs, each [B]: requests, served, unserved, revenue, move cost, QoS."""
+        dz, nhat, p_pick, _ = self._pickup(n_sa, d_t)
+        served_z = np.minimum(dz, nhat)  # = nhat * min(d/nhat, 1), the expected pickups
+        revenue = (served_z * self.mean_fare(d_t)).sum(-1)
+        move_cost = (n_sa * self._slot_cost).sum((1, 2))
+        qos = -self.global_reward(n_sa, d_t, 0)
+        requests = dz.sum(-1)
+        return {
+            "requests": requests.astype(float),
+            "served": served_z.sum(-1),
+            "unserved": requests - served_z.sum(-1),
+            "revenue": revenue,
+            "move_cost": move_cost,
+            "qos_penalty": qos,
+            "objective": revenue - move_cost - qos,
+        }
+
+    def zone_series(self, n_s: np.ndarray, n_sa: np.ndarray, d_t: np.ndarray) -> dict[str, np.ndarray]:
+        """Per-zone series of one period, each [B, Z]: free taxis, demand, served, unserved."""
+        dz, nhat, _, _ = self._pickup(n_sa, d_t)
+        served = np.minimum(dz, nhat)
+        return {"free": n_s[:, : self.n_zones].astype(float), "demand": dz.astype(float),
+                "served": served, "unserved": dz - served}
