@@ -11,17 +11,20 @@ from __future__ import annotations
 
 import numpy as np
 
-from .counts import COUNT_DTYPE, CountTable
+from .counts import COUNT_DTYPE, CountTable  # noqa: F401
 from .domain import Domain
-from .sampler import Rollout, draw_rows as _draw, row_cdf as _cdf
+from .sampler import Rollout, reuse_table, draw_rows as _draw, row_cdf as _cdf
 
 
 def simulate_agents(domain: Domain, policy, episodes: int, rng: np.random.Generator,
-                    demand: np.ndarray | None = None) -> Rollout:
-    """Simulate ``episodes`` episodes taxi by taxi; returns the same :class:`Rollout` as the sampler."""
+                    demand: np.ndarray | None = None, out: CountTable | None = None) -> Rollout:
+    """Simulate ``episodes`` episodes taxi by taxi; returns the same :class:`Rollout` as the sampler.
+
+    ``out`` reuses count tables as in :func:`~cdec_sumo.sampler.sample_episodes`.
+    """
     H, S, A, M = domain.horizon, domain.n_states, domain.n_actions, domain.fleet_size
     d = domain.sample_global(rng, episodes) if demand is None else demand
-    table = CountTable.zeros(episodes, H, S, A)
+    table = reuse_table(out, episodes, H, S, A)
     r_loc = np.zeros((episodes, H))
     r_glob = np.zeros((episodes, H))
     b0 = _cdf(domain.initial_distribution()[None])

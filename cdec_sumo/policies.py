@@ -49,10 +49,12 @@ class Uniform(Policy):
 
 
 class Greedy(Policy):
-    """Move to the valid zone (own included) with the highest demand per free taxi.
+    """Send a zone's surplus taxis to the reachable zone with the highest demand per free taxi.
 
-    Taxis look at this period's zone demand ``d_t[z]`` and the free taxis ``n_s`` of the
-    zones they may reach; ties go to staying. Deterministic given the observation.
+    Taxis look at this period's zone demand ``d_t[z]`` and free taxis ``n_s`` of the zones they
+    may reach. If a neighbour's ratio beats the own zone's, the share of taxis the own zone
+    cannot employ, ``max(0, 1 - d[z] / n[z])``, moves there; the others stay. (Sending every
+    taxi to the best zone would just move the glut.)
     """
 
     name = "greedy"
@@ -60,11 +62,18 @@ class Greedy(Policy):
     def probs(self, domain, obs, n_s, d_t, t):
         Z = domain.n_zones
         dz = domain.zone_demand(d_t).astype(float)  # [B, Z]
-        ratio = dz / np.maximum(n_s[:, :Z], 1.0)
+        free = np.maximum(n_s[:, :Z].astype(float), 1.0)
+        ratio = dz / free
         score = np.where(domain.valid, ratio[:, domain.slot_zone], -np.inf)  # [B, S, A]
-        best = score.argmax(-1)  # first maximum, slot 0 (stay) wins ties
+        score[..., 0] = -np.inf
+        best = score.argmax(-1)  # [B, S]
+        own = ratio[:, domain.slot_zone[:, 0]]  # [B, S]
+        gain = np.take_along_axis(score, best[..., None], -1)[..., 0] > own
+        move = np.where(gain, np.clip(1.0 - own, 0.0, 1.0), 0.0)
+        move[:, Z:] = 0.0  # busy taxis cannot move
         pi = np.zeros(score.shape)
-        np.put_along_axis(pi, best[..., None], 1.0, axis=-1)
+        np.put_along_axis(pi, best[..., None], move[..., None], axis=-1)
+        pi[..., 0] += 1.0 - move
         return pi
 
 

@@ -27,45 +27,58 @@ from .domain import Domain
 
 def multinomial_rows(rng: np.random.Generator, n: np.ndarray, p: np.ndarray,
                      index: np.ndarray | None = None) -> np.ndarray:
-    """Exact ``Mul(n[r], p[index[r]])`` for every row r -> [R, K] counts.
+    """Exact ``Mul(n[r], p[index[r]])`` for every row r -> dense [R, K] counts.
 
     ``n`` [R] int; ``p`` [G, K] distinct distributions (rows sum to 1); ``index`` [R] says
-    which distribution row r uses (default: row r uses ``p[r]``). Sharing distributions keeps
-    the per-distribution work (cumulative sums) to G rows when many rows draw alike.
+    which distribution row r uses (default: row r uses ``p[r]``).
+    """
+    index = np.arange(p.shape[0]) if index is None else np.asarray(index)
+    out = np.zeros((len(index), p.shape[1]), np.int64)
+    r, k, x = multinomial_rows_sparse(rng, n, p, index)
+    out[r, k] = x
+    return out
+
+
+def multinomial_rows_sparse(rng: np.random.Generator, n: np.ndarray, p: np.ndarray, index: np.ndarray):
+    """:func:`multinomial_rows` as non-zero cells ``(row, category, count)``, each cell once.
+
+    Sharing distributions (``index``) keeps per-distribution work (cumulative sums) to the G
+    distinct rows; returning cells instead of a dense table keeps the cost proportional to
+    the draws, not to R x K.
     """
     G, K = p.shape
-    index = np.arange(G) if index is None else np.asarray(index)
     R = len(index)
-    out = np.zeros((R, K), np.int64)
-    if R == 0:
-        return out
     n = np.asarray(n, np.int64)
-    rows = np.arange(R)
     top = p.argmax(1)  # [G]
     p_top = np.clip(p[np.arange(G), top], 0.0, 1.0)
     x_top = rng.binomial(n, p_top[index])
-    out[rows, top[index]] = x_top
+    cells_r, cells_k, cells_x = [np.arange(R)], [top[index]], [x_top]
     rest = n - x_top
     todo = np.flatnonzero(rest > 0)
-    if len(todo) == 0:
-        return out
-    q = p.copy()
-    q[np.arange(G), top] = 0.0
-    q = np.maximum(q, 0.0)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        q /= q.sum(1, keepdims=True)
-    left = rest[todo]
-    # A categorical draw per agent costs ~log K each; conditional binomials cost K per row.
-    many = left > max(4, K // 4)
-    if many.any():
-        out[todo[many]] += _conditional_binomials(rng, left[many], q[index[todo[many]]])
-    few = todo[~many]
-    if len(few):
-        groups, inverse = np.unique(index[few], return_inverse=True)
-        row = np.repeat(np.arange(len(few)), rest[few])
-        k = draw_rows(rng, row_cdf(q[groups]), inverse[row])
-        out[few] += np.bincount(row * K + k, minlength=len(few) * K).reshape(len(few), K)
-    return out
+    if len(todo):
+        q = p.copy()
+        q[np.arange(G), top] = 0.0  # the top category is done: categorical draws never pick it
+        q = np.maximum(q, 0.0)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            q /= q.sum(1, keepdims=True)
+        left = rest[todo]
+        # A categorical draw per agent costs ~log K each; conditional binomials cost K per row.
+        many = left > max(4, K // 4)
+        if many.any():
+            rows = todo[many]
+            x = _conditional_binomials(rng, left[many], q[index[rows]])
+            rr, kk = np.nonzero(x)
+            cells_r.append(rows[rr]), cells_k.append(kk), cells_x.append(x[rr, kk])
+        few = todo[~many]
+        if len(few):
+            groups, inverse = np.unique(index[few], return_inverse=True)
+            row = np.repeat(np.arange(len(few)), rest[few])
+            k = draw_rows(rng, row_cdf(q[groups]), inverse[row])
+            code, count = np.unique(row * K + k, return_counts=True)
+            cells_r.append(few[code // K]), cells_k.append(code % K), cells_x.append(count)
+    r, k, x = (np.concatenate(c) for c in (cells_r, cells_k, cells_x))
+    keep = x > 0
+    return r[keep], k[keep], x[keep]
 
 
 def _conditional_binomials(rng, n: np.ndarray, q: np.ndarray) -> np.ndarray:
@@ -110,6 +123,15 @@ def draw_rows(rng: np.random.Generator, cdf: np.ndarray, row: np.ndarray) -> np.
     return np.minimum(pos - row * K, K - 1)
 
 
+def reuse_table(out: CountTable | None, batch: int, H: int, S: int, A: int) -> CountTable:
+    """``out`` cleared if it has the right shape, else a new zero table."""
+    if out is None or out.n_sas.shape != (batch, H, S, A, S):
+        return CountTable.zeros(batch, H, S, A)
+    for arr in (out.n_s, out.n_sa, out.n_sas):
+        arr.fill(0)
+    return out
+
+
 @dataclass
 class Rollout:
     """A batch of sampled episodes: counts, the global component and the rewards per period."""
@@ -136,10 +158,13 @@ def sample_policy_counts(rng: np.random.Generator, domain: Domain, policy, n_s: 
 
 
 def sample_transitions(rng: np.random.Generator, domain: Domain, n_sa: np.ndarray, d_t: np.ndarray,
-                       t: int) -> np.ndarray:
-    """``n_sas [B, S, A, S]`` (Algorithm 1, line 6): only rows with agents are drawn."""
+                       t: int, out: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """``n_sas [B, S, A, S]`` (Algorithm 1, line 6) and ``n_s(t+1) [B, S]``.
+
+    Only rows with agents are drawn; ``out`` (zeros) may be the caller's table slice.
+    """
     B, S, A = n_sa.shape
-    out = np.zeros((B, S, A, S), COUNT_DTYPE)
+    out = np.zeros((B, S, A, S), COUNT_DTYPE) if out is None else out
     flat_n = n_sa.reshape(-1)
     rows = np.flatnonzero(flat_n)
     if hasattr(domain, "transition_groups"):
@@ -147,19 +172,28 @@ def sample_transitions(rng: np.random.Generator, domain: Domain, n_sa: np.ndarra
         L, key = domain.transition_groups(n_sa, d_t, t)  # [B, G, S], [S, A]
         G = L.shape[1]
         index = (np.arange(B)[:, None] * G + key.reshape(1, -1)).reshape(-1)
-        out.reshape(-1, S)[rows] = multinomial_rows(rng, flat_n[rows], L.reshape(-1, S), index[rows])
+        r, k, x = multinomial_rows_sparse(rng, flat_n[rows], L.reshape(-1, S), index[rows])
     else:
         P = domain.transition(n_sa, d_t, t)
-        out.reshape(-1, S)[rows] = multinomial_rows(rng, flat_n[rows], P.reshape(-1, S)[rows])
-    return out
+        r, k, x = multinomial_rows_sparse(rng, flat_n[rows], P.reshape(-1, S)[rows], np.arange(len(rows)))
+    cell = rows[r]
+    episode, i, j = np.unravel_index(cell, (B, S, A))
+    out[episode, i, j, k] = x  # index tuples, so a strided view of the caller's table works too
+    n_next = np.bincount(episode * S + k, weights=x, minlength=B * S).reshape(B, S).astype(COUNT_DTYPE)
+    return out, n_next
 
 
 def sample_episodes(domain: Domain, policy, batch: int, rng: np.random.Generator,
-                    demand: np.ndarray | None = None, n_s0: np.ndarray | None = None) -> Rollout:
-    """Algorithm 1 for ``batch`` episodes. ``demand`` [B, H, ...] fixes d; else it is drawn."""
+                    demand: np.ndarray | None = None, n_s0: np.ndarray | None = None,
+                    out: CountTable | None = None) -> Rollout:
+    """Algorithm 1 for ``batch`` episodes. ``demand`` [B, H, ...] fixes d; else it is drawn.
+
+    ``out`` reuses the count tables of an earlier rollout of the same shape (a thesis-scale
+    ``n_sas`` is half a gigabyte; fresh memory costs more to touch than to clear).
+    """
     H, S, A, M = domain.horizon, domain.n_states, domain.n_actions, domain.fleet_size
     d = domain.sample_global(rng, batch) if demand is None else demand
-    table = CountTable.zeros(batch, H, S, A)
+    table = reuse_table(out, batch, H, S, A)
     table.n_s[:, 0] = rng.multinomial(M, domain.initial_distribution(), size=batch) if n_s0 is None else n_s0
     r_loc = np.zeros((batch, H))
     r_glob = np.zeros((batch, H))
@@ -168,7 +202,5 @@ def sample_episodes(domain: Domain, policy, batch: int, rng: np.random.Generator
         n_sa = sample_policy_counts(rng, domain, policy, n_s, d_t, t)
         table.n_sa[:, t] = n_sa
         r_loc[:, t], r_glob[:, t] = domain.reward(n_sa, d_t, t)
-        n_sas = sample_transitions(rng, domain, n_sa, d_t, t)
-        table.n_sas[:, t] = n_sas
-        table.n_s[:, t + 1] = n_sas.sum((1, 2))
+        _, table.n_s[:, t + 1] = sample_transitions(rng, domain, n_sa, d_t, t, out=table.n_sas[:, t])
     return Rollout(table, d, r_loc, r_glob)

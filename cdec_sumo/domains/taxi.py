@@ -53,10 +53,7 @@ class TaxiDomain(Domain):
         free_valid = self.valid.copy()
         free_valid[Z:] = False
         self._free_valid = free_valid
-        # One-hot of the target zone per (state, slot) of a free taxi: nhat = n_sa @ arrive.
-        self._arrive = np.zeros((S * A, Z))
-        rows = np.flatnonzero(free_valid.ravel())
-        self._arrive[rows, self.target.ravel()[rows]] = 1.0
+        self._arrive_zone = self.slot_zone[:Z].ravel()  # [Z * A]; invalid slots hold no taxis
         self._busy_next = busy_periods(scen)  # [Z, Z] extra busy periods of a trip
         # Transition group of each (state, slot): the target zone, or "still busy" for busy states.
         self._group = self.slot_zone.copy()
@@ -86,7 +83,10 @@ class TaxiDomain(Domain):
 
     def incoming(self, n_sa: np.ndarray) -> np.ndarray:
         """``nhat[z'] = sum_z n_sa[z, z']`` of free taxis: [B, Z]."""
-        return n_sa.reshape(n_sa.shape[0], -1) @ self._arrive
+        B = n_sa.shape[0]
+        free = n_sa[:, : self.n_zones].reshape(B, -1)  # busy taxis do not look for passengers
+        code = np.arange(B)[:, None] * self.n_zones + self._arrive_zone[None, :]
+        return np.bincount(code.ravel(), weights=free.ravel(), minlength=B * self.n_zones).reshape(B, -1)
 
     def _pickup(self, n_sa: np.ndarray, d_t: np.ndarray):
         dz = self.zone_demand(d_t).astype(float)

@@ -11,8 +11,10 @@ it, and between any two zones. This module produces such zones for an arbitrary 
    subgraph; its largest component is the zone's core, every other component is an orphan
    that is merged, with the orphans on a connecting cycle, into a core it can both reach and
    be reached from without crossing another core (so each zone stays strongly connected on
-   its own edges). If a group ends up with fewer zones than k, k-means is rerun with more
-   centres and the result closest to k is kept.
+   its own edges). When an orphan is reachable only through other cores, the cores on
+   its lightest cycle are merged, costing zones; so if the count is not k, k-means is rerun
+   (centres adjusted by the shortfall, another seed stream; up to 12 runs) and the count
+   closest to k, then the most even zone sizes, is kept.
 
 CLI: ``python -m cdec_sumo.sumo.partition NET --zones K --out PREFIX [--seed S]`` writes
 ``PREFIX.taz.xml`` and ``PREFIX.zones.json``; bad input prints one line and exits with 2.
@@ -24,8 +26,9 @@ libsumo / traci, nor rerun / torch.
 from __future__ import annotations
 
 import argparse
+import heapq
+import math
 import sys
-from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -159,8 +162,10 @@ def _repair(g: DrivableGraph, groups: np.ndarray, k: int) -> tuple[np.ndarray, i
     Works on *parts* (sets of edges, each strongly connected). A part that is a core stays a
     zone; an orphan part is merged along a cycle core -> orphans -> orphan -> orphans -> core,
     whose union is strongly connected because every part on it is and consecutive parts are
-    linked. Only if no such cycle exists (the orphan can only be reached via another core) is
-    the shortest cycle through it merged, which joins cores and costs a zone.
+    linked. Only if no such cycle exists (the orphan is reached only through other cores) is
+    the cycle through it that merges the fewest core edges taken, which joins cores and costs
+    a zone. Among candidate cycles the one giving the smallest merged zone wins, which keeps
+    zone sizes even.
     """
     n = g.n
     same = groups[g.src] == groups[g.dst]
@@ -175,8 +180,7 @@ def _repair(g: DrivableGraph, groups: np.ndarray, k: int) -> tuple[np.ndarray, i
     part_group[part] = groups
     is_core = np.zeros(n_parts, dtype=bool)
     for grp in np.unique(groups):
-        cand = np.flatnonzero(part_group == grp)
-        cand = cand[size[cand] > 0]
+        cand = np.flatnonzero((part_group == grp) & (size > 0))
         best = cand[np.argmax(size[cand])]
         if size[best] >= min_core:
             is_core[best] = True
@@ -185,7 +189,8 @@ def _repair(g: DrivableGraph, groups: np.ndarray, k: int) -> tuple[np.ndarray, i
 
     n_merged = 0
     while True:
-        orphans = [p for p in np.unique(part).tolist() if not is_core[p]]
+        size = np.bincount(part, minlength=n_parts)
+        orphans = [p for p in np.flatnonzero(size > 0).tolist() if not is_core[p]]
         if not orphans:
             break
         succ, pred, count = _quotient(g, part)
@@ -195,31 +200,27 @@ def _repair(g: DrivableGraph, groups: np.ndarray, k: int) -> tuple[np.ndarray, i
         for o in orphans:
             both = [c for c in succ.get(o, ()) if is_core[c] and c in pred.get(o, ())]
             if both:
-                c = max(both, key=lambda c: (count.get((o, c), 0) + count.get((c, o), 0), -c))
+                c = max(both, key=lambda c: (count.get((o, c), 0) + count.get((c, o), 0), -size[c], -c))
                 part[part == o] = c
                 n_merged += 1
                 merged_any = True
         if merged_any:
             continue
-        # general pass: one orphan at a time, along a cycle through orphans only
+        # general pass: one orphan at a time, along a cycle through orphans only if possible
         o = orphans[0]
-        cycle = _cycle_via_orphans(o, succ, pred, is_core)
+        cycle = _cycle_via_orphans(o, succ, pred, is_core, size)
         if cycle is None:
-            cycle = _shortest_cycle(o, succ)
+            cycle = _lightest_cycle(o, succ, np.where(is_core, size * n, size))
         cores = [p for p in cycle if is_core[p]]
-        target = max(cores, key=lambda c: (_size_of(part, c), -c)) if cores else o
+        target = max(cores, key=lambda c: (size[c], -c)) if cores else o
         for p in cycle:
             part[part == p] = target
         n_merged += len([p for p in cycle if not is_core[p]])
         if cores:
             is_core[target] = True
-    # relabel 0..Z-1 in order of first edge
+    # relabel 0..Z-1 in order of part id
     _, labels = np.unique(part, return_inverse=True)
     return labels.astype(np.int64), n_merged
-
-
-def _size_of(part: np.ndarray, p: int) -> int:
-    return int((part == p).sum())
 
 
 def _quotient(g: DrivableGraph, part: np.ndarray):
@@ -237,19 +238,29 @@ def _quotient(g: DrivableGraph, part: np.ndarray):
     return succ, pred, count
 
 
-def _bfs(start: int, nxt: dict[int, list[int]], passable) -> dict[int, int | None]:
-    """BFS parents from ``start``; nodes failing ``passable`` are reached but not expanded."""
+def _dijkstra(start: int, nxt: dict[int, list[int]], weight, expand) -> tuple[dict[int, float], dict[int, int | None]]:
+    """Node-weighted Dijkstra over parts (cost of a path = weights of its nodes after start).
+
+    Nodes failing ``expand`` are reached but not expanded (the search stops at them).
+    """
+    dist: dict[int, float] = {start: 0.0}
     parent: dict[int, int | None] = {start: None}
-    q = deque([start])
-    while q:
-        u = q.popleft()
-        if u != start and not passable(u):
+    heap = [(0.0, start)]
+    done: set[int] = set()
+    while heap:
+        d, u = heapq.heappop(heap)
+        if u in done:
+            continue
+        done.add(u)
+        if u != start and not expand(u):
             continue
         for v in nxt.get(u, ()):
-            if v not in parent:
+            nd = d + float(weight[v])
+            if v != start and nd < dist.get(v, math.inf):
+                dist[v] = nd
                 parent[v] = u
-                q.append(v)
-    return parent
+                heapq.heappush(heap, (nd, v))
+    return dist, parent
 
 
 def _path(parent: dict[int, int | None], end: int) -> list[int]:
@@ -259,31 +270,27 @@ def _path(parent: dict[int, int | None], end: int) -> list[int]:
     return out
 
 
-def _cycle_via_orphans(o, succ, pred, is_core) -> list[int] | None:
-    """Parts on a shortest cycle o -> ... -> core -> ... -> o whose other parts are orphans."""
+def _cycle_via_orphans(o, succ, pred, is_core, size) -> list[int] | None:
+    """Parts on the lightest cycle o -> orphans -> core -> orphans -> o, or None if none exists."""
     orphan_only = lambda p: not is_core[p]  # noqa: E731
-    fwd = _bfs(o, succ, orphan_only)
-    bwd = _bfs(o, pred, orphan_only)
-    both = [c for c in fwd if c != o and is_core[c] and c in bwd]
+    fwd_d, fwd = _dijkstra(o, succ, size, orphan_only)
+    bwd_d, bwd = _dijkstra(o, pred, size, orphan_only)
+    both = [c for c in fwd_d if c != o and is_core[c] and c in bwd_d]
     if not both:
         return None
-    c = min(both, key=lambda c: (len(_path(fwd, c)) + len(_path(bwd, c)), c))
+    # merged size = core + orphans on both paths (the core is counted twice, same for all)
+    c = min(both, key=lambda c: (fwd_d[c] + bwd_d[c], c))
     return sorted(set(_path(fwd, c)) | set(_path(bwd, c)))
 
 
-def _shortest_cycle(o, succ) -> list[int]:
-    """Parts on a shortest cycle through o in the part graph (exists: the graph is strongly connected)."""
-    parent: dict[int, int | None] = {o: None}
-    q = deque([o])
-    while q:
-        u = q.popleft()
-        for v in succ.get(u, ()):
-            if v == o:
-                return sorted(set(_path(parent, u)))
-            if v not in parent:
-                parent[v] = u
-                q.append(v)
-    raise AssertionError("part graph of a strongly connected edge graph has no cycle through a part")
+def _lightest_cycle(o, succ, weight) -> list[int]:
+    """Parts on the cycle through o of least total weight (exists: the part graph is strongly connected)."""
+    dist, parent = _dijkstra(o, succ, weight, lambda _p: True)
+    closing = [u for u in dist if o in succ.get(u, ())]
+    if not closing:
+        raise AssertionError("part graph of a strongly connected edge graph has no cycle through a part")
+    u = min(closing, key=lambda u: (dist[u], u))
+    return sorted(set(_path(parent, u)))
 
 
 # ---------------------------------------------------------------------------------------------

@@ -1,0 +1,184 @@
+"""Critics: the factored critic ``f_w(i, j, o)`` and the global taxi critic ``Q_w(n_sa, d)``.
+
+- :class:`FactoredCritic` (chapter 5, appendix B.2.1) predicts, for every state i, the value of
+  each action slot j given the state's observation o: ``[..., S, D] -> [..., S, A]``. Two
+  variants: ``"per_state"``, one small network per state as in B.2.1 (input: the count features
+  and the period; all S networks are evaluated in one batched matmul), and ``"shared"``, one
+  network for all states that gets the one-hot of the state (its first layer is a learned
+  state embedding). The per-state critic is the default: trained on ``scenarios/tiny`` on the
+  same count samples, it fits the individual values Q_t(i, j) of eq. 5.35 better and the
+  policy trained with it scores higher (see :mod:`cdec_sumo.learn` and the report in
+  ``tests/test_learn_critics.py``).
+  Its output is normalised by PopArt (adaptive target rescaling, van Hasselt et al. 2016,
+  appendix B.1): ``f_w = mu + sigma * net``, with running target statistics and the last layer
+  rescaled so that outputs are preserved when the statistics move.
+- :class:`TaxiGlobalCritic` (chapter 6, appendix B.2.2) is differentiable in ``n_sa`` (MCAC,
+  CCAC and vanilla AC use ``dQ_w / dn_sa``). From the incoming taxis
+  ``nhat[z] = sum_z' n_sa[z', z]`` it predicts served trips ``min(d, nhat)``, the passenger
+  flow with a learnable destination split (soft-max per period), the next counts ``nhat_next``,
+  and ``Q_w = f_reward(nhat) + (H - 1 - t) * sum_z f_value(z, nhat_next)`` with a learnable fare
+  and QoS weight per zone and a learnable move cost per (state, slot) in ``f_reward``. It is
+  trained on the global return ``R_t`` (the sum of local and global rewards).
+
+Imports numpy and torch; the global critic reads the taxi domain's zones and action targets.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+from torch import nn
+
+from .policy import ObsLayout, mlp
+
+
+class PopArt(nn.Module):
+    """Running mean / std of critic targets, with the output-preserving rescale of a last layer."""
+
+    def __init__(self, beta: float):
+        super().__init__()
+        self.beta = beta
+        self.register_buffer("mu", torch.zeros(()))
+        self.register_buffer("nu", torch.ones(()))
+        self.register_buffer("count", torch.zeros((), dtype=torch.long))
+
+    @property
+    def sigma(self) -> torch.Tensor:
+        return (self.nu - self.mu ** 2).clamp(min=1e-8).sqrt().clamp(min=1e-4 * self.mu.abs() + 1e-6)
+
+    @torch.no_grad()
+    def update(self, x: torch.Tensor, w: torch.Tensor | None = None,
+               last: tuple[torch.Tensor, torch.Tensor] | None = None) -> None:
+        """Move the statistics towards the (``w``-weighted) targets ``x``; rescale ``last`` = (W, b)."""
+        w = torch.ones_like(x) if w is None else w.expand_as(x)
+        total = w.sum().clamp(min=1e-12)
+        beta = 1.0 if self.count == 0 else self.beta  # the first batch sets the statistics
+        mu_old, sigma_old = self.mu.clone(), self.sigma.clone()
+        self.mu.mul_(1 - beta).add_(beta * (w * x).sum() / total)
+        self.nu.mul_(1 - beta).add_(beta * (w * x * x).sum() / total)
+        self.count += 1
+        if last is not None:
+            weight, bias = last  # "preserving outputs precisely": sigma' W' = sigma W, ...
+            sigma_new = self.sigma
+            weight.mul_(sigma_old / sigma_new)
+            bias.mul_(sigma_old).add_(mu_old - self.mu).div_(sigma_new)
+
+    def normalise(self, x: torch.Tensor) -> torch.Tensor:
+        return (x - self.mu) / self.sigma
+
+
+class StateLinear(nn.Module):
+    """S independent linear layers applied in one batched matmul: [..., S, n_in] -> [..., S, n_out]."""
+
+    def __init__(self, n_states: int, n_in: int, n_out: int):
+        super().__init__()
+        bound = 1.0 / math.sqrt(n_in)  # as nn.Linear's default initialisation
+        self.weight = nn.Parameter(torch.empty(n_states, n_in, n_out).uniform_(-bound, bound))
+        self.bias = nn.Parameter(torch.empty(n_states, n_out).uniform_(-bound, bound))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        lead = x.shape[:-2]
+        S, n_in = x.shape[-2:]
+        y = torch.bmm(x.reshape(-1, S, n_in).transpose(0, 1), self.weight)  # [S, N, n_out]
+        return y.transpose(0, 1).reshape(*lead, S, -1) + self.bias
+
+
+def state_mlp(n_states: int, n_in: int, hidden: tuple[int, ...], n_out: int) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    for h in hidden:
+        layers += [StateLinear(n_states, n_in, h), nn.ReLU()]
+        n_in = h
+    layers.append(StateLinear(n_states, n_in, n_out))
+    return nn.Sequential(*layers)
+
+
+class FactoredCritic(nn.Module):
+    """``f_w(i, j, o)`` for all states and slots: [..., S, D] -> [..., S, A] (normalised units)."""
+
+    def __init__(self, layout: ObsLayout, n_states: int, n_actions: int,
+                 hidden: tuple[int, ...] = (18, 18), kind: str = "per_state", popart_beta: float = 0.05):
+        super().__init__()
+        self.layout, self.kind = layout, kind
+        c0, c1 = layout.counts
+        self.norm = nn.LayerNorm(c1 - c0)
+        if kind == "per_state":
+            # B.2.1: one network f(i, .) per state i; its own-state one-hot would be a constant.
+            n_in = (c1 - c0) + (layout.period[1] - layout.period[0])
+            self.net = state_mlp(n_states, n_in, hidden, n_actions)
+        elif kind == "shared":
+            self.net = mlp(layout.dim, hidden, n_actions)
+        else:
+            raise ValueError(f"unknown factored critic kind {kind!r}")
+        self.popart = PopArt(popart_beta)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        """The normalised critic ``(f_w - mu) / sigma`` [..., S, A]."""
+        c0, c1 = self.layout.counts
+        counts = self.norm(obs[..., c0:c1])
+        if self.kind == "per_state":
+            p0, p1 = self.layout.period
+            return self.net(torch.cat([counts, obs[..., p0:p1]], -1))
+        return self.net(torch.cat([obs[..., :c0], counts, obs[..., c1:]], -1))
+
+    def values(self, obs: torch.Tensor) -> torch.Tensor:
+        """``f_w(i, j, o)`` in reward units."""
+        return self.popart.mu + self.popart.sigma * self(obs)
+
+    def update_targets(self, q: torch.Tensor, weight: torch.Tensor) -> None:
+        """Track the targets' statistics (weighted by ``n_sa``) and keep the outputs unchanged."""
+        last = self.net[-1]
+        self.popart.update(q, weight, (last.weight, last.bias))
+
+
+class TaxiGlobalCritic(nn.Module):
+    """``Q_w(n_sa, d_t, t)`` with the taxi structure of appendix B.2.2; differentiable in n_sa."""
+
+    def __init__(self, domain, hidden: tuple[int, ...] = (18, 18), popart_beta: float = 0.05):
+        super().__init__()
+        Z, S, A, H = domain.n_zones, domain.n_states, domain.n_actions, domain.horizon
+        self.Z, self.S, self.A, self.H, self.M = Z, S, A, H, float(domain.fleet_size)
+        self.alpha = float(domain.scenario.qos_alpha)
+        arrive = np.zeros((S * A, Z), np.float32)  # nhat = n_sa @ arrive: free taxis driving to z
+        free = (np.arange(S)[:, None] < Z) & domain.valid
+        rows = np.flatnonzero(free.ravel())
+        arrive[rows, domain.target.ravel()[rows]] = 1.0
+        self.register_buffer("arrive", torch.as_tensor(arrive))
+        # Scales set from the first batch (calibrate), so that all parameters start at O(1).
+        self.register_buffer("fare_scale", torch.ones(()))
+        self.register_buffer("value_scale", torch.ones(()))
+        self.log_fare = nn.Parameter(torch.zeros(Z))  # pbar_z = fare_scale * exp(log_fare)
+        self.qos = nn.Parameter(torch.zeros(Z))  # w_z / fare_scale
+        self.move = nn.Parameter(torch.zeros(S, A))  # move cost per agent / fare_scale
+        self.trans = nn.Parameter(torch.zeros(H, Z, Z))  # w_t^trans logits (soft-max over z')
+        self.value = state_mlp(Z, Z + H, hidden, 1)  # f_value(z, nhat_next, t), one net per zone
+        with torch.no_grad():
+            self.value[-1].weight.mul_(0.1)
+            self.value[-1].bias.fill_(1.0)  # start at the mean reward per zone and period
+        self.popart = PopArt(popart_beta)  # statistics of R_t, for the loss scale only
+
+    @torch.no_grad()
+    def calibrate(self, n_sa: torch.Tensor, dz: torch.Tensor, reward: torch.Tensor) -> None:
+        """Set the fare and value scales from a first batch (rewards [B, H] of counts n_sa)."""
+        nhat = n_sa.flatten(-2) @ self.arrive
+        served = torch.minimum(dz, nhat).sum()
+        self.fare_scale.fill_(float(reward.sum().clamp(min=1e-6) / served.clamp(min=1e-6)))
+        self.value_scale.fill_(float(reward.mean().clamp(min=1e-6)) / self.Z)
+
+    def forward(self, n_sa: torch.Tensor, dz: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        """``Q_w`` [...] from ``n_sa`` [..., S, A] (counts), zone demand ``dz`` [..., Z], period ``t`` [...]."""
+        nhat = n_sa.flatten(-2) @ self.arrive  # incoming taxis, [..., Z]
+        served = torch.minimum(dz, nhat)  # dhat_t(z) = min(d_t(z), nhat_t(z))
+        split = torch.softmax(self.trans[t], -1)  # w_t^trans(z, z'), rows sum to 1
+        trips = served.unsqueeze(-1) * split  # predicted passenger flows dhat^{zz'}
+        nhat_next = nhat - trips.sum(-1) + trips.sum(-2)  # B.2.2: next free-taxi counts
+        fare = self.fare_scale * self.log_fare.exp()
+        reward = (fare * served).sum(-1) \
+            + self.fare_scale * (self.qos * torch.clamp(nhat - self.alpha * dz, max=0.0)).sum(-1) \
+            - self.fare_scale * (self.move * n_sa).sum((-2, -1))  # f_reward
+        period = nn.functional.one_hot(t, self.H).to(n_sa.dtype)
+        x = torch.cat([nhat_next / self.M, period], -1)  # [..., Z + H]
+        per_zone = self.value(x.unsqueeze(-2).expand(*x.shape[:-1], self.Z, x.shape[-1]))[..., 0]
+        remaining = (self.H - 1 - t).to(n_sa.dtype)
+        return reward + remaining * self.value_scale * per_zone.sum(-1)  # + f_value

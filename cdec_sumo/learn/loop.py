@@ -1,0 +1,235 @@
+"""The one training loop that every algorithm shares (thesis Algorithms 3 and 4).
+
+Each iteration of :meth:`Learner.step` is::
+
+    sample count tables n_{1:H} ~ P(n_{1:H}; pi) and rewards        (Alg. 3/4, line 5: Algorithm 1)
+    update the critic on them                                       (Alg. 3 lines 6-8, Alg. 4 line 6)
+    update the actor with the algorithm's policy gradient           (Alg. 3 lines 9-13, Alg. 4 lines 7-10)
+
+The critic update is one of three, chosen by the class attribute ``critic_update``:
+
+- ``"fC"`` factored critic on individual values (eq. 5.35):
+  ``sum_{t,i,j} n_sa[i,j] (f_w(i,j,o) - Q_t(i,j))^2`` with Q_t from Thm 5.2 (local rewards);
+- ``"C"`` the same critic on the period totals (Alg. 3 line 7): ``sum_t (sum n_sa f_w - R_t)^2``;
+- ``"Q"`` the global taxi critic ``Q_w(n_sa, d)`` on the global return ``R_t`` (chapter 6);
+
+or ``None`` (the average-flow baselines, whose values come from the flow). An algorithm
+(``fafc.py``, ``mcac.py``, ``ccac.py``, ``baselines.py``) then only writes :meth:`actor_loss`.
+Targets and advantages are rescaled adaptively (PopArt, appendix B.1); sums over agents are
+divided by ``B * M`` so that a loss is per agent and episode.
+
+Nothing here knows taxis; imports numpy, torch and the core's sampler.
+"""
+
+from __future__ import annotations
+
+import copy
+import time
+from functools import cached_property
+from typing import Iterator
+
+import numpy as np
+import torch
+
+from ..sampler import Rollout, sample_episodes
+from .critics import FactoredCritic, TaxiGlobalCritic
+from .hparams import HyperParams
+from .policy import PolicyNet, TorchPolicy, obs_layout
+from .values import individual_values, mean_local_rewards, returns_to_go
+
+
+class Batch:
+    """One iteration's count sample as float32 tensors, plus what the hooks derive from it.
+
+    ``obs [B, H, S, D]``, ``t [B, H]``, ``n_s [B, H, S]``, ``n_sa [B, H, S, A]``; the rest is
+    computed on first use (e.g. the individual values only for the ``fC`` / ``C`` critics).
+    """
+
+    def __init__(self, domain, rollout: Rollout):
+        self.domain, self.rollout = domain, rollout
+        c, d = rollout.counts, rollout.demand
+        B, H = c.batch, c.horizon
+        self.B, self.H, self.M = B, H, float(domain.fleet_size)
+        obs = np.empty((B, H, domain.n_states, domain.obs_dim), np.float32)
+        for t in range(H):
+            obs[:, t] = domain.observation(c.n_s[:, t], d[:, t], t)
+        self.obs = torch.from_numpy(obs)
+        self.t = torch.arange(H).expand(B, H)
+        self.n_s = torch.from_numpy(c.n_s[:, :H].astype(np.float32))
+        self.n_sa = torch.from_numpy(c.n_sa.astype(np.float32))
+
+    @cached_property
+    def q_individual(self) -> torch.Tensor:
+        """Individual values ``Q_t(i, j)`` of Thm 5.2 on this sample: [B, H, S, A]."""
+        c = self.rollout.counts
+        r = mean_local_rewards(self.domain, c.n_sa, self.rollout.demand)
+        Q, _ = individual_values(c.n_s, c.n_sa, c.n_sas, r)
+        return torch.from_numpy(Q.astype(np.float32))
+
+    @cached_property
+    def returns_total(self) -> torch.Tensor:
+        """Global return ``R_t`` of local plus global rewards: [B, H]."""
+        return torch.from_numpy(returns_to_go(self.rollout.reward).astype(np.float32))
+
+    @cached_property
+    def zone_demand(self) -> torch.Tensor:
+        """Zone demand ``d_t[z]`` [B, H, Z], the demand input of the global critic."""
+        return torch.from_numpy(self.domain.zone_demand(self.rollout.demand).astype(np.float32))
+
+
+def count_gradient(critic: TaxiGlobalCritic, n_sa: torch.Tensor, batch: Batch) -> torch.Tensor:
+    """``dQ_w / dn_sa`` at the counts ``n_sa`` [B, H, S, A] (a constant for the actor)."""
+    n = n_sa.detach().clone().requires_grad_(True)
+    with torch.enable_grad():
+        (g,) = torch.autograd.grad(critic(n, batch.zone_demand, batch.t).sum(), n)
+    return g
+
+
+class Learner:
+    """The shared loop; subclasses set the class attributes and write :meth:`actor_loss`."""
+
+    name = ""
+    critic_update: str | None = "fC"  # "fC" (eq. 5.35), "C" (Alg. 3 line 7), "Q" (global), None
+    open_loop = False  # pi(j | i, t) instead of pi(j | i, o, t)
+
+    def __init__(self, domain, hp: HyperParams, seed: int = 0):
+        self.domain, self.hp, self.seed = domain, hp, seed
+        torch.manual_seed(seed)
+        self.rng = np.random.default_rng(seed)
+        self.layout = obs_layout(domain)
+        self.policy = PolicyNet(self.layout, domain.valid, domain.horizon, hp.hidden, self.open_loop)
+        S, A = domain.n_states, domain.n_actions
+        if self.critic_update in ("fC", "C"):
+            self.critic = FactoredCritic(self.layout, S, A, hp.critic_hidden, hp.critic_kind, hp.popart_beta)
+        elif self.critic_update == "Q":
+            self.critic = TaxiGlobalCritic(domain, hp.critic_hidden, hp.popart_beta)
+        else:
+            self.critic = None
+        self.actor_opt = torch.optim.Adam(self.policy.parameters(), lr=hp.lr_actor)
+        self.critic_opt = (torch.optim.Adam(self.critic.parameters(), lr=hp.lr_critic)
+                           if self.critic is not None else None)
+        self.iteration = 0
+        self.extra: dict[str, float] = {}  # algorithm-specific metrics of the last actor update
+
+    # ------------------------------------------------------------------ the hook
+    def actor_loss(self, batch: Batch) -> torch.Tensor:
+        """Minus the algorithm's policy-gradient surrogate, per agent and episode."""
+        raise NotImplementedError
+
+    # ------------------------------------------------------------------ the loop
+    def as_policy(self) -> TorchPolicy:
+        return TorchPolicy(self.policy, self.name)
+
+    def step(self) -> dict[str, float]:
+        """One iteration; returns its metrics (objective of the sampled episodes, losses, times)."""
+        hp = self.hp
+        start = time.perf_counter()
+        with torch.no_grad():
+            rollout = sample_episodes(self.domain, self.as_policy(), hp.batch, self.rng)  # line 5
+        batch = Batch(self.domain, rollout)
+        sampled = time.perf_counter()
+
+        critic_loss = float("nan")
+        if self.critic is not None:
+            self._track_targets(batch)
+            for _ in range(hp.critic_steps):
+                loss = self.critic_loss(batch)
+                self._apply(self.critic_opt, self.critic, loss)
+                critic_loss = float(loss)
+        self.extra = {}
+        for _ in range(hp.actor_steps):
+            loss = self.actor_loss(batch)
+            self._apply(self.actor_opt, self.policy, loss)
+        actor_loss = float(loss)
+        self.iteration += 1
+
+        total = rollout.reward.sum(1)  # [B] objective of each sampled episode
+        with torch.no_grad():
+            logp = self.policy(batch.obs, batch.t)
+            ent = -(logp.exp() * logp).sum(-1)  # per state
+            entropy = float((batch.n_s * ent).sum() / batch.n_s.sum())
+        done = time.perf_counter()
+        return {
+            "iteration": self.iteration,
+            "objective": float(total.mean()),
+            "objective_ci95": float(1.96 * total.std(ddof=1) / np.sqrt(len(total))) if len(total) > 1 else 0.0,
+            "objective_local": float(rollout.reward_local.sum(1).mean()),
+            "objective_global": float(rollout.reward_global.sum(1).mean()),
+            "critic_loss": critic_loss,
+            "actor_loss": actor_loss,
+            "entropy": entropy,
+            "sample_s": sampled - start,
+            "update_s": done - sampled,
+            **self.extra,
+        }
+
+    def _apply(self, opt: torch.optim.Optimizer, module: torch.nn.Module, loss: torch.Tensor) -> None:
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        if self.hp.max_grad_norm > 0:
+            torch.nn.utils.clip_grad_norm_(module.parameters(), self.hp.max_grad_norm)
+        opt.step()
+
+    # ------------------------------------------------------------------ critics
+    def _track_targets(self, batch: Batch) -> None:
+        if self.critic_update == "Q":
+            if self.critic.popart.count == 0:
+                self.critic.calibrate(batch.n_sa, batch.zone_demand, torch.from_numpy(
+                    batch.rollout.reward.astype(np.float32)))
+            self.critic.popart.update(batch.returns_total)
+        else:
+            self.critic.update_targets(batch.q_individual, batch.n_sa)
+
+    def critic_loss(self, batch: Batch) -> torch.Tensor:
+        if self.critic_update == "Q":
+            q = self.critic(batch.n_sa, batch.zone_demand, batch.t)
+            return (((q - batch.returns_total) / self.critic.popart.sigma) ** 2).mean()
+        f = self.critic(batch.obs)  # normalised f_w [B, H, S, A]
+        q = self.critic.popart.normalise(batch.q_individual)
+        if self.critic_update == "fC":
+            return (batch.n_sa * (f - q) ** 2).sum() / batch.n_sa.sum()  # eq. 5.35
+        return (((batch.n_sa * (f - q)).sum((-2, -1)) / batch.M) ** 2).mean()  # Alg. 3 line 7
+
+    def value_scale(self) -> torch.Tensor:
+        """sigma of one agent's return: advantages are divided by it (B.1)."""
+        sigma = self.critic.popart.sigma
+        return sigma / self.domain.fleet_size if self.critic_update == "Q" else sigma
+
+    # ------------------------------------------------------------------ state
+    def state_dict(self) -> dict:
+        state = {"policy": self.policy.state_dict(), "actor_opt": self.actor_opt.state_dict(),
+                 "torch_rng": torch.get_rng_state()}
+        if self.critic is not None:
+            state["critic"] = self.critic.state_dict()
+            state["critic_opt"] = self.critic_opt.state_dict()
+        return copy.deepcopy(state)
+
+    def load_state_dict(self, state: dict) -> None:
+        self.policy.load_state_dict(state["policy"])
+        self.actor_opt.load_state_dict(state["actor_opt"])
+        if self.critic is not None:
+            self.critic.load_state_dict(state["critic"])
+            self.critic_opt.load_state_dict(state["critic_opt"])
+        torch.set_rng_state(state["torch_rng"])
+
+    def rng_state(self) -> dict:
+        return self.rng.bit_generator.state
+
+    def set_rng_state(self, state: dict) -> None:
+        self.rng.bit_generator.state = state
+
+
+def run(learner: Learner, iters: int | None = None, minutes: float | None = None,
+        wall_s: float = 0.0) -> Iterator[dict[str, float]]:
+    """Iterate until ``learner.iteration == iters`` or ``minutes`` of training time are used.
+
+    Yields each iteration's metrics with ``wall_s``, the cumulative training time (starting
+    from ``wall_s`` when a run is resumed). With neither limit it runs until stopped.
+    """
+    budget = None if minutes is None else 60.0 * minutes
+    while (iters is None or learner.iteration < iters) and (budget is None or wall_s < budget):
+        start = time.perf_counter()
+        metrics = learner.step()
+        wall_s += time.perf_counter() - start
+        metrics["wall_s"] = wall_s
+        yield metrics

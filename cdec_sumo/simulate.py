@@ -1,0 +1,109 @@
+"""`cdec-sumo simulate`: run a policy on the abstract count model and write its outputs.
+
+Outputs in ``--out``: ``counts_sas.parquet`` (long ``n_sas`` table: episode, period, zone,
+action, next_zone, count), ``counts_s.parquet`` (``n_s`` incl. the state after the horizon),
+``kpis.parquet`` / ``kpis.csv`` (per episode and period: requests, served, unserved, revenue,
+move_cost, qos_penalty, objective) and ``summary.json``. Episodes run in batches; every
+finished batch is written at once (atomically), so Ctrl-C keeps what is done.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from .counts import CountTable, write_table
+from .domains.taxi import TaxiDomain
+from .sampler import Rollout, sample_episodes
+
+KPI_COLUMNS = ("requests", "served", "unserved", "revenue", "move_cost", "qos_penalty", "objective")
+
+
+def kpi_table(domain: TaxiDomain, rollout: Rollout, episode_offset: int = 0) -> pd.DataFrame:
+    """Per-(episode, period) KPIs of a rollout as a DataFrame."""
+    B, H = rollout.counts.batch, rollout.counts.horizon
+    cols: dict[str, list] = {k: [] for k in KPI_COLUMNS}
+    for t in range(H):
+        k = domain.period_kpis(rollout.counts.n_sa[:, t], rollout.demand[:, t])
+        for name in KPI_COLUMNS:
+            cols[name].append(k[name])
+    df = pd.DataFrame({name: np.stack(v, 1).ravel() for name, v in cols.items()})
+    df.insert(0, "period", np.tile(np.arange(H), B))
+    df.insert(0, "episode", np.repeat(np.arange(B) + episode_offset, H))
+    return df
+
+
+def summarise(kpis: pd.DataFrame) -> pd.DataFrame:
+    """Per-episode totals -> mean, 95% CI half-width (normal approximation) per KPI."""
+    per_ep = kpis.groupby("episode")[list(KPI_COLUMNS)].sum()
+    per_ep["served_rate"] = per_ep["served"] / per_ep["requests"].where(per_ep["requests"] > 0)
+    n = len(per_ep)
+    mean = per_ep.mean()
+    ci = 1.96 * per_ep.std(ddof=1) / np.sqrt(n) if n > 1 else per_ep.mean() * np.nan
+    return pd.DataFrame({"mean": mean, "ci95": ci})
+
+
+def format_summary(summary: pd.DataFrame) -> str:
+    lines = [f"{'kpi (per episode)':<20}{'mean':>14}{'± 95% CI':>14}"]
+    for name, row in summary.iterrows():
+        ci = "" if np.isnan(row["ci95"]) else f"{row['ci95']:.4g}"
+        lines.append(f"{name:<20}{row['mean']:>14.6g}{ci:>14}")
+    return "\n".join(lines)
+
+
+def write_json(obj, path: Path) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
+    with os.fdopen(fd, "w") as fh:
+        json.dump(obj, fh, indent=2, default=float)
+    os.replace(tmp, path)
+
+
+@dataclass
+class SimulationResult:
+    kpis: pd.DataFrame
+    counts: list[CountTable]
+    rollouts: list[Rollout]
+
+
+def run_simulation(domain: TaxiDomain, policy, episodes: int, seed: int, out: Path | None = None,
+                   batch: int = 16, progress: bool = True, on_batch=None) -> SimulationResult:
+    """Sample ``episodes`` episodes in batches; write outputs after every batch when ``out`` is set."""
+    from tqdm import tqdm
+
+    rng = np.random.default_rng(seed)
+    rollouts: list[Rollout] = []
+    kpis: list[pd.DataFrame] = []
+    sas: list[pd.DataFrame] = []
+    ss: list[pd.DataFrame] = []
+    done = 0
+    bar = tqdm(total=episodes, unit="ep", desc=f"simulate {getattr(policy, 'name', 'policy')}",
+               disable=not progress, leave=False)
+    try:
+        while done < episodes:
+            b = min(batch, episodes - done)
+            ro = sample_episodes(domain, policy, b, rng)
+            rollouts.append(ro)
+            kpis.append(kpi_table(domain, ro, done))
+            if out is not None:
+                for frames, level in ((sas, "sas"), (ss, "s")):
+                    df = ro.counts.to_long(level, domain.state_labels, domain.action_labels)
+                    df["episode"] += done
+                    frames.append(df)
+                write_table(pd.concat(sas, ignore_index=True), out / "counts_sas.parquet")
+                write_table(pd.concat(ss, ignore_index=True), out / "counts_s.parquet")
+                allk = pd.concat(kpis, ignore_index=True)
+                write_table(allk, out / "kpis.parquet")
+                write_table(allk, out / "kpis.csv")
+            if on_batch is not None:
+                on_batch(ro, done)
+            done += b
+            bar.update(b)
+    finally:
+        bar.close()
+    return SimulationResult(pd.concat(kpis, ignore_index=True), [r.counts for r in rollouts], rollouts)

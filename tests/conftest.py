@@ -1,0 +1,45 @@
+"""Shared fixtures: scenario files written on the fly for small, fast tests."""
+
+from __future__ import annotations
+
+import textwrap
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def scenario_toml(nx=3, ny=3, fleet=50, horizon=6, period_s=1800, max_busy=0, max_var=1.0,
+                  trips=30.0, qos_weight=0.0, seed=0, extra="") -> str:
+    return textwrap.dedent(f"""
+        name = "t"
+        seed = {seed}
+        fleet_size = {fleet}
+        horizon = {horizon}
+        period_s = {period_s}
+        start_hour = 6.0
+        [zones.grid]
+        nx = {nx}
+        ny = {ny}
+        spacing_km = 2.0
+        [demand]
+        trips_per_period = {trips}
+        business_zones = ["z0"]
+        max_var = {max_var}
+        [qos]
+        weight = {qos_weight}
+        zones = 2
+        [busy]
+        max_periods = {max_busy}
+        speed_kmh = 25.0
+    """) + textwrap.dedent(extra)
+
+
+@pytest.fixture
+def write_scenario(tmp_path):
+    def write(text: str, name: str = "scenario.toml") -> Path:
+        path = tmp_path / name
+        path.write_text(text)
+        return path
+    return write

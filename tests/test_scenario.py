@@ -1,0 +1,120 @@
+"""Scenario loading, and one-line errors (exit 2, no traceback) for broken scenario files."""
+
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+
+from cdec_sumo.cli import main
+from cdec_sumo.scenario import load_scenario
+from conftest import ROOT, scenario_toml
+
+EXPLICIT = textwrap.dedent("""
+    fleet_size = 10
+    horizon = 2
+    [zones]
+    ids = ["a", "b", "c"]
+    xy_km = [[0, 0], [1, 0], [2, 0]]
+    adjacency = { a = ["b"], b = ["c"] }
+    [demand]
+    file = "demand.csv"
+""")
+
+
+def test_builtin_tiny_is_the_shipped_tiny():
+    assert (ROOT / "cdec_sumo/data/tiny.toml").read_text() == (ROOT / "scenarios/tiny/scenario.toml").read_text()
+
+
+def test_shipped_scenarios_load_with_the_documented_sizes():
+    tiny, big = load_scenario(ROOT / "scenarios/tiny"), load_scenario(ROOT / "scenarios/thesis81")
+    assert (tiny.n_zones, tiny.fleet_size, tiny.horizon) == (9, 50, 12)
+    assert (big.n_zones, big.fleet_size, big.horizon) == (81, 8000, 48)
+    assert max(len(n) for n in big.neighbors) == 8  # 9x9 grid with diagonals
+    # The daily profile has a morning peak above the night level.
+    total = big.demand_mean.sum((1, 2))
+    assert total[16] > 2 * total[6]
+
+
+def test_explicit_zones_and_demand_table(write_scenario):
+    path = write_scenario(EXPLICIT)
+    (path.parent / "demand.csv").write_text("period,origin,destination,count\n0,a,c,4\n1,c,a,2.5\n")
+    scen = load_scenario(path)
+    assert scen.neighbors == [[1], [0, 2], [1]]
+    assert scen.demand_mean[0, 0, 2] == 4 and scen.demand_mean[1, 2, 0] == 2.5
+    assert scen.demand_mean.sum() == 6.5
+
+
+def test_overrides_change_maxvar_and_keep_the_rest():
+    scen = load_scenario(ROOT / "scenarios/tiny", max_var=10.0)
+    assert scen.max_var == 10.0 and scen.sigma.max() > 1.0 and scen.fleet_size == 50
+
+
+def _run(capsys, *argv):
+    code = main(["simulate", *map(str, argv), "--episodes", "1"])
+    err = capsys.readouterr().err.strip().splitlines()
+    return code, err[-1] if err else ""
+
+
+BROKEN = {
+    "missing field": (scenario_toml().replace("fleet_size = 50\n", ""), "fleet_size: missing field"),
+    "negative fleet": (scenario_toml(fleet=-3), "fleet_size: must be a positive number of taxis"),
+    "unknown adjacency": (EXPLICIT.replace('b = ["c"]', 'b = ["x"]'), "zones.adjacency.b: unknown zone 'x'"),
+    "not toml": ("fleet_size = = 3", "not valid TOML"),
+    "wrong type": (scenario_toml().replace("horizon = 6", 'horizon = "six"'), "horizon: must be int"),
+}
+
+
+@pytest.mark.parametrize("case", list(BROKEN))
+def test_broken_scenario_gives_one_line_naming_file_and_field(case, write_scenario, capsys, tmp_path):
+    text, expected = BROKEN[case]
+    path = write_scenario(text)
+    (tmp_path / "demand.csv").write_text("period,origin,destination,count\n0,a,b,1\n")
+    code, line = _run(capsys, path, "--out", tmp_path / "out")
+    assert code == 2
+    assert str(path) in line and expected in line
+
+
+DEMANDS = {
+    "unknown zone": ("period,origin,destination,count\n0,a,zz,1\n", "destination: unknown zone 'zz'"),
+    "negative count": ("period,origin,destination,count\n0,a,b,-1\n", "count: negative count in row 2"),
+    "bad period": ("period,origin,destination,count\n5,a,b,1\n", "period: must be integers in [0, 2)"),
+    "missing column": ("period,origin,count\n0,a,1\n", "destination: missing column"),
+    "unreadable": (b"\x00\xff\xfe garbage \x00", "unreadable demand table"),
+}
+
+
+@pytest.mark.parametrize("case", list(DEMANDS))
+def test_broken_demand_table_gives_one_line_naming_the_file(case, write_scenario, capsys, tmp_path):
+    content, expected = DEMANDS[case]
+    path = write_scenario(EXPLICIT)
+    demand = tmp_path / "demand.csv"
+    demand.write_bytes(content if isinstance(content, bytes) else content.encode())
+    code, line = _run(capsys, path, "--out", tmp_path / "out")
+    assert code == 2
+    assert str(demand) in line and expected in line
+
+
+def test_missing_demand_file(write_scenario, capsys, tmp_path):
+    path = write_scenario(EXPLICIT)
+    code, line = _run(capsys, path, "--out", tmp_path / "out")
+    assert code == 2 and "demand.csv: demand file not found" in line
+
+
+def test_cli_error_is_one_line_without_traceback(write_scenario, tmp_path):
+    path = write_scenario(scenario_toml(fleet=-1))
+    proc = subprocess.run([sys.executable, "-m", "cdec_sumo.cli", "simulate", str(path), "--out", str(tmp_path)],
+                          capture_output=True, text=True)
+    assert proc.returncode == 2
+    assert len(proc.stderr.strip().splitlines()) == 1 and "Traceback" not in proc.stderr
+    assert "fleet_size" in proc.stderr
+
+
+def test_demand_file_in_parquet(write_scenario):
+    import pandas as pd
+
+    path = write_scenario(EXPLICIT.replace("demand.csv", "demand.parquet"))
+    pd.DataFrame({"period": [0], "origin": ["b"], "destination": ["a"], "count": [3.0]}).to_parquet(
+        path.parent / "demand.parquet")
+    assert np.isclose(load_scenario(path).demand_mean.sum(), 3.0)
