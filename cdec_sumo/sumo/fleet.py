@@ -1,0 +1,207 @@
+"""The taxi fleet inside a running SUMO: where each taxi is, what it does, and commands to it.
+
+:class:`Fleet` reads every taxi's zone (its edge's TAZ) and taxi-device state, sends a free
+taxi to an edge of another zone, and dispatches free taxis to the waiting passengers of
+their own zone, nearest first. It keeps only what SUMO cannot tell cheaply: which taxis are
+repositioning and where to, and which passenger went to which taxi.
+
+Repositioning uses what works in SUMO's microscopic model (SUMO 1.28): an idle taxi is
+parked by its device, so ``vehicle.resume`` then ``vehicle.insertStop(..., flags=1)``
+(a parking stop at the target edge) sends it off; a taxi already driving to such a stop has
+the stop replaced. A later ``dispatchTaxi`` releases that stop.
+
+All SUMO calls go through ``api`` (the libsumo or traci module the runner started). Imports
+numpy only; the count model is the bridge's business.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .demand import ZoneMap
+
+# Taxi state codes, as the observer sees them.
+FREE, TO_PICKUP, OCCUPIED, REPOSITIONING = 0, 1, 2, 3
+STATE_NAMES = ("free", "to_pickup", "occupied", "repositioning")
+
+
+@dataclass
+class DispatchStats:
+    rounds: int = 0
+    assigned: int = 0
+    failed: int = 0
+    moves: int = 0
+    move_failed: int = 0
+    assignment: dict[str, tuple[str, float]] = field(default_factory=dict)  # person -> (taxi, time_s)
+
+
+class Fleet:
+    """The taxis ``taxi_ids`` of a running simulation; ``home_zone`` where each was inserted."""
+
+    def __init__(self, api, taxi_ids: list[str], home_zone: np.ndarray, zmap: ZoneMap,
+                 rng: np.random.Generator):
+        self.api = api
+        self.ids = list(taxi_ids)
+        self.index = {v: k for k, v in enumerate(self.ids)}
+        self.zmap = zmap
+        self.rng = rng
+        self.n = len(self.ids)
+        self.zone = np.asarray(home_zone, int).copy()  # [N] last known zone
+        self.target = np.full(self.n, -1, int)  # [N] zone a repositioning taxi drives to, -1: none
+        self.stats = DispatchStats()
+        self._res_xy: dict[str, tuple[float, float]] = {}
+
+    # ------------------------------------------------------------------ reading
+    def _edge_zone(self, v: str) -> int:
+        """Zone of the edge taxi ``v`` is on (a junction counts as the edge it came from)."""
+        veh = self.api.vehicle
+        edge = veh.getRoadID(v)
+        if edge.startswith(":"):
+            edge = veh.getRoute(v)[veh.getRouteIndex(v)]
+        return self.zmap.zone_of(edge)
+
+    def read_zones(self) -> np.ndarray:
+        """Every taxi's current zone [N]; a taxi off the network (teleporting) keeps its last one."""
+        api = self.api
+        present = set(api.vehicle.getIDList())
+        for k, v in enumerate(self.ids):
+            if v not in present:
+                continue
+            z = self._edge_zone(v)
+            if z >= 0:
+                self.zone[k] = z
+        return self.zone.copy()
+
+    def empty_mask(self) -> np.ndarray:
+        """[N] bool: the taxi device says empty (no passenger assigned or on board)."""
+        mask = np.zeros(self.n, bool)
+        for v in self.api.vehicle.getTaxiFleet(0):
+            k = self.index.get(v)
+            if k is not None:
+                mask[k] = True
+        return mask
+
+    def states(self) -> np.ndarray:
+        """[N] state codes FREE / TO_PICKUP / OCCUPIED / REPOSITIONING."""
+        veh = self.api.vehicle
+        code = np.full(self.n, FREE, np.int8)
+        for flag, c in ((1, TO_PICKUP), (2, OCCUPIED), (3, OCCUPIED)):
+            for v in veh.getTaxiFleet(flag):
+                k = self.index.get(v)
+                if k is not None:
+                    code[k] = c
+        moving = (code == FREE) & (self.target >= 0)
+        code[moving] = REPOSITIONING
+        return code
+
+    def positions(self) -> np.ndarray:
+        """[N, 2] x, y in metres (NaN for a taxi off the network)."""
+        veh = self.api.vehicle
+        present = set(veh.getIDList())
+        xy = np.full((self.n, 2), np.nan)
+        for k, v in enumerate(self.ids):
+            if v in present:
+                xy[k] = veh.getPosition(v)
+        return xy
+
+    def odometers(self) -> tuple[np.ndarray, np.ndarray]:
+        """([N] distance driven, [N] distance driven with a passenger), metres, from SUMO."""
+        veh = self.api.vehicle
+        present = set(veh.getIDList())
+        total = np.zeros(self.n)
+        occupied = np.zeros(self.n)
+        for k, v in enumerate(self.ids):
+            if v in present:
+                total[k] = veh.getDistance(v)
+                occupied[k] = float(veh.getParameter(v, "device.taxi.occupiedDistance") or 0.0)
+        return total, occupied
+
+    # ------------------------------------------------------------------ commands
+    def send(self, k: int, zone: int) -> bool:
+        """Send free taxi k to a random edge of ``zone`` and park it there; False if SUMO refused."""
+        api, v = self.api, self.ids[k]
+        veh = api.vehicle
+        here = veh.getRoadID(v)
+        edges = self.zmap.edges[zone]
+        edge = edges[self.rng.integers(len(edges))]
+        if edge == here and len(edges) > 1:
+            edge = edges[(edges.index(edge) + 1 + self.rng.integers(len(edges) - 1)) % len(edges)]
+        pos = self.zmap.stop_pos(edge)
+        try:
+            if veh.isStopped(v):
+                veh.resume(v)
+                veh.insertStop(v, 0, edge, pos=pos, duration=1e6, flags=1)
+            elif veh.getStops(v):
+                veh.replaceStop(v, 0, edge, pos=pos, duration=1e6, flags=1)
+            else:
+                veh.insertStop(v, 0, edge, pos=pos, duration=1e6, flags=1)
+        except Exception:  # e.g. no route to the edge: the taxi stays where it is
+            self.stats.move_failed += 1
+            return False
+        self.target[k] = zone
+        self.stats.moves += 1
+        return True
+
+    def hold(self, k: int) -> None:
+        """Free taxi k stays in its current zone: a repositioning taxi outside its target turns back."""
+        if self.target[k] >= 0 and self.target[k] != self.zone[k]:
+            self.send(k, int(self.zone[k]))
+
+    def dispatch(self, now_s: float) -> int:
+        """Assign waiting passengers to free taxis of their zone, oldest request first, nearest taxi.
+
+        A repositioning taxi is free for its target zone only, once it has got there.
+        Returns the number of assignments.
+        """
+        api = self.api
+        waiting = api.person.getTaxiReservations(3)  # NEW | RETRIEVED: not assigned yet
+        if not waiting:
+            return 0
+        self.stats.rounds += 1
+        empty = api.vehicle.getTaxiFleet(0)
+        if not empty:
+            return 0
+        veh = api.vehicle
+        pools: dict[int, list] = {}
+        for v in empty:
+            k = self.index.get(v)
+            if k is None:
+                continue
+            z = self._edge_zone(v)
+            if z < 0:
+                continue
+            self.zone[k] = z
+            if self.target[k] >= 0 and self.target[k] != z:
+                continue
+            x, y = veh.getPosition(v)
+            pools.setdefault(z, []).append([k, x, y])
+        done = 0
+        for res in sorted(waiting, key=lambda r: (r.reservationTime, r.id)):
+            z = self.zmap.zone_of(res.fromEdge)
+            pool = pools.get(z)
+            if not pool:
+                continue
+            xy = self._res_xy.get(res.id)
+            if xy is None:
+                xy = self._res_xy[res.id] = self.zmap.position(res.fromEdge, res.departPos)
+            arr = np.asarray(pool)
+            best = int(np.argmin((arr[:, 1] - xy[0]) ** 2 + (arr[:, 2] - xy[1]) ** 2))
+            k = int(arr[best, 0])
+            try:
+                veh.dispatchTaxi(self.ids[k], [res.id])
+            except Exception:  # SUMO refused (e.g. unreachable): leave it to the next round
+                self.stats.failed += 1
+                continue
+            pool.pop(best)
+            self.target[k] = -1
+            for p in res.persons:
+                self.stats.assignment[p] = (self.ids[k], now_s)
+            self._res_xy.pop(res.id, None)
+            done += 1
+        self.stats.assigned += done
+        return done
+
+
+__all__ = ["Fleet", "DispatchStats", "FREE", "TO_PICKUP", "OCCUPIED", "REPOSITIONING", "STATE_NAMES"]
