@@ -5,10 +5,12 @@
   variants: ``"per_state"``, one small network per state as in B.2.1 (input: the count features
   and the period; all S networks are evaluated in one batched matmul), and ``"shared"``, one
   network for all states that gets the one-hot of the state (its first layer is a learned
-  state embedding). The per-state critic is the default: trained on ``scenarios/tiny`` on the
-  same count samples, it fits the individual values Q_t(i, j) of eq. 5.35 better and the
-  policy trained with it scores higher (see :mod:`cdec_sumo.learn` and the report in
-  ``tests/test_learn_critics.py``).
+  state embedding). **The per-state critic is the default**, measured on ``scenarios/tiny``
+  (3 seeds, hidden (18, 18) unless noted): held-out eq. 5.35 error / target variance after
+  150 critic-only iterations under the initial policy 0.066 (per-state) vs 0.070 (shared) and
+  0.054 (shared, hidden (64, 64)); after 200 fAfC iterations 0.039 vs 0.049 (0.037); objective
+  of the trained policy 2116 vs 2007 (2127). The shared critic needs 64-unit layers, about
+  8x the arithmetic of the per-state networks, to catch up, so B.2.1's design is kept.
   Its output is normalised by PopArt (adaptive target rescaling, van Hasselt et al. 2016,
   appendix B.1): ``f_w = mu + sigma * net``, with running target statistics and the last layer
   rescaled so that outputs are preserved when the statistics move.
@@ -152,7 +154,10 @@ class TaxiGlobalCritic(nn.Module):
         self.qos = nn.Parameter(torch.zeros(Z))  # w_z / fare_scale
         self.move = nn.Parameter(torch.zeros(S, A))  # move cost per agent / fare_scale
         self.trans = nn.Parameter(torch.zeros(H, Z, Z))  # w_t^trans logits (soft-max over z')
-        self.value = state_mlp(Z, Z + H, hidden, 1)  # f_value(z, nhat_next, t), one net per zone
+        # f_value(z, nhat_next, t): one network per zone; all zones read the same input, so the
+        # first layers of all Z networks are one Linear with Z * h outputs.
+        self.value_in = nn.Linear(Z + H, Z * hidden[0])
+        self.value = state_mlp(Z, hidden[0], hidden[1:], 1)
         with torch.no_grad():
             self.value[-1].weight.mul_(0.1)
             self.value[-1].bias.fill_(1.0)  # start at the mean reward per zone and period
@@ -170,15 +175,20 @@ class TaxiGlobalCritic(nn.Module):
         """``Q_w`` [...] from ``n_sa`` [..., S, A] (counts), zone demand ``dz`` [..., Z], period ``t`` [...]."""
         nhat = n_sa.flatten(-2) @ self.arrive  # incoming taxis, [..., Z]
         served = torch.minimum(dz, nhat)  # dhat_t(z) = min(d_t(z), nhat_t(z))
-        split = torch.softmax(self.trans[t], -1)  # w_t^trans(z, z'), rows sum to 1
-        trips = served.unsqueeze(-1) * split  # predicted passenger flows dhat^{zz'}
-        nhat_next = nhat - trips.sum(-1) + trips.sum(-2)  # B.2.2: next free-taxi counts
+        split = torch.softmax(self.trans, -1)  # w_t^trans(z, z'), rows sum to 1: [H, Z, Z]
+        # Passenger flows dhat^{zz'} = served(z) w(z, z'): taxis leave z with them, arrive in z'.
+        if t.dim() and t.shape[-1] == self.H and bool((t == torch.arange(self.H)).all()):
+            arriving = torch.einsum("...hz,hzk->...hk", served, split)  # whole episodes: no gather
+        else:
+            arriving = (served.unsqueeze(-2) @ split[t]).squeeze(-2)
+        nhat_next = nhat - served + arriving  # B.2.2: next free-taxi counts
         fare = self.fare_scale * self.log_fare.exp()
         reward = (fare * served).sum(-1) \
             + self.fare_scale * (self.qos * torch.clamp(nhat - self.alpha * dz, max=0.0)).sum(-1) \
             - self.fare_scale * (self.move * n_sa).sum((-2, -1))  # f_reward
         period = nn.functional.one_hot(t, self.H).to(n_sa.dtype)
         x = torch.cat([nhat_next / self.M, period], -1)  # [..., Z + H]
-        per_zone = self.value(x.unsqueeze(-2).expand(*x.shape[:-1], self.Z, x.shape[-1]))[..., 0]
+        hidden = torch.relu(self.value_in(x)).unflatten(-1, (self.Z, -1))  # [..., Z, h]
+        per_zone = self.value(hidden)[..., 0]
         remaining = (self.H - 1 - t).to(n_sa.dtype)
         return reward + remaining * self.value_scale * per_zone.sum(-1)  # + f_value

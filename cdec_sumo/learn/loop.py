@@ -77,11 +77,12 @@ class Batch:
         return torch.from_numpy(self.domain.zone_demand(self.rollout.demand).astype(np.float32))
 
 
-def count_gradient(critic: TaxiGlobalCritic, n_sa: torch.Tensor, batch: Batch) -> torch.Tensor:
-    """``dQ_w / dn_sa`` at the counts ``n_sa`` [B, H, S, A] (a constant for the actor)."""
+def count_gradient(critic: TaxiGlobalCritic, n_sa: torch.Tensor, dz: torch.Tensor,
+                   t: torch.Tensor) -> torch.Tensor:
+    """``dQ_w / dn_sa`` [..., S, A] at the counts ``n_sa`` (a constant for the actor)."""
     n = n_sa.detach().clone().requires_grad_(True)
     with torch.enable_grad():
-        (g,) = torch.autograd.grad(critic(n, batch.zone_demand, batch.t).sum(), n)
+        (g,) = torch.autograd.grad(critic(n, dz, t).sum(), n)
     return g
 
 
@@ -109,6 +110,7 @@ class Learner:
         self.critic_opt = (torch.optim.Adam(self.critic.parameters(), lr=hp.lr_critic)
                            if self.critic is not None else None)
         self.iteration = 0
+        self._table = None
         self.extra: dict[str, float] = {}  # algorithm-specific metrics of the last actor update
 
     # ------------------------------------------------------------------ the hook
@@ -125,7 +127,9 @@ class Learner:
         hp = self.hp
         start = time.perf_counter()
         with torch.no_grad():
-            rollout = sample_episodes(self.domain, self.as_policy(), hp.batch, self.rng)  # line 5
+            rollout = sample_episodes(self.domain, self.as_policy(), hp.batch, self.rng,
+                                      out=self._table)  # line 5
+        self._table = rollout.counts  # reused next time: the last batch is done with by then
         batch = Batch(self.domain, rollout)
         sampled = time.perf_counter()
 
@@ -135,12 +139,12 @@ class Learner:
             for _ in range(hp.critic_steps):
                 loss = self.critic_loss(batch)
                 self._apply(self.critic_opt, self.critic, loss)
-                critic_loss = float(loss)
+                critic_loss = float(loss.detach())
         self.extra = {}
         for _ in range(hp.actor_steps):
             loss = self.actor_loss(batch)
             self._apply(self.actor_opt, self.policy, loss)
-        actor_loss = float(loss)
+        actor_loss = float(loss.detach())
         self.iteration += 1
 
         total = rollout.reward.sum(1)  # [B] objective of each sampled episode
@@ -197,8 +201,7 @@ class Learner:
 
     # ------------------------------------------------------------------ state
     def state_dict(self) -> dict:
-        state = {"policy": self.policy.state_dict(), "actor_opt": self.actor_opt.state_dict(),
-                 "torch_rng": torch.get_rng_state()}
+        state = {"policy": self.policy.state_dict(), "actor_opt": self.actor_opt.state_dict()}
         if self.critic is not None:
             state["critic"] = self.critic.state_dict()
             state["critic_opt"] = self.critic_opt.state_dict()
@@ -210,7 +213,6 @@ class Learner:
         if self.critic is not None:
             self.critic.load_state_dict(state["critic"])
             self.critic_opt.load_state_dict(state["critic_opt"])
-        torch.set_rng_state(state["torch_rng"])
 
     def rng_state(self) -> dict:
         return self.rng.bit_generator.state

@@ -33,5 +33,5 @@ class MCAC(Learner):
     def actor_loss(self, batch: Batch) -> torch.Tensor:
         pi = self.policy(batch.obs, batch.t).exp()  # [B, H, S, A]
         n_star = batch.n_s.unsqueeze(-1) * pi.detach()  # n*_sa = E[n_sa | n_s] (Prop. 6.2)
-        grad_q = count_gradient(self.critic, n_star, batch) / self.value_scale()  # dQ_w/dn_sa at n*
+        grad_q = count_gradient(self.critic, n_star, batch.zone_demand, batch.t) / self.value_scale()  # dQ_w/dn_sa at n*
         return -mcac_surrogate(pi, batch.n_s, grad_q) / (batch.B * batch.M)  # Cor. 6.1

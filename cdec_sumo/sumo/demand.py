@@ -71,7 +71,7 @@ def load_zone_map(scenario) -> ZoneMap:
     net_info = getattr(scenario, "network", None) or {}
     if "net" not in net_info or "taz" not in net_info:
         raise InputError(scenario.source, "network", "a SUMO run needs [network] net = ... and taz = ...")
-    net_path, taz_path = Path(net_info["net"]), Path(net_info["taz"])
+    net_path, taz_path = Path(net_info["net"]).resolve(), Path(net_info["taz"]).resolve()
     net = load_net(net_path)
     zones = read_taz(taz_path, net)
     want = list(scenario.zone_ids)
@@ -170,14 +170,19 @@ def place_taxis(zmap: ZoneMap, n_zone: np.ndarray, rng: np.random.Generator) -> 
 
 
 def write_routes(path: str | Path, taxis: pd.DataFrame, passengers: pd.DataFrame,
-                 speed_factor: float = 1.0) -> Path:
-    """Write the taxi fleet and the passengers as one SUMO route file (sorted by departure)."""
+                 speed_factor: float = 1.0, pickup_s: float = 10.0, dropoff_s: float = 30.0) -> Path:
+    """Write the taxi fleet and the passengers as one SUMO route file (sorted by departure).
+
+    ``pickup_s`` / ``dropoff_s``: how long a taxi stands to let a passenger in / out.
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     q = quoteattr
     lines = ['<?xml version="1.0" encoding="UTF-8"?>', "<routes>",
              f'    <vType id="{TAXI_VTYPE}" vClass="taxi" speedFactor="{speed_factor:g}" speedDev="0.1">',
-             '        <param key="has.taxi.device" value="true"/>', "    </vType>"]
+             '        <param key="has.taxi.device" value="true"/>',
+             f'        <param key="device.taxi.pickUpDuration" value="{pickup_s:g}"/>',
+             f'        <param key="device.taxi.dropOffDuration" value="{dropoff_s:g}"/>', "    </vType>"]
     for row in taxis.itertuples(index=False):
         lines.append(f'    <vehicle id={q(row.taxi)} type="{TAXI_VTYPE}" depart="0" line="taxi" '
                      f'departPos="{row.pos:g}" departSpeed="0"><route edges={q(row.edge)}/></vehicle>')

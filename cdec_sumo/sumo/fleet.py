@@ -1,9 +1,10 @@
 """The taxi fleet inside a running SUMO: where each taxi is, what it does, and commands to it.
 
 :class:`Fleet` reads every taxi's zone (its edge's TAZ) and taxi-device state, sends a free
-taxi to an edge of another zone, and dispatches free taxis to the waiting passengers of
-their own zone, nearest first. It keeps only what SUMO cannot tell cheaply: which taxis are
-repositioning and where to, and which passenger went to which taxi.
+taxi to an edge of another zone, dispatches free taxis to the waiting passengers of their own
+zone (oldest request first, nearest taxi; optionally a neighbour zone's taxi when the zone has
+none), and removes passengers whose patience ran out. It keeps only what SUMO cannot tell
+cheaply: which taxis are repositioning and where to, and which passenger went to which taxi.
 
 Repositioning uses what works in SUMO's microscopic model (SUMO 1.28): an idle taxi is
 parked by its device, so ``vehicle.resume`` then ``vehicle.insertStop(..., flags=1)``
@@ -34,6 +35,7 @@ class DispatchStats:
     failed: int = 0
     moves: int = 0
     move_failed: int = 0
+    reparked: int = 0
     assignment: dict[str, tuple[str, float]] = field(default_factory=dict)  # person -> (taxi, time_s)
 
 
@@ -41,13 +43,14 @@ class Fleet:
     """The taxis ``taxi_ids`` of a running simulation; ``home_zone`` where each was inserted."""
 
     def __init__(self, api, taxi_ids: list[str], home_zone: np.ndarray, zmap: ZoneMap,
-                 rng: np.random.Generator):
+                 rng: np.random.Generator, neighbours: list[list[int]] | None = None):
         self.api = api
         self.ids = list(taxi_ids)
         self.index = {v: k for k, v in enumerate(self.ids)}
         self.zmap = zmap
         self.rng = rng
         self.n = len(self.ids)
+        self.neighbours = neighbours  # dispatch also from these zones when a zone has no free taxi
         self.zone = np.asarray(home_zone, int).copy()  # [N] last known zone
         self.target = np.full(self.n, -1, int)  # [N] zone a repositioning taxi drives to, -1: none
         self.stats = DispatchStats()
@@ -119,15 +122,21 @@ class Fleet:
         return total, occupied
 
     # ------------------------------------------------------------------ commands
-    def send(self, k: int, zone: int) -> bool:
-        """Send free taxi k to a random edge of ``zone`` and park it there; False if SUMO refused."""
+    def send(self, k: int, zone: int, near: bool = False) -> bool:
+        """Send free taxi k to an edge of ``zone`` and park it there; False if SUMO refused.
+
+        The edge is random (``near``: the one starting closest to the taxi), never its own.
+        """
         api, v = self.api, self.ids[k]
         veh = api.vehicle
         here = veh.getRoadID(v)
-        edges = self.zmap.edges[zone]
-        edge = edges[self.rng.integers(len(edges))]
-        if edge == here and len(edges) > 1:
-            edge = edges[(edges.index(edge) + 1 + self.rng.integers(len(edges) - 1)) % len(edges)]
+        edges = [e for e in self.zmap.edges[zone] if e != here] or self.zmap.edges[zone]
+        if near:
+            x, y = veh.getPosition(v)
+            start = np.array([self.zmap.shape[e][0] for e in edges])
+            edge = edges[int(np.argmin((start[:, 0] - x) ** 2 + (start[:, 1] - y) ** 2))]
+        else:
+            edge = edges[self.rng.integers(len(edges))]
         pos = self.zmap.stop_pos(edge)
         try:
             if veh.isStopped(v):
@@ -149,6 +158,49 @@ class Fleet:
         if self.target[k] >= 0 and self.target[k] != self.zone[k]:
             self.send(k, int(self.zone[k]))
 
+    def give_up(self, persons) -> list[str]:
+        """Remove passengers who are not in a taxi yet (patience ran out); returns those removed.
+
+        Patience is applied here, between steps, rather than by SUMO's
+        ``--time-to-teleport.ride``: a give-up cancels a pickup a taxi may be driving to and
+        cuts that taxi's route to its current edge; inside a SUMO step the taxi can then
+        reach the end of the edge before its idle stop is set and leave the simulation (seen
+        with SUMO 1.28). Here such taxis are parked again (:meth:`repark`) before SUMO moves on.
+        """
+        if not persons:
+            return []
+        person, veh = self.api.person, self.api.vehicle
+        fetching = set(veh.getTaxiFleet(1))  # on the way to a pickup, no one on board
+        gone: list[str] = []
+        for p in persons:
+            try:
+                if person.getVehicle(p):  # on board: it will arrive
+                    continue
+                person.remove(p)
+            except Exception:  # already gone
+                continue
+            gone.append(p)
+        if gone and fetching:
+            self.repark(fetching.intersection(veh.getTaxiFleet(0)))
+        return gone
+
+    def repark(self, taxis) -> int:
+        """Give each of these empty taxis that neither stands still nor has a stop a parking stop nearby."""
+        veh = self.api.vehicle
+        n = 0
+        for v in taxis:
+            k = self.index.get(v)
+            if k is None or veh.isStopped(v) or veh.getStops(v):
+                continue
+            z = self._edge_zone(v)
+            if z >= 0:
+                self.zone[k] = z
+            if self.send(k, int(self.zone[k]), near=True):
+                self.stats.moves -= 1  # not a policy move
+                self.stats.reparked += 1
+                n += 1
+        return n
+
     def dispatch(self, now_s: float) -> int:
         """Assign waiting passengers to free taxis of their zone, oldest request first, nearest taxi.
 
@@ -160,12 +212,13 @@ class Fleet:
         if not waiting:
             return 0
         self.stats.rounds += 1
-        empty = api.vehicle.getTaxiFleet(0)
-        if not empty:
-            return 0
+        zone_of = self.zmap.zone_of
+        need = {zone_of(r.fromEdge) for r in waiting}
+        if self.neighbours is not None:
+            need |= {n for z in need for n in self.neighbours[z]}
         veh = api.vehicle
         pools: dict[int, list] = {}
-        for v in empty:
+        for v in veh.getTaxiFleet(0):
             k = self.index.get(v)
             if k is None:
                 continue
@@ -173,22 +226,30 @@ class Fleet:
             if z < 0:
                 continue
             self.zone[k] = z
-            if self.target[k] >= 0 and self.target[k] != z:
+            if z not in need or (self.target[k] >= 0 and self.target[k] != z):
                 continue
             x, y = veh.getPosition(v)
-            pools.setdefault(z, []).append([k, x, y])
+            pools.setdefault(z, []).append((k, x, y))
+        if not pools:
+            return 0
         done = 0
         for res in sorted(waiting, key=lambda r: (r.reservationTime, r.id)):
-            z = self.zmap.zone_of(res.fromEdge)
+            z = zone_of(res.fromEdge)
             pool = pools.get(z)
+            if not pool and self.neighbours is not None:
+                # no free taxi in the zone: the nearest free one of a neighbour zone
+                cand = [(pools[n], i) for n in self.neighbours[z] if pools.get(n) for i in range(len(pools[n]))]
+                if cand:
+                    xy = self._res_xy.get(res.id) or self.zmap.position(res.fromEdge, res.departPos)
+                    pool, _ = min(cand, key=lambda c: (c[0][c[1]][1] - xy[0]) ** 2 + (c[0][c[1]][2] - xy[1]) ** 2)
             if not pool:
                 continue
             xy = self._res_xy.get(res.id)
             if xy is None:
                 xy = self._res_xy[res.id] = self.zmap.position(res.fromEdge, res.departPos)
-            arr = np.asarray(pool)
-            best = int(np.argmin((arr[:, 1] - xy[0]) ** 2 + (arr[:, 2] - xy[1]) ** 2))
-            k = int(arr[best, 0])
+            px, py = xy
+            best = min(range(len(pool)), key=lambda i: (pool[i][1] - px) ** 2 + (pool[i][2] - py) ** 2)
+            k = pool[best][0]
             try:
                 veh.dispatchTaxi(self.ids[k], [res.id])
             except Exception:  # SUMO refused (e.g. unreachable): leave it to the next round

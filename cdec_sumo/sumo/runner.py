@@ -6,7 +6,8 @@ through traci, and closes it on leaving the ``with`` block, whatever happened in
 run has an explicit seed and its own output prefix (``OUT/PREFIX.tripinfo.xml``,
 ``.stats.xml``, ``.log``). Taxis use SUMO's taxi device; a *bridged* run lets the caller
 dispatch (``--device.taxi.dispatch-algorithm traci``), a *native* run uses SUMO's own
-dispatcher and idle behaviour. Passenger patience is ``--time-to-teleport.ride``. Never
+dispatcher and idle behaviour. Passenger patience is the bridge's, not SUMO's (see
+``SumoSettings.patience_s``). Never
 ``--mesosim``: repositioning an idle taxi (resume + insertStop) needs the microscopic model.
 
 The runner also watches the simulation: vehicle teleports (count and ids), gridlock (no
@@ -33,6 +34,7 @@ from ..errors import InputError
 # SUMO's own dispatchers and idle behaviours (sumo --help, "Taxi Device Options").
 NATIVE_DISPATCH = ("greedy", "greedyClosest", "greedyShared", "routeExtension")
 IDLE_ALGORITHMS = ("stop", "randomCircling")
+DISPATCH_SCOPES = ("zone", "neighbours")
 
 _active_libsumo: list["SumoRunner"] = []  # libsumo holds one simulation per process
 _labels = itertools.count()
@@ -47,9 +49,13 @@ class SumoSettings:
     step_length_s: float = 1.0
     """Simulation step."""
     patience_s: float = 300.0
-    """A passenger not picked up after this long gives up (``--time-to-teleport.ride``)."""
+    """A passenger not in a taxi this long after the request gives up (applied between steps by
+    the bridge, see ``Fleet.give_up``, not by ``--time-to-teleport.ride``)."""
     dispatch_interval_s: float = 10.0
     """Seconds between dispatch rounds, the bridge's and SUMO's own (``--device.taxi.dispatch-period``)."""
+    dispatch_scope: str = "zone"
+    """Bridged dispatch: "zone" (a passenger gets a free taxi of their zone, as in the count
+    model) or "neighbours" (failing that, the nearest free taxi of a neighbour zone)."""
     native_dispatch: str = "greedy"
     """SUMO's dispatch algorithm for the SUMO-native peer."""
     native_idle: str = "stop"
@@ -62,6 +68,10 @@ class SumoSettings:
     """After the last period: seconds to let waiting and riding passengers finish (no decisions)."""
     taxi_speed_factor: float = 1.0
     """Speed factor of the taxi vehicle type."""
+    pickup_s: float = 10.0
+    """Time a taxi stands to let a passenger board (taxi ``device.taxi.pickUpDuration``)."""
+    dropoff_s: float = 30.0
+    """Time a taxi stands at the destination (``device.taxi.dropOffDuration``; SUMO's default 60)."""
 
     @classmethod
     def from_scenario(cls, scenario) -> "SumoSettings":
@@ -76,8 +86,9 @@ class SumoSettings:
             if key == "seed":
                 if not isinstance(val, int) or isinstance(val, bool):
                     raise InputError(src, "sumo.seed", f"must be an integer (got {val!r})")
-            elif key in ("native_dispatch", "native_idle"):
-                allowed = NATIVE_DISPATCH if key == "native_dispatch" else IDLE_ALGORITHMS
+            elif key in ("native_dispatch", "native_idle", "dispatch_scope"):
+                allowed = {"native_dispatch": NATIVE_DISPATCH, "native_idle": IDLE_ALGORITHMS,
+                           "dispatch_scope": DISPATCH_SCOPES}[key]
                 if val not in allowed:
                     raise InputError(src, f"sumo.{key}", f"must be one of {', '.join(allowed)} (got {val!r})")
             else:
@@ -169,16 +180,18 @@ class SumoRunner:
             "--device.taxi.dispatch-algorithm", s.native_dispatch if self.native else "traci",
             "--device.taxi.dispatch-period", f"{s.dispatch_interval_s:g}",
             "--device.taxi.idle-algorithm", s.native_idle,
-            "--time-to-teleport.ride", f"{s.patience_s:g}",
+            # Patience is the bridge's (Fleet.give_up): SUMO's ride teleport also cancels pickups
+            # under way, and a taxi cut short that way can drive off the network.
+            "--time-to-teleport.ride", "-1",
             "--time-to-teleport", f"{s.time_to_teleport_s:g}",
             "--tripinfo-output", str(self.output("tripinfo")),
             "--tripinfo-output.write-unfinished", "true",
             "--statistic-output", str(self.output("stats")),
-            "--log", str(self.output("log")),
-            # routine (patience give-ups, junction waits) yet loud; errors still show and are logged
+            # warnings and errors go to the log, not the console
+            "--error-log", str(self.output("log")),
             "--no-warnings", "true",
             "--no-step-log", "true",
-            "--duration-log.statistics", "true",
+            "--duration-log.disable", "true",
         ]
         if self.end_s is not None:
             cmd += ["--end", f"{self.end_s:g}"]
@@ -233,7 +246,7 @@ class SumoRunner:
         return self.api.simulation.getTime()
 
     def step(self) -> tuple[str, ...]:
-        """One simulation step; returns the ids of persons that arrived (or gave up) in it.
+        """One simulation step; returns the ids of persons that arrived in it.
 
         Raises :class:`SumoTrouble` ("crashed") when SUMO fails inside the step.
         """
@@ -253,10 +266,6 @@ class SumoRunner:
                 self.stats.teleports += 1
         return sim.getArrivedPersonIDList()
 
-    def lost_persons(self) -> int:
-        """Passengers who gave up waiting so far (SUMO's ``personTeleports.abortWait``)."""
-        return int(self.api.simulation.getParameter("", "stats.personTeleports.abortWait") or 0)
-
     def check_progress(self, vehicle_ids, busy: bool) -> None:
         """Raise :class:`SumoTrouble` ("gridlock") when no vehicle moved for ``gridlock_s``.
 
@@ -265,8 +274,11 @@ class SumoRunner:
         """
         now = self.time_s
         get = self.api.vehicle.getDistance
+        present = set(self.api.vehicle.getIDList())
         moved = False
         for v in vehicle_ids:
+            if v not in present:
+                continue
             d = get(v)
             if d != self._last_odometer.get(v):
                 moved = True

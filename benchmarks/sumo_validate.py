@@ -1,0 +1,153 @@
+"""Policies in SUMO on grid9 (81 zones, 300 taxis, 6 periods): served, revenue, drift from the model.
+
+For stay, greedy, plus-one, min-cost-flow, SUMO's own dispatch (sumo-native) and the learned
+fAfC and MCAC, one SUMO run each on the same passengers and the same initial fleet (one seed),
+printing served rate, revenue, empty km, waiting time and real-time factor, and for every
+policy that runs in both simulators the relative error of the count model's prediction
+(``sample_episodes`` with the same policy, demand realisation and ``n_s(0)``) against SUMO:
+``(model - sumo) / sumo`` of served trips and revenue. The learned policies come from
+``--fafc`` / ``--mcac`` checkpoints or are trained here on the scenario's count model for
+``--train-minutes`` each (0: leave them out).
+
+Bridge overhead = wall time of the bridged stay run / wall time of the sumo-native run (same
+fleet, passengers and outputs); also shown: the bridged run's wall time over the time SUMO
+spent in its own simulation steps (the Python share).
+
+    python benchmarks/sumo_validate.py [--scenario scenarios/grid9] [--seed 0] [--train-minutes 3]
+                                       [--fafc CKPT] [--mcac CKPT] [--episodes 16] [--traci]
+
+Last line: ``served_gain_vs_sumo_native=<x> bridge_overhead=<y> abs_vs_sumo_served_err=<z>``:
+x = served by the best learned policy / served by sumo-native (nan without learned policies),
+z = mean over the bridged policies of |model - SUMO| / SUMO of total served trips.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import io
+import math
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from cdec_sumo.registry import make_policy  # noqa: E402
+from cdec_sumo.scenario import load_scenario  # noqa: E402
+from cdec_sumo.sumo.validate import NATIVE, compare, model_rollout, prepare, run_in_sumo, total_errors  # noqa: E402
+
+HEURISTIC = ("stay", "greedy", "plus-one", "min-cost-flow")
+LEARNED = ("fafc", "mcac")
+
+
+def learned_policy(algo: str, scenario, domain, checkpoint: str | None, minutes: float, seed: int):
+    """A checkpoint's policy, or one trained here on the count model for ``minutes``."""
+    if checkpoint:
+        return make_policy(checkpoint, scenario, domain), f"checkpoint {checkpoint}"
+    # Trained in this process on the count model; needs cdec_sumo.learn (torch).
+    import torch
+
+    from cdec_sumo.learn.algorithms import make_learner
+    from cdec_sumo.learn.hparams import from_scenario
+    from cdec_sumo.learn.loop import run
+
+    torch.set_num_threads(1)
+    learner = make_learner(algo, domain, from_scenario(scenario), seed)
+    for _ in run(learner, minutes=minutes):
+        pass
+    return learner.as_policy(), f"trained {learner.iteration} iterations ({minutes:g} min)"
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--scenario", default=str(ROOT / "scenarios" / "grid9"))
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--episodes", type=int, default=16, help="count-model episodes per prediction")
+    ap.add_argument("--train-minutes", type=float, default=3.0, help="training budget per learned policy")
+    ap.add_argument("--fafc", default=None, help="fAfC checkpoint (skips training)")
+    ap.add_argument("--mcac", default=None, help="MCAC checkpoint (skips training)")
+    ap.add_argument("--traci", action="store_true", help="run SUMO through traci instead of libsumo")
+    args = ap.parse_args(argv)
+
+    scen = load_scenario(args.scenario)
+    setup = prepare(scen, args.seed)
+    dom = setup.domain
+    print(f"{scen.name}: {dom.n_zones} zones, {scen.fleet_size} taxis, {scen.horizon} periods of "
+          f"{scen.period_s:g} s, {len(setup.passengers)} passengers, seed {args.seed}, "
+          f"dispatch scope {setup.settings.dispatch_scope}, patience {setup.settings.patience_s:g} s")
+
+    policies: dict[str, object] = {name: make_policy(name, scen, dom) for name in HEURISTIC}
+    for algo, ckpt in zip(LEARNED, (args.fafc, args.mcac)):
+        if ckpt is None and args.train_minutes <= 0:
+            continue
+        t0 = time.perf_counter()
+        try:
+            policies[algo], how = learned_policy(algo, scen, dom, ckpt, args.train_minutes, args.seed)
+        except ImportError as err:  # the learning side is not installed
+            print(f"{algo}: unavailable ({err})")
+            continue
+        print(f"{algo}: {how} in {time.perf_counter() - t0:.0f} s")
+
+    rows = {}
+    # stay and sumo-native run last, one after the other, so the overhead compares two warm runs
+    order = [n for n in policies if n != "stay"] + ["stay", NATIVE]
+    with tempfile.TemporaryDirectory() as tmp:
+        for name in order:
+            native = name == NATIVE
+            outcome = run_in_sumo(setup, name, Path(tmp) / name, native=native, use_traci=args.traci,
+                                  policy=None if native else policies[name], write=False)
+            res = outcome.result
+            tot = outcome.totals()
+            served = res.trips[res.trips["status"] == "served"]
+            row = dict(policy=name, status=res.status, served=tot["served"], rate=tot["served_rate"],
+                       revenue=tot["revenue"], empty_km=tot["empty_km"],
+                       wait_s=float((served["pickup_s"] - served["request_s"]).mean()),
+                       teleports=res.teleports, wall_s=outcome.wall_s, sumo_s=res.wall_sumo_s,
+                       rtf=outcome.real_time_factor, served_err=math.nan, revenue_err=math.nan)
+            if not native:
+                err = total_errors(compare(setup, outcome, model_rollout(setup, policies[name], args.episodes)))
+                row["served_err"], row["revenue_err"] = err["served_err"], err["revenue_err"]
+            rows[name] = row
+    rows = [rows[n] for n in (*policies, NATIVE)]
+
+    print()
+    print(f"{'policy':<15}{'status':>8}{'served':>8}{'rate':>7}{'revenue':>10}{'empty km':>10}{'wait s':>8}"
+          f"{'telep.':>7}{'wall s':>8}{'RTF':>7}{'model-SUMO served':>19}{'revenue':>9}")
+    for r in rows:
+        errs = ("" if math.isnan(r["served_err"]) else f"{r['served_err']:+.1%}",
+                "" if math.isnan(r["revenue_err"]) else f"{r['revenue_err']:+.1%}")
+        print(f"{r['policy']:<15}{r['status']:>8}{r['served']:>8.0f}{r['rate']:>7.1%}{r['revenue']:>10.1f}"
+              f"{r['empty_km']:>10.1f}{r['wait_s']:>8.0f}{r['teleports']:>7d}{r['wall_s']:>8.2f}{r['rtf']:>7.0f}"
+              f"{errs[0]:>19}{errs[1]:>9}")
+
+    by = {r["policy"]: r for r in rows}
+    native = by[NATIVE]
+    learned = [by[a] for a in LEARNED if a in by]
+    best = max(learned, key=lambda r: r["served"]) if learned else None
+    gain = best["served"] / native["served"] if best and native["served"] else math.nan
+    overhead = by["stay"]["wall_s"] / native["wall_s"]
+    py_share = by["stay"]["wall_s"] / by["stay"]["sumo_s"]
+    errs = [abs(r["served_err"]) for r in rows if not math.isnan(r["served_err"])]
+    abs_err = float(np.mean(errs)) if errs else math.nan
+    non_learned = [r for r in rows if r["policy"] not in LEARNED]
+    top = max(non_learned, key=lambda r: r["served"])
+    print()
+    if best:
+        print(f"best learned policy {best['policy']}: served {best['served']:.0f} vs best non-learned "
+              f"{top['policy']} {top['served']:.0f} and sumo-native {native['served']:.0f}")
+    print(f"bridge: stay run {by['stay']['wall_s']:.2f} s vs sumo-native {native['wall_s']:.2f} s; "
+          f"stay run / its SUMO steps = {py_share:.2f}; SUMO real-time factor {by['stay']['rtf']:.0f} (stay), "
+          f"{native['rtf']:.0f} (native)")
+    print(f"served_gain_vs_sumo_native={gain:.3f} bridge_overhead={overhead:.3f} abs_vs_sumo_served_err={abs_err:.3f}")
+    return 0
+
+
+if __name__ == "__main__":
+    with contextlib.redirect_stdout(io.StringIO()):
+        import libsumo  # noqa: F401  (its import prints a pyarrow version note)
+    sys.exit(main())

@@ -1,0 +1,64 @@
+"""Training speed of fAfC and MCAC on the thesis-scale city (81 zones, 8000 taxis, H = 48).
+
+Times whole training iterations (sampling a batch of episodes with the current policy, the
+critic and actor updates) after one warm-up iteration, and prints iterations per second and
+simulated agent-steps per second (batch x horizon x fleet per iteration). The last line is
+``fafc_iters_per_s=<a> mcac_iters_per_s=<b>``.
+
+    python benchmarks/train_speed.py [--iters 3] [--batch 48] [--threads 1] [--scenario DIR]
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import torch
+
+from cdec_sumo.domains.taxi import TaxiDomain
+from cdec_sumo.learn.algorithms import make_learner
+from cdec_sumo.learn.hparams import HyperParams
+from cdec_sumo.scenario import load_scenario
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def iters_per_second(domain, algo: str, hp: HyperParams, iters: int) -> tuple[float, dict]:
+    learner = make_learner(algo, domain, hp, seed=0)
+    learner.step()  # warm-up: first allocations, PopArt / critic calibration
+    sample_s = update_s = 0.0
+    start = time.perf_counter()
+    for _ in range(iters):
+        m = learner.step()
+        sample_s += m["sample_s"]
+        update_s += m["update_s"]
+    elapsed = time.perf_counter() - start
+    return iters / elapsed, {"sample_s": sample_s / iters, "update_s": update_s / iters}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--scenario", default=str(ROOT / "scenarios" / "thesis81"))
+    ap.add_argument("--iters", type=int, default=3, help="timed iterations per algorithm (default 3)")
+    ap.add_argument("--batch", type=int, default=48, help="episodes per iteration (default 48)")
+    ap.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    scen = load_scenario(args.scenario)
+    domain = TaxiDomain(scen)
+    hp = HyperParams(batch=args.batch)
+    steps = args.batch * scen.horizon * scen.fleet_size
+    print(f"{scen.name}: {scen.n_zones} zones, {domain.n_states} states x {domain.n_actions} slots, "
+          f"{scen.fleet_size} taxis, H = {scen.horizon}, batch {args.batch}, torch threads {args.threads}")
+    rates = {}
+    for algo in ("fafc", "mcac"):
+        rate, parts = iters_per_second(domain, algo, hp, args.iters)
+        rates[algo] = rate
+        print(f"{algo:<5} {rate:8.3f} iterations/s  {rate * steps:12.4g} agent-steps/s  "
+              f"(per iteration: sampling {parts['sample_s']:.2f} s, learning {parts['update_s']:.2f} s)")
+    print(f"fafc_iters_per_s={rates['fafc']:.4f} mcac_iters_per_s={rates['mcac']:.4f}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,132 @@
+"""Checkpoints of a training run: write atomically, read safely, refuse a foreign scenario.
+
+A checkpoint is one ``torch.save`` file holding ``{"meta": <JSON text>, "state": <tensors>}``:
+the state dicts of policy, critic and optimisers, and as metadata the
+algorithm, the hyper-parameters, the scenario's fingerprint (zones, adjacency, horizon, busy
+states), the observation layout, the iteration, the training time, the numpy RNG state and
+the metrics so far. It is read with ``torch.load(..., weights_only=True)`` (no pickled code).
+An unreadable file, or one made for an incompatible scenario, is an
+:class:`~cdec_sumo.errors.InputError` naming the file and the field (``scenario.zone_ids``).
+
+Imports torch and the learner registry; never the CLI.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from ..errors import InputError
+from .algorithms import ALGORITHMS, make_learner
+from .hparams import HyperParams
+from .loop import Learner
+from .policy import TorchPolicy, obs_layout
+
+FORMAT = 1
+
+
+def save_checkpoint(path: str | os.PathLike, learner: Learner, scenario, state: dict | None = None,
+                    metrics: list[dict] | None = None, wall_s: float = 0.0,
+                    iteration: int | None = None, rng_state: dict | None = None) -> Path:
+    """Write ``learner`` (or a snapshot ``state`` of it) to ``path`` atomically (tmp + os.replace)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    domain = learner.domain
+    meta = {
+        "format": FORMAT,
+        "algo": learner.name,
+        "hparams": learner.hp.to_dict(),
+        "seed": learner.seed,
+        "scenario_name": scenario.name,
+        "scenario": scenario.fingerprint(),
+        "obs_layout": learner.layout.to_dict(),
+        "n_states": domain.n_states,
+        "n_actions": domain.n_actions,
+        "iteration": learner.iteration if iteration is None else iteration,
+        "wall_s": wall_s,
+        "rng": learner.rng_state() if rng_state is None else rng_state,
+        "metrics": metrics or [],
+    }
+    payload = {"meta": json.dumps(meta), "state": learner.state_dict() if state is None else state}
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    os.close(fd)
+    try:
+        torch.save(payload, tmp)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return path
+
+
+def read_checkpoint(path: str | os.PathLike) -> tuple[dict[str, Any], dict]:
+    """``(meta, state)`` of a checkpoint; anything unreadable is an InputError."""
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except FileNotFoundError:
+        raise InputError(path, None, "checkpoint not found") from None
+    except Exception as err:  # a truncated file, not a torch file, a pickled object, ...
+        reason = str(err).splitlines()[0] if str(err) else type(err).__name__
+        raise InputError(path, None, f"not a readable checkpoint ({reason})") from None
+    if not isinstance(payload, dict) or "meta" not in payload or "state" not in payload:
+        raise InputError(path, None, "not a cdec-sumo checkpoint (no meta/state)")
+    try:
+        meta = json.loads(payload["meta"])
+    except (TypeError, ValueError) as err:
+        raise InputError(path, "meta", f"unreadable metadata: {err}") from None
+    if meta.get("format") != FORMAT:
+        raise InputError(path, "format", f"unsupported checkpoint format {meta.get('format')!r} (want {FORMAT})")
+    if meta.get("algo") not in ALGORITHMS:
+        raise InputError(path, "algo", f"unknown algorithm {meta.get('algo')!r}")
+    return meta, payload["state"]
+
+
+def _brief(value: Any) -> str:
+    text = json.dumps(value)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+def check_compatible(meta: dict, scenario, domain, path: str | os.PathLike) -> None:
+    """Raise an InputError naming the first field where the checkpoint and scenario differ."""
+    want = scenario.fingerprint()
+    have = meta.get("scenario", {})
+    for key, value in want.items():
+        if have.get(key) != value:
+            raise InputError(path, f"scenario.{key}",
+                             f"checkpoint was trained for {_brief(have.get(key))}, "
+                             f"scenario {scenario.source} has {_brief(value)}")
+    layout = obs_layout(domain).to_dict()
+    if meta.get("obs_layout") != layout:
+        raise InputError(path, "obs_layout", f"checkpoint observes {_brief(meta.get('obs_layout'))}, "
+                                             f"this domain {_brief(layout)}")
+    if (meta.get("n_states"), meta.get("n_actions")) != (domain.n_states, domain.n_actions):
+        raise InputError(path, "n_states/n_actions", "do not match the scenario's domain")
+
+
+def load_learner(path: str | os.PathLike, scenario, domain) -> tuple[Learner, dict]:
+    """The learner of a checkpoint, restored to its saved iteration, and the metadata."""
+    meta, state = read_checkpoint(path)
+    check_compatible(meta, scenario, domain, path)
+    hp = HyperParams.from_dict(meta["hparams"], source=str(path), prefix="hparams.")
+    with torch.random.fork_rng():  # building the networks must not reseed the caller's torch
+        learner = make_learner(meta["algo"], domain, hp, int(meta.get("seed", 0)))
+    try:
+        learner.load_state_dict(state)
+    except (KeyError, RuntimeError, ValueError) as err:
+        reason = str(err).splitlines()[0]
+        raise InputError(path, "state", f"does not fit {meta['algo']}'s networks ({reason})") from None
+    learner.iteration = int(meta["iteration"])
+    learner.set_rng_state(meta["rng"])
+    return learner, meta
+
+
+def load_policy(path: str | os.PathLike, scenario, domain) -> TorchPolicy:
+    """The trained policy of a checkpoint, ready for the sampler or the SUMO bridge."""
+    learner, meta = load_learner(path, scenario, domain)
+    return TorchPolicy(learner.policy, f"{meta['algo']}@{Path(path).name}")
+

@@ -1,0 +1,276 @@
+"""`cdec-sumo train` and `cdec-sumo evaluate`: the learning side of the command line.
+
+``train SCENARIO --algo NAME [--iters N] [--minutes M] [--seed S] [--out DIR] [--resume]``
+trains one algorithm of :mod:`.algorithms` and writes to ``--out`` (default
+``runs/train-<scenario>-<algo>-s<seed>``): ``checkpoint.pt`` (atomically, every
+``--checkpoint-every`` iterations and at the end), ``metrics.parquet`` / ``metrics.csv`` (one
+row per iteration: objective, losses, entropy, times), ``learning_curve.png`` and ``run.json``.
+Ctrl-C keeps the last finished iteration's checkpoint and metrics and exits 130.
+
+``evaluate SCENARIO --policy CKPT|stay|uniform|greedy|plus-one|min-cost-flow|oaa`` samples
+``--episodes`` episodes and prints mean ± 95% CI of objective, revenue, served rate and QoS
+penalty per episode.
+
+The CLI (:mod:`cdec_sumo.cli`) calls the four functions at the bottom.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from ..errors import InputError
+
+DEFAULT_ITERS = 100
+SUMMARY_KPIS = ("objective", "revenue", "served_rate", "qos_penalty", "move_cost", "served", "unserved")
+
+
+# --------------------------------------------------------------------------- train
+
+def add_train_args(p: argparse.ArgumentParser) -> None:
+    from ..cli import DEFAULT_SCENARIO, add_scenario_overrides
+
+    from .algorithms import ALGORITHMS
+
+    p.add_argument("scenario", nargs="?", default=DEFAULT_SCENARIO,
+                   help="scenario .toml, directory with scenario.toml, or builtin:NAME (default: builtin:tiny)")
+    p.add_argument("--algo", required=True, help=f"algorithm: {', '.join(ALGORITHMS)}")
+    p.add_argument("--iters", type=int, default=None,
+                   help=f"train until this iteration (default {DEFAULT_ITERS} unless --minutes is given)")
+    p.add_argument("--minutes", type=float, default=None, help="wall-clock training budget in minutes")
+    p.add_argument("--out", default=None, help="output directory (default runs/train-<scenario>-<algo>-s<seed>)")
+    p.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
+    p.add_argument("--checkpoint-every", type=int, default=10, metavar="N",
+                   help="write the checkpoint and metrics every N iterations (default 10)")
+    p.add_argument("--batch", type=int, default=None, help="episodes per iteration (hyper-parameter batch)")
+    p.add_argument("--lr", type=float, default=None, help="learning rate of actor and critic")
+    p.add_argument("--hp", action="append", default=[], metavar="KEY=VALUE",
+                   help="set a hyper-parameter (see cdec_sumo.learn.hparams), repeatable")
+    p.add_argument("--threads", type=int, default=1,
+                   help="torch CPU threads (default 1: the networks are small, the sampler is numpy)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_scenario_overrides(p)
+
+
+def _set_threads(n: int) -> None:
+    import torch
+
+    if n <= 0:
+        raise InputError("--threads", None, f"must be positive (got {n})")
+    torch.set_num_threads(n)
+
+
+def _cli_hparams(args) -> dict:
+    from .hparams import parse_assignments
+
+    values: dict = parse_assignments(args.hp)
+    if args.batch is not None:
+        values["batch"] = args.batch
+    if args.lr is not None:
+        values["lr_actor"] = values["lr_critic"] = args.lr
+    return values
+
+
+def run_train(args) -> int:
+    from tqdm import tqdm
+
+    from ..cli import load_with_overrides
+    from ..domains.taxi import TaxiDomain
+    from .algorithms import canonical_name, make_learner
+    from .checkpoint import load_learner, save_checkpoint
+    from .hparams import from_scenario
+    from .loop import run
+
+    algo = canonical_name(args.algo)
+    _set_threads(args.threads)
+    for flag, value in (("--iters", args.iters), ("--minutes", args.minutes),
+                        ("--checkpoint-every", args.checkpoint_every)):
+        if value is not None and value <= 0:
+            raise InputError(flag, None, f"must be positive (got {value})")
+    scen, seed = load_with_overrides(args)
+    domain = TaxiDomain(scen)
+    out = Path(args.out) if args.out else Path("runs") / f"train-{scen.name}-{algo}-s{seed}"
+    ckpt = out / "checkpoint.pt"
+    cli_hp = _cli_hparams(args)
+    if args.resume:
+        if not ckpt.exists():
+            raise InputError(ckpt, None, "nothing to resume: no checkpoint here")
+        if cli_hp:
+            raise InputError("--hp", None, "a resumed run keeps its checkpoint's hyper-parameters")
+        learner, meta = load_learner(ckpt, scen, domain)
+        if meta["algo"] != algo:
+            raise InputError("--algo", None, f"{ckpt} is a {meta['algo']} run, not {algo}")
+        history, wall = list(meta["metrics"]), float(meta["wall_s"])
+    else:
+        if ckpt.exists():
+            raise InputError(out, "--out", "already holds a checkpoint; pass --resume to continue it "
+                                           "or choose another --out")
+        hp = from_scenario(scen, cli_hp)
+        learner = make_learner(algo, domain, hp, seed)
+        history, wall = [], 0.0
+    iters = args.iters if args.iters is not None or args.minutes is not None else DEFAULT_ITERS
+    out.mkdir(parents=True, exist_ok=True)
+    _write_json(out / "run.json", {"algo": algo, "scenario": scen.name, "source": scen.source, "seed": seed,
+                                   "max_var": scen.max_var, "qos_weight": scen.qos_weight,
+                                   "fleet_size": scen.fleet_size, "hparams": learner.hp.to_dict()})
+
+    # The last finished iteration: what Ctrl-C saves (an interrupted update is dropped).
+    done = (learner.state_dict(), learner.rng_state(), learner.iteration, wall)
+
+    def save(snapshot) -> None:
+        state, rng, iteration, wall_s = snapshot
+        save_checkpoint(ckpt, learner, scen, state=state, metrics=history, wall_s=wall_s,
+                        iteration=iteration, rng_state=rng)
+        write_metrics(history, out)
+
+    bar = tqdm(total=iters, initial=learner.iteration, desc=f"train {algo}", unit="it",
+               disable=args.no_progress, dynamic_ncols=True)
+    interrupted = False
+    try:
+        for m in run(learner, iters, args.minutes, wall_s=wall):
+            history.append(m)
+            done = (learner.state_dict(), learner.rng_state(), learner.iteration, m["wall_s"])
+            bar.update(1)
+            bar.set_postfix_str(f"it {m['iteration']} objective {m['objective']:.5g} "
+                                f"critic loss {m['critic_loss']:.3g}")
+            if learner.iteration % args.checkpoint_every == 0:
+                save(done)
+    except KeyboardInterrupt:
+        interrupted = True
+    finally:
+        bar.close()
+    history[:] = [h for h in history if h["iteration"] <= done[2]]  # no row of an unsaved iteration
+    save(done)
+    plot_learning_curve(history, out / "learning_curve.png", f"{algo} on {scen.name}")
+    tail = [h["objective"] for h in history[-10:]]
+    last = f", mean objective of the last {len(tail)} iterations {np.mean(tail):.6g}" if tail else ""
+    state = "interrupted at" if interrupted else "trained to"
+    print(f"{algo} on {scen.name}: {state} iteration {done[2]} ({done[3]:.0f} s of training){last}")
+    print(f"outputs: {out}")
+    return 130 if interrupted else 0
+
+
+def write_metrics(history: list[dict], out: Path) -> None:
+    from ..counts import write_table
+
+    df = pd.DataFrame(history)
+    write_table(df, out / "metrics.parquet")
+    write_table(df, out / "metrics.csv")
+
+
+def plot_learning_curve(history: list[dict], path: Path, title: str) -> None:
+    """Objective (with its 95% CI over the iteration's episodes) and critic loss per iteration."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    df = pd.DataFrame(history)
+    fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(7, 6), sharex=True)
+    if len(df):
+        it, obj = df["iteration"], df["objective"]
+        ax1.plot(it, obj, lw=1, label="sampled episodes")
+        ax1.fill_between(it, obj - df["objective_ci95"], obj + df["objective_ci95"], alpha=0.25, lw=0)
+        if "flow_objective" in df:
+            ax1.plot(it, df["flow_objective"], lw=1, ls="--", label="average-flow estimate")
+        ax1.legend(loc="lower right")
+        if df["critic_loss"].notna().any():
+            ax2.plot(it, df["critic_loss"], lw=1, color="C1")
+            ax2.set_yscale("log")
+    ax1.set_ylabel("objective per episode")
+    ax1.set_title(title)
+    ax2.set_ylabel("critic loss (normalised)")
+    ax2.set_xlabel("iteration")
+    fig.tight_layout()
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".png")
+    os.close(fd)
+    try:
+        fig.savefig(tmp, dpi=110)
+        os.replace(tmp, path)
+    finally:
+        plt.close(fig)
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def _write_json(path: Path, obj) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
+    with os.fdopen(fd, "w") as fh:
+        json.dump(obj, fh, indent=2)
+    os.replace(tmp, path)
+
+
+# --------------------------------------------------------------------------- evaluate
+
+def add_evaluate_args(p: argparse.ArgumentParser) -> None:
+    from ..cli import DEFAULT_SCENARIO, add_scenario_overrides
+    from ..registry import POLICY_NAMES
+
+    p.add_argument("scenario", nargs="?", default=DEFAULT_SCENARIO,
+                   help="scenario .toml, directory with scenario.toml, or builtin:NAME (default: builtin:tiny)")
+    p.add_argument("--policy", required=True, help=f"{'|'.join(POLICY_NAMES)} or a checkpoint path")
+    p.add_argument("--episodes", type=int, default=96, help="number of episodes (default 96)")
+    p.add_argument("--batch", type=int, default=48, help="episodes sampled together (default 48)")
+    p.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_scenario_overrides(p)
+
+
+def evaluate_policy(domain, policy, episodes: int, seed: int, batch: int = 48,
+                    progress: bool = False) -> pd.DataFrame:
+    """Per-episode KPI totals of ``episodes`` sampled episodes (columns: the period KPIs, served_rate)."""
+    from tqdm import tqdm
+
+    from ..sampler import sample_episodes
+    from ..simulate import KPI_COLUMNS, kpi_table
+
+    rng = np.random.default_rng(seed)
+    frames, table, done = [], None, 0
+    with tqdm(total=episodes, unit="ep", desc=f"evaluate {getattr(policy, 'name', 'policy')}",
+              disable=not progress, leave=False) as bar:
+        while done < episodes:
+            b = min(batch, episodes - done)
+            ro = sample_episodes(domain, policy, b, rng, out=table if b == batch else None)
+            table = ro.counts
+            frames.append(kpi_table(domain, ro, done))
+            done += b
+            bar.update(b)
+    per_ep = pd.concat(frames, ignore_index=True).groupby("episode")[list(KPI_COLUMNS)].sum()
+    per_ep["served_rate"] = per_ep["served"] / per_ep["requests"].where(per_ep["requests"] > 0)
+    return per_ep
+
+
+def run_evaluate(args) -> int:
+    from ..cli import load_with_overrides
+    from ..domains.taxi import TaxiDomain
+    from ..registry import make_policy
+
+    for flag, value in (("--episodes", args.episodes), ("--batch", args.batch)):
+        if value <= 0:
+            raise InputError(flag, None, f"must be positive (got {value})")
+    _set_threads(args.threads)
+    scen, seed = load_with_overrides(args)
+    domain = TaxiDomain(scen)
+    policy = make_policy(args.policy, scen, domain)
+    per_ep = evaluate_policy(domain, policy, args.episodes, seed, args.batch, progress=not args.no_progress)
+    print(f"{scen.name}: policy {args.policy}, {args.episodes} episodes of {scen.horizon} periods, "
+          f"{scen.fleet_size} taxis, MaxVar {scen.max_var:g}, QoS weight {scen.qos_weight:g}, seed {seed}")
+    print(format_ci(per_ep))
+    return 0
+
+
+def format_ci(per_ep: pd.DataFrame) -> str:
+    """``name  mean ± half-width`` lines (95% CI, normal approximation) of per-episode KPIs."""
+    n = len(per_ep)
+    lines = [f"{'per episode':<14}{'mean':>14}   {'95% CI':<10}"]
+    for name in SUMMARY_KPIS:
+        col = per_ep[name].astype(float)
+        half = 1.96 * col.std(ddof=1) / np.sqrt(n) if n > 1 else float("nan")
+        lines.append(f"{name:<14}{col.mean():>14.6g} ± {half:<10.3g}")
+    return "\n".join(lines)

@@ -1,0 +1,472 @@
+"""The bridge: run a zone-level policy car by car in SUMO and read the run back as counts.
+
+Thesis names (SPEC §1, §4): ``n_s`` taxis per local state, ``n_sa`` per state and action
+slot, ``n_sas`` per state, slot and the state at the next period start; ``pi(j | i, o)`` the
+shared policy, ``o`` the observation the count model's own
+:meth:`~cdec_sumo.domains.taxi.TaxiDomain.observation` computes.
+
+Each period start (SPEC §4): read every taxi's zone and whether it is free -> its state
+``i`` (a busy taxi counts in its current zone; with busy states ``C > 0`` as ``(zone, 1)``)
+-> ``n_s``; at the same moment each taxi's new state closes the previous period's ``n_sas``.
+Every free taxi then samples its own action ``j ~ pi(. | i, o)`` (decentralised execution;
+a centralised planner's ``n_sa`` is dealt out to the free taxis of each state instead), busy
+taxis keep slot 0, and movers drive to an edge of the target zone. During the period, every
+``dispatch_interval_s``, free taxis are sent to the waiting passengers of their zone and
+passengers not in a taxi ``patience_s`` after their request give up (see
+:class:`~cdec_sumo.sumo.fleet.Fleet`). A *native* run (the SUMO peer) leaves dispatch and
+idling to SUMO (patience stays the bridge's) and records the same counts with every taxi on
+slot 0. After the last period the run drains (``drain_s``): no more decisions, dispatch goes
+on, so late passengers of the last period can still be served.
+
+Fares are booked per delivered passenger (``fare[origin, destination]`` of the scenario, to
+the period of the request), empty driving from SUMO's odometers (distance minus occupied
+distance, ``move_per_km`` per km). After the run, :func:`finalise` replaces the live trip
+records by SUMO's own ``tripinfo`` (exact pickup, drop-off, taxi and route length).
+
+The bridge reads SUMO and hands on counts, KPIs and trip records; it writes no files and
+logs nothing. An :class:`Observer` (e.g. a Rerun recorder) can watch through two hooks.
+Imports numpy, pandas and the count model; SUMO only through the runner's ``api``.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import pandas as pd
+
+from ..counts import CountTable
+from ..sampler import draw_rows, row_cdf
+from .demand import ZoneMap
+from .fleet import Fleet
+from .runner import SumoRunner, SumoTrouble
+
+PENDING, SERVED, LOST = 0, 1, 2
+STATUS_NAMES = ("pending", "served", "lost")
+KPI_COLUMNS = ("requests", "served", "unserved", "revenue", "move_cost", "qos_penalty", "objective")
+
+
+class Observer:
+    """Hooks into a bridged run; subclass and override what you need (defaults do nothing).
+
+    ``on_step`` is called every ``step_stride_s`` simulated seconds, ``on_period`` at the end
+    of every period. Arrays are the bridge's own copies; keep them if you like.
+    """
+
+    step_stride_s: float = 10.0
+
+    def on_period(self, period: int, n_s: np.ndarray, n_sa: np.ndarray,
+                  zone_series: dict[str, np.ndarray], kpis: dict[str, float]) -> None:
+        """``n_s`` [S], ``n_sa`` [S, A] of the period; ``zone_series`` arrays [Z]."""
+
+    def on_step(self, time_s: float, vehicle_ids: list[str], xy: np.ndarray, state: np.ndarray) -> None:
+        """``xy`` [N, 2] metres, ``state`` [N] codes of :data:`~cdec_sumo.sumo.fleet.STATE_NAMES`."""
+
+
+@dataclass
+class BridgeResult:
+    """What a run produced; ``counts`` holds the finished periods only."""
+
+    counts: CountTable  # [1, periods_done (+1), ...]
+    periods_done: int
+    kpis: pd.DataFrame
+    trips: pd.DataFrame
+    status: str  # "ok" | "crashed" | "gridlock"
+    message: str
+    teleports: int
+    sim_s: float
+    wall_s: float
+    wall_sumo_s: float
+
+
+def move_cost_per_km(scenario) -> float:
+    """The scenario's empty-driving price per km (``move_cost = move_per_km * dist_km`` off the diagonal)."""
+    off = ~np.eye(scenario.n_zones, dtype=bool) & (scenario.dist_km > 0)
+    if not off.any():
+        return 0.0
+    return float(np.median(scenario.move_cost[off] / scenario.dist_km[off]))
+
+
+class Bridge:
+    """One SUMO run of one policy (or of SUMO's own dispatch, ``native=True``) on one demand."""
+
+    def __init__(self, runner: SumoRunner, domain, policy, zmap: ZoneMap, taxis: pd.DataFrame,
+                 passengers: pd.DataFrame, demand: np.ndarray, rng: np.random.Generator, *,
+                 native: bool = False, observer: Observer | None = None):
+        self.runner = runner
+        self.api = runner.api
+        self.domain = domain
+        self.scenario = scen = domain.scenario
+        self.policy = policy
+        self.zmap = zmap
+        self.native = native
+        self.observer = observer
+        self.rng = rng
+        self.demand = np.asarray(demand)  # [H, Z, Z]
+        self.settings = runner.settings
+        self.period_s = float(scen.period_s)
+        self.H, self.S, self.A = domain.horizon, domain.n_states, domain.n_actions
+        self.table = CountTable.zeros(1, self.H, self.S, self.A)
+        neighbours = scen.neighbors if runner.settings.dispatch_scope == "neighbours" else None
+        self.fleet = Fleet(self.api, list(taxis["taxi"]), taxis["zone"].to_numpy(), zmap, rng, neighbours)
+        self.N = self.fleet.n
+        self.move_per_km = move_cost_per_km(scen)
+
+        # passengers, live
+        self.pax = passengers.reset_index(drop=True)
+        self.pax_person = self.pax["person"].to_numpy(dtype=object)
+        self.pax_index = {p: k for k, p in enumerate(self.pax_person)}
+        self.pax_period = self.pax["period"].to_numpy()
+        self.pax_o = self.pax["origin"].to_numpy()
+        self.pax_d = self.pax["destination"].to_numpy()
+        self.pax_request = self.pax["request_s"].to_numpy()
+        n = len(self.pax)
+        self.pax_status = np.full(n, PENDING, np.int8)
+        self.pax_dropoff = np.full(n, np.nan)
+        self.pax_fare = np.zeros(n)
+        self._patience_next = 0  # passengers before this index had their patience checked
+        if n and (np.diff(self.pax_request) < 0).any():
+            raise ValueError("passengers must be sorted by request time")
+
+        # per period, live
+        self.empty_m = np.zeros(self.H)
+        self.moves = np.zeros(self.H, int)
+        self.move_failed = np.zeros(self.H, int)
+        self.free_start = np.zeros(self.H, int)
+        self.present = np.zeros(self.H + 1, int)
+        self.wall = np.zeros(self.H)
+        self.sim_start = np.zeros(self.H)
+        self.periods_done = 0
+        self._state = np.zeros(self.N, int)  # state of each taxi at the current period start
+        self._action = np.zeros(self.N, int)
+        self._empty = np.ones(self.N, bool)  # free (taxi device empty) at the current period start
+        self._odo = (np.zeros(self.N), np.zeros(self.N))
+        self._next = {"dispatch": 0.0, "observe": 0.0, "check": 60.0}  # simulated times of the next ticks
+        self.status, self.message = "ok", ""
+        self._wall0 = 0.0
+
+    # ------------------------------------------------------------------ the loop
+    def run(self, on_period_end: Callable[["Bridge"], None] | None = None) -> BridgeResult:
+        """All periods, then the drain; SUMO trouble ends the run early (see ``status``)."""
+        self._wall0 = time.perf_counter()
+        try:
+            self._insert_fleet()
+            self._read_states(0)
+            for t in range(self.H):
+                w0 = time.perf_counter()
+                self.sim_start[t] = self.runner.time_s
+                self._decide(t)
+                self._simulate_until((t + 1) * self.period_s)
+                self._read_states(t + 1)
+                self.wall[t] = time.perf_counter() - w0
+                self.periods_done = t + 1
+                self._period_done(t)
+                if on_period_end is not None:
+                    on_period_end(self)
+            self._drain()
+        except SumoTrouble as err:
+            self.status, self.message = err.kind, str(err)
+            self.runner.status, self.runner.message = err.kind, str(err)
+        except Exception as err:  # a command SUMO could not survive (e.g. the traci link died)
+            if _is_fatal(err):
+                self.status, self.message = "crashed", f"SUMO crashed: {err}"
+                self.runner.status, self.runner.message = self.status, self.message
+            else:
+                raise
+        return self.result()
+
+    def _insert_fleet(self) -> None:
+        """Step until every taxi is on the road (all depart at t = 0; a blocked one a little later)."""
+        api = self.api
+        for _ in range(max(1, int(60 / self.settings.step_length_s))):
+            self._on_arrivals(self.runner.step())
+            if api.vehicle.getIDCount() >= self.N:
+                return
+
+    def _simulate_until(self, end_s: float) -> None:
+        """Step SUMO to ``end_s``: give-ups and dispatch every ``dispatch_interval_s``, the
+        observer every ``step_stride_s``, a gridlock check every minute; arrivals every step."""
+        run, s, nxt = self.runner, self.settings, self._next
+        stride = self.observer.step_stride_s if self.observer is not None else math.inf
+        now = run.time_s
+        while now < end_s - 1e-9:
+            if now >= nxt["dispatch"]:
+                self._expire(now)
+                if not self.native:
+                    self.fleet.dispatch(now)
+                nxt["dispatch"] = now + s.dispatch_interval_s
+            if now >= nxt["observe"]:
+                self._observe(now)
+                nxt["observe"] = now + stride
+            arrived = run.step()
+            now = run.time_s
+            if arrived:
+                self._on_arrivals(arrived)
+            if now >= nxt["check"]:
+                run.check_progress(self.fleet.ids, busy=len(self.api.vehicle.getTaxiFleet(0)) < self.N)
+                nxt["check"] = now + 60.0
+
+    def _drain(self) -> None:
+        """After the horizon: no decisions, dispatch goes on until every passenger is done."""
+        run = self.runner
+        end = run.time_s + self.settings.drain_s
+        while (self.pax_status == PENDING).any() and run.time_s < end:
+            self._simulate_until(min(end, run.time_s + 60.0))
+
+    # ------------------------------------------------------------------ period start
+    def _read_states(self, t: int) -> None:
+        """``n_s[t]``; for t > 0 also closes ``n_sas[t-1]`` and the period's empty distance."""
+        fleet, domain = self.fleet, self.domain
+        zone = fleet.read_zones()
+        arrived = fleet.target == zone
+        fleet.target[arrived] = -1
+        empty = fleet.empty_mask()
+        busy = np.where(empty, 0, min(1, domain.max_busy))
+        state = domain.state_index(zone, busy)
+        self.table.n_s[0, t] = np.bincount(state, minlength=self.S)
+        self.present[t] = self.api.vehicle.getIDCount()
+        total, occ = fleet.odometers()
+        if t > 0:
+            np.add.at(self.table.n_sas[0, t - 1], (self._state, self._action, state), 1)
+            self.empty_m[t - 1] = float(((total - self._odo[0]) - (occ - self._odo[1])).sum())
+        self._odo = (total, occ)
+        self._state = state
+        self._empty = empty
+
+    def _decide(self, t: int) -> None:
+        """``n_sa[t]``: every free taxi draws its action; movers are sent on their way."""
+        domain, fleet = self.domain, self.fleet
+        state, free = self._state, self._empty
+        n_s = self.table.n_s[0, t]
+        d_t = self.demand[t]
+        action = np.zeros(self.N, int)
+        self.free_start[t] = int(free.sum())
+        if not self.native and free.any():
+            idx = np.flatnonzero(free)
+            if getattr(self.policy, "centralised", False):
+                n_sa = np.asarray(self.policy.counts(self.rng, domain, n_s[None], d_t[None], t))[0]
+                action[idx] = _deal_out(n_sa, state[idx], self.rng)
+            else:
+                obs = domain.observation(n_s[None], d_t[None], t)
+                pi = np.asarray(self.policy.probs(domain, obs, n_s[None], d_t[None], t))[0]  # [S, A]
+                pi = np.where(domain.valid, np.maximum(pi, 0.0), 0.0)
+                pi[pi.sum(1) <= 0, 0] = 1.0
+                pi /= pi.sum(1, keepdims=True)
+                action[idx] = draw_rows(self.rng, row_cdf(pi), state[idx])
+            target = domain.target[state, action]
+            moves0, failed0 = fleet.stats.moves, fleet.stats.move_failed
+            for k in idx:
+                if target[k] != fleet.zone[k]:
+                    fleet.send(int(k), int(target[k]))
+                else:
+                    fleet.hold(int(k))
+            self.moves[t] = fleet.stats.moves - moves0
+            self.move_failed[t] = fleet.stats.move_failed - failed0
+        self._action = action
+        self.table.n_sa[0, t] = np.bincount(state * self.A + action, minlength=self.S * self.A).reshape(self.S, self.A)
+
+    # ------------------------------------------------------------------ during the period
+    def _on_arrivals(self, arrived) -> None:
+        """Passengers SUMO delivered in the last step: book their fares."""
+        now = self.runner.time_s - self.settings.step_length_s  # the step they arrived in
+        fare = self.scenario.fare
+        for p in arrived:
+            k = self.pax_index.get(p)
+            if k is None or self.pax_status[k] != PENDING:  # a removed passenger "arrives" too
+                continue
+            self.pax_status[k] = SERVED
+            self.pax_dropoff[k] = now
+            self.pax_fare[k] = fare[self.pax_o[k], self.pax_d[k]]
+
+    def _expire(self, now: float) -> None:
+        """Passengers not in a taxi ``patience_s`` after their request give up (once each)."""
+        limit = now - self.settings.patience_s
+        k0 = self._patience_next
+        k1 = int(np.searchsorted(self.pax_request, limit, side="right"))
+        if k1 <= k0:
+            return
+        self._patience_next = k1
+        cand = [k for k in range(k0, k1) if self.pax_status[k] == PENDING]
+        for p in self.fleet.give_up([self.pax_person[k] for k in cand]):
+            self.pax_status[self.pax_index[p]] = LOST
+
+    def _observe(self, now: float) -> None:
+        if self.observer is None:
+            return
+        fleet = self.fleet
+        self.observer.on_step(now, fleet.ids, fleet.positions(), fleet.states())
+
+    # ------------------------------------------------------------------ results
+    def _period_done(self, t: int) -> None:
+        if self.observer is None:
+            return
+        Z = self.domain.n_zones
+        n_s, n_sa = self.table.n_s[0, t].copy(), self.table.n_sa[0, t].copy()
+        mine = self.pax_period == t
+        served = np.bincount(self.pax_o[mine & (self.pax_status == SERVED)], minlength=Z).astype(float)
+        demand = self.demand[t].sum(-1).astype(float)
+        taxis = np.bincount(self.domain.zone_of_state, weights=n_s, minlength=Z)
+        series = {"free": n_s[:Z].astype(float), "taxis": taxis, "demand": demand,
+                  "incoming": self.domain.incoming(n_sa[None].astype(float))[0],
+                  "served": served, "unserved": demand - served}
+        row = self.kpis().iloc[t].to_dict()
+        self.observer.on_period(t, n_s, n_sa, series, row)
+
+    def counts(self) -> CountTable:
+        """The finished periods' count table (Omega holds for it)."""
+        h = self.periods_done
+        return CountTable(self.table.n_s[:, : h + 1].copy(), self.table.n_sa[:, :h].copy(),
+                          self.table.n_sas[:, :h].copy())
+
+    def trips(self) -> pd.DataFrame:
+        """Per-passenger records as known now (pickup and route length come with :func:`finalise`)."""
+        zid = np.asarray(self.zmap.zone_ids, dtype=object)
+        assign = self.fleet.stats.assignment
+        persons = self.pax["person"].to_numpy()
+        taxi = [assign.get(p, ("", math.nan))[0] if s == SERVED else "" for p, s in zip(persons, self.pax_status)]
+        return pd.DataFrame({
+            "person": persons, "period": self.pax_period, "origin": zid[self.pax_o],
+            "destination": zid[self.pax_d], "from_edge": self.pax["from_edge"].to_numpy(),
+            "to_edge": self.pax["to_edge"].to_numpy(), "request_s": self.pax_request,
+            "pickup_s": np.full(len(persons), np.nan), "dropoff_s": self.pax_dropoff,
+            "taxi": taxi, "fare": self.pax_fare, "route_length_m": np.full(len(persons), np.nan),
+            "status": np.asarray(STATUS_NAMES, dtype=object)[self.pax_status],
+        })
+
+    def kpis(self, trips: pd.DataFrame | None = None) -> pd.DataFrame:
+        """Per-period KPIs of the finished periods (the abstract simulator's columns first)."""
+        return period_kpis(self, self.trips() if trips is None else trips)
+
+    def _sim_time(self) -> float:
+        try:
+            return float(self.runner.time_s)
+        except Exception:  # SUMO is gone
+            return float(self.runner.stats.steps * self.settings.step_length_s)
+
+    def result(self) -> BridgeResult:
+        trips = self.trips()
+        return BridgeResult(
+            counts=self.counts(), periods_done=self.periods_done, kpis=period_kpis(self, trips), trips=trips,
+            status=self.status, message=self.message, teleports=self.runner.stats.teleports,
+            sim_s=self._sim_time(),
+            wall_s=time.perf_counter() - self._wall0, wall_sumo_s=self.runner.stats.wall_step_s)
+
+
+def period_kpis(bridge: Bridge, trips: pd.DataFrame) -> pd.DataFrame:
+    """KPIs per finished period from the trip records (by request period) and the fleet counters."""
+    h = bridge.periods_done
+    dom = bridge.domain
+    by = trips.groupby("period")
+    idx = np.arange(h)
+    requests = by.size().reindex(idx, fill_value=0).to_numpy(float)
+    served = (trips["status"] == "served").groupby(trips["period"]).sum().reindex(idx, fill_value=0).to_numpy(float)
+    lost = (trips["status"] == "lost").groupby(trips["period"]).sum().reindex(idx, fill_value=0).to_numpy(float)
+    revenue = trips["fare"].where(trips["status"] == "served", 0.0).groupby(trips["period"]).sum()
+    revenue = revenue.reindex(idx, fill_value=0.0).to_numpy(float)
+    wait = (trips["pickup_s"] - trips["request_s"]).where(trips["status"] == "served")
+    mean_wait = wait.groupby(trips["period"]).mean().reindex(idx).to_numpy(float)
+    empty_km = bridge.empty_m[:h] / 1000.0
+    move_cost = empty_km * bridge.move_per_km
+    n_sa = bridge.table.n_sa[0, :h].astype(float)
+    qos = np.array([-dom.global_reward(n_sa[t][None], bridge.demand[t][None], t)[0] for t in range(h)])
+    model = [dom.period_kpis(n_sa[t][None], bridge.demand[t][None]) for t in range(h)]
+    tele_t = np.array([tt for tt, _ in bridge.runner.stats.teleported])
+    teleports = np.array([((tele_t >= bridge.sim_start[t]) & (tele_t < (t + 1) * bridge.period_s)).sum()
+                          if len(tele_t) else 0 for t in range(h)])
+    df = pd.DataFrame({
+        "episode": np.zeros(h, int), "period": idx,
+        "requests": requests, "served": served, "unserved": requests - served,
+        "revenue": revenue, "move_cost": move_cost, "qos_penalty": qos,
+        "objective": revenue - move_cost - qos,
+        "lost": lost, "pending": requests - served - lost, "empty_km": empty_km,
+        "mean_wait_s": mean_wait, "moves": bridge.moves[:h], "move_failures": bridge.move_failed[:h],
+        "free_at_start": bridge.free_start[:h], "taxis_in_network": bridge.present[:h],
+        "teleports": teleports.astype(int),
+        "model_served": np.array([m["served"][0] for m in model]) if h else np.zeros(0),
+        "model_move_cost": np.array([m["move_cost"][0] for m in model]) if h else np.zeros(0),
+        "sim_start_s": bridge.sim_start[:h], "wall_s": bridge.wall[:h],
+    })
+    return df
+
+
+# ---------------------------------------------------------------------- after the run
+def read_tripinfo(path: str | Path) -> pd.DataFrame:
+    """Passenger rides from SUMO's ``--tripinfo-output`` (``personinfo/ride``), one row per person.
+
+    Columns: ``person``, ``request_s``, ``pickup_s`` (NaN: never picked up), ``dropoff_s``
+    (NaN: not arrived), ``taxi`` ("" if none), ``route_length_m``, ``status``. A file cut
+    short by a crash yields the rows before the cut.
+    """
+    rows = []
+    try:
+        for _, el in ET.iterparse(str(path), events=("end",)):
+            if el.tag != "personinfo":
+                continue
+            ride = el.find("ride")
+            if ride is not None:
+                veh = ride.get("vehicle", "")
+                pickup = float(ride.get("depart", "-1"))
+                arrival = float(ride.get("arrival", "-1"))
+                length = float(ride.get("routeLength", "-1"))
+                picked = veh not in ("", "NULL") and pickup >= 0
+                done = arrival >= 0
+                status = ("served" if done else "pending") if picked else ("lost" if done else "pending")
+                rows.append((el.get("id"), float(el.get("depart")), pickup if picked else math.nan,
+                             arrival if picked and done else math.nan, veh if picked else "",
+                             length if picked and length >= 0 else math.nan, status))
+            el.clear()
+    except (ET.ParseError, FileNotFoundError):
+        pass
+    return pd.DataFrame(rows, columns=["person", "request_s", "pickup_s", "dropoff_s", "taxi",
+                                       "route_length_m", "status"])
+
+
+def finalise(bridge: Bridge, result: BridgeResult, tripinfo: str | Path) -> BridgeResult:
+    """Trip records and KPIs from SUMO's tripinfo (after the runner closed); live values remain
+    where tripinfo has no row. ``trips.booked_fare`` keeps what the bridge booked live."""
+    info = read_tripinfo(tripinfo).set_index("person")
+    trips = result.trips.copy()
+    trips["booked_fare"] = trips["fare"]
+    # SUMO's record wins for every passenger it saw delivered; the others keep the live
+    # status (a passenger removed for lack of patience has no tripinfo row).
+    info = info[info["status"] == "served"]
+    have = trips["person"].isin(info.index)
+    sel = info.reindex(trips.loc[have, "person"])
+    for col in ("pickup_s", "dropoff_s", "taxi", "route_length_m", "status"):
+        trips.loc[have, col] = sel[col].to_numpy()
+    fare = bridge.scenario.fare[bridge.pax_o, bridge.pax_d]
+    trips["fare"] = np.where(trips["status"] == "served", fare, 0.0)
+    result.trips = trips
+    result.kpis = period_kpis(bridge, trips)
+    return result
+
+
+def _deal_out(n_sa: np.ndarray, state: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Actions for free taxis in ``state`` [F] from a planner's counts ``n_sa`` [S, A].
+
+    The moves of each state go to its free taxis in random order; busy taxis and any taxi
+    beyond the planned moves stay (slot 0).
+    """
+    action = np.zeros(len(state), int)
+    n_sa = np.asarray(n_sa, np.int64)
+    for i in np.unique(state):
+        who = np.flatnonzero(state == i)
+        rng.shuffle(who)
+        slots = np.repeat(np.arange(1, n_sa.shape[1]), np.maximum(n_sa[i, 1:], 0))[: len(who)]
+        action[who[: len(slots)]] = slots
+    return action
+
+
+def _is_fatal(err: Exception) -> bool:
+    """An error that means SUMO itself is gone (traci's FatalTraCIError, a closed connection)."""
+    name = type(err).__name__
+    return name in ("FatalTraCIError",) or isinstance(err, (ConnectionError, BrokenPipeError, EOFError))
+
+
+__all__ = ["Bridge", "BridgeResult", "Observer", "finalise", "read_tripinfo", "period_kpis",
+           "move_cost_per_km", "KPI_COLUMNS", "STATUS_NAMES"]

@@ -1,0 +1,89 @@
+"""`cdec-sumo validate SCENARIO --policy P`: run a policy in SUMO and compare with the count model.
+
+Writes the SUMO run's count tables, trip records and per-period KPIs to ``--out`` (after every
+period, so a crash keeps the finished ones; see :mod:`.validate`), runs the count model with
+the same policy, demand realisation and initial counts (``--episodes`` times), writes
+``compare.parquet`` and prints the per-period comparison. ``--sumo-native`` runs SUMO's own
+dispatch instead of a policy (its model counterpart is ``stay``).
+
+Exit status: 0 fine; 1 the run finished but SUMO teleported vehicles; 3 SUMO crashed;
+4 gridlock; 2 bad input (one line on stderr, raised as InputError).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from pathlib import Path
+
+from ..errors import InputError
+
+
+def add_validate_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("scenario", help="scenario .toml or directory with a [network] (net, taz, zones_file)")
+    p.add_argument("--policy", default="greedy",
+                   help="stay|uniform|greedy|plus-one|min-cost-flow|oaa or a checkpoint path (default greedy)")
+    p.add_argument("--out", default=None, help="output directory (default runs/validate-<scenario>-<policy>)")
+    p.add_argument("--seed", type=int, default=None, help="seed of demand, fleet, policy and SUMO (default: the scenario's)")
+    p.add_argument("--traci", action="store_true", help="run SUMO through traci (a child process) instead of libsumo")
+    p.add_argument("--sumo-native", action="store_true", help="SUMO's own dispatch and idling, no repositioning")
+    p.add_argument("--episodes", type=int, default=16, help="count-model episodes for the comparison (default 16)")
+    p.add_argument("--rerun", default=None, metavar="PATH.rrd",
+                   help="also write a Rerun recording of the SUMO run and the model's prediction")
+
+
+def run_validate(args) -> int:
+    from ..registry import make_policy
+    from ..scenario import load_scenario
+    from ..counts import write_table
+    from .validate import NATIVE, compare, format_comparison, model_rollout, prepare, run_in_sumo
+
+    if args.episodes <= 0:
+        raise InputError("--episodes", None, f"must be positive (got {args.episodes})")
+    scen = load_scenario(args.scenario)
+    seed = scen.seed if args.seed is None else args.seed
+    setup = prepare(scen, seed)
+    name = NATIVE if args.sumo_native else args.policy
+    # the policy is built (and a checkpoint checked) before SUMO starts
+    policy = make_policy("stay" if args.sumo_native else args.policy, scen, setup.domain)
+    out = Path(args.out) if args.out else Path("runs") / f"validate-{scen.name}-{Path(name).name}"
+    recording = observer = None
+    if args.rerun:
+        from ..viz.record import FleetRecording, SumoRecorder
+
+        recording = FleetRecording(args.rerun, scen, setup.domain, "validate", sides=("model", "sumo"))
+        observer = SumoRecorder(recording)
+    try:
+        outcome = run_in_sumo(setup, name, out, native=args.sumo_native, use_traci=args.traci,
+                              policy=None if args.sumo_native else policy, observer=observer)
+        rollout = model_rollout(setup, policy, args.episodes)
+        if recording is not None:
+            from ..viz.record import ModelRecorder
+
+            ModelRecorder(recording).log_prediction(rollout)
+    finally:
+        if recording is not None:
+            recording.close()
+    res = outcome.result
+    print(f"{scen.name}: {name} in SUMO ({'traci' if args.traci else 'libsumo'}), {scen.fleet_size} taxis, "
+          f"{res.periods_done}/{scen.horizon} periods of {scen.period_s:g} s, seed {seed}")
+    cmp = compare(setup, outcome, rollout)
+    write_table(cmp, out / "compare.parquet")
+    print(f"SUMO vs count model ({args.episodes} episodes, same demand and n_s(0); err = (model - SUMO) / SUMO):")
+    print(format_comparison(cmp))
+    tot = outcome.totals()
+    rate = tot["served_rate"]
+    print(f"served {tot['served']:.0f}/{tot['requests']:.0f} ({rate:.1%})" if not math.isnan(rate) else "no requests",
+          f"revenue {tot['revenue']:.1f}, empty {tot['empty_km']:.1f} km, teleports {res.teleports}, "
+          f"real-time factor {outcome.real_time_factor:.0f}")
+    print(f"outputs: {out}")
+    if res.status != "ok":
+        print(f"cdec-sumo validate: {res.message}; the {res.periods_done} finished periods are saved",
+              file=sys.stderr)
+    elif res.teleports:
+        print(f"cdec-sumo validate: SUMO teleported {res.teleports} vehicles (see kpis.parquet)", file=sys.stderr)
+    return outcome.exit_code
+
+
+__all__ = ["add_validate_args", "run_validate"]

@@ -1,0 +1,88 @@
+"""Critics: PopArt-rescaled factored critic f_w (B.2.1) and the global taxi critic Q_w (B.2.2)."""
+
+import numpy as np
+import pytest
+import torch
+
+from cdec_sumo.domains.taxi import TaxiDomain
+from cdec_sumo.learn.critics import FactoredCritic, TaxiGlobalCritic
+from cdec_sumo.learn.loop import count_gradient
+from cdec_sumo.learn.policy import obs_layout
+from cdec_sumo.scenario import load_scenario
+
+from conftest import scenario_toml
+
+torch.set_num_threads(1)
+
+
+def _domain(write_scenario, **kw):
+    return TaxiDomain(load_scenario(write_scenario(scenario_toml(**kw))))
+
+
+def _obs(domain, batch=4, seed=0):
+    rng = np.random.default_rng(seed)
+    n_s = rng.multinomial(domain.fleet_size, domain.initial_distribution(), size=batch)
+    d_t = domain.sample_global(rng, batch)[:, 1]
+    return torch.as_tensor(domain.observation(n_s, d_t, 1), dtype=torch.float32)
+
+
+@pytest.mark.parametrize("kind", ["per_state", "shared"])
+def test_popart_moves_the_statistics_but_preserves_the_critic_values(write_scenario, kind):
+    domain = _domain(write_scenario)
+    critic = FactoredCritic(obs_layout(domain), domain.n_states, domain.n_actions, kind=kind)
+    obs = _obs(domain)
+    critic.update_targets(torch.tensor([1.0, 3.0]), torch.ones(2))  # first batch sets the statistics
+    before = critic.values(obs)
+    critic.update_targets(torch.tensor([100.0, 300.0]), torch.ones(2))
+    assert critic.popart.mu > 2.0
+    torch.testing.assert_close(critic.values(obs), before, rtol=1e-4, atol=1e-4)
+
+
+def test_per_state_critic_has_one_network_per_state(write_scenario):
+    domain = _domain(write_scenario)
+    critic = FactoredCritic(obs_layout(domain), domain.n_states, domain.n_actions, kind="per_state")
+    obs = _obs(domain)
+    with torch.no_grad():
+        before = critic(obs)
+        critic.net[-1].bias[3].add_(5.0)  # change state 3's network only
+        diff = (critic(obs) - before).abs().sum((0, 2))
+    assert diff[3] > 0 and diff.sum() == diff[3]
+
+
+def test_global_critic_follows_the_taxi_structure(write_scenario):
+    domain = _domain(write_scenario, fleet=100)
+    critic = TaxiGlobalCritic(domain).double()
+    S, A, Z, H = domain.n_states, domain.n_actions, domain.n_zones, domain.horizon
+    rng = np.random.default_rng(0)
+    pi = domain.valid / domain.valid.sum(1, keepdims=True)
+    n_sa = torch.as_tensor(rng.multinomial(rng.multinomial(100, domain.initial_distribution()), pi), dtype=torch.double)
+    dz = torch.full((1, Z), 4.0, dtype=torch.double)
+    last = torch.tensor([H - 1])
+    # In the last period only f_reward counts: fare * min(d, nhat) per zone (move costs start at 0).
+    nhat = torch.as_tensor(domain.incoming(n_sa.numpy()[None]))
+    expected = (critic.fare_scale * torch.minimum(dz, nhat)).sum()
+    torch.testing.assert_close(critic(n_sa[None], dz, last)[0], expected)
+    # The gradient of a zone with more taxis than passengers has no fare part.
+    g = count_gradient(critic, n_sa[None], dz, last)[0]
+    full = nhat[0] > dz[0]
+    for i in range(S):
+        for j in range(A):
+            if domain.valid[i, j]:
+                z = domain.target[i, j]
+                want = 0.0 if full[z] else float(critic.fare_scale)
+                assert float(g[i, j]) == pytest.approx(want)
+    # Earlier periods add (H - 1 - t) times the per-zone value networks.
+    with torch.no_grad():
+        assert critic(n_sa[None], dz, torch.tensor([0]))[0] > expected + 1.0
+
+
+def test_global_critic_calibration_puts_parameters_at_unit_scale(write_scenario):
+    domain = _domain(write_scenario)
+    critic = TaxiGlobalCritic(domain)
+    n_sa = torch.zeros(2, 3, domain.n_states, domain.n_actions)
+    n_sa[..., 0] = 5.0
+    dz = torch.full((2, 3, domain.n_zones), 2.0)
+    reward = torch.full((2, 3), 90.0)
+    critic.calibrate(n_sa, dz, reward)
+    assert float(critic.fare_scale) == pytest.approx(90.0 * 6 / (6 * 2.0 * domain.n_zones))
+    assert float(critic.value_scale) == pytest.approx(90.0 / domain.n_zones)

@@ -1,0 +1,201 @@
+"""Tests for the SUMO bridge (cdec_sumo.sumo.bridge / fleet / demand) with real libsumo on grid3.
+
+Each fixture is one real SUMO run of the grid3 scenario (60 taxis, 5 periods of 600 s, about
+a second or two each); the tests check what the count model needs from it: every taxi in
+every period, Omega, passenger bookkeeping against SUMO's own tripinfo, and repositioning.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from cdec_sumo.counts import CountTable
+from cdec_sumo.policies import Policy
+from cdec_sumo.scenario import load_scenario
+from cdec_sumo.sumo.bridge import Observer, read_tripinfo
+from cdec_sumo.sumo.fleet import STATE_NAMES
+from cdec_sumo.sumo.validate import prepare, run_in_sumo
+
+ROOT = Path(__file__).resolve().parents[1]
+GRID3 = ROOT / "scenarios" / "grid3"
+
+
+class Recorder(Observer):
+    step_stride_s = 60.0
+
+    def __init__(self):
+        self.periods, self.steps = [], []
+
+    def on_period(self, period, n_s, n_sa, zone_series, kpis):
+        self.periods.append((period, n_s, n_sa, zone_series, kpis))
+
+    def on_step(self, time_s, vehicle_ids, xy, state):
+        self.steps.append((time_s, list(vehicle_ids), xy, state))
+
+
+class AlwaysMove(Policy):
+    """Every free taxi drives to its zone's first neighbour (slot 1)."""
+
+    def probs(self, domain, obs, n_s, d_t, t):
+        pi = np.zeros((n_s.shape[0], domain.n_states, domain.n_actions))
+        pi[..., 1] = 1.0
+        return pi
+
+
+@pytest.fixture(scope="module")
+def setup():
+    return prepare(load_scenario(GRID3), seed=0)
+
+
+@pytest.fixture(scope="module")
+def greedy(setup, tmp_path_factory):
+    rec = Recorder()
+    out = run_in_sumo(setup, "greedy", tmp_path_factory.mktemp("greedy"), observer=rec)
+    return out, rec
+
+
+@pytest.fixture(scope="module")
+def native(setup, tmp_path_factory):
+    return run_in_sumo(setup, None, tmp_path_factory.mktemp("native"), native=True)
+
+
+@pytest.fixture(scope="module")
+def planner(setup, tmp_path_factory):
+    return run_in_sumo(setup, "min-cost-flow", tmp_path_factory.mktemp("mcf"))
+
+
+@pytest.fixture(scope="module", params=["greedy", "native", "planner"])
+def run(request, greedy, native, planner):
+    return {"greedy": greedy[0], "native": native, "planner": planner}[request.param]
+
+
+def test_demand_realisation_becomes_one_passenger_per_trip(setup):
+    pax, zmap = setup.passengers, setup.zmap
+    assert len(pax) == int(setup.demand.sum())
+    got = np.zeros_like(setup.demand)
+    np.add.at(got, (pax["period"], pax["origin"], pax["destination"]), 1)
+    np.testing.assert_array_equal(got, setup.demand)
+    assert (pax["from_edge"].map(zmap.edge_zone) == pax["origin"]).all()
+    assert (pax["to_edge"].map(zmap.edge_zone) == pax["destination"]).all()
+    P = setup.scenario.period_s
+    assert ((pax["request_s"] > pax["period"] * P) & (pax["request_s"] < (pax["period"] + 1) * P)).all()
+    # the fleet starts where the count model's n_s(0) puts it
+    np.testing.assert_array_equal(np.bincount(setup.taxis["zone"], minlength=zmap.n_zones),
+                                  setup.n_s0[: zmap.n_zones])
+    assert (setup.taxis["edge"].map(zmap.edge_zone) == setup.taxis["zone"]).all()
+
+
+def test_every_taxi_is_accounted_for_in_every_period(run, setup):
+    res = run.result
+    M = setup.domain.fleet_size
+    assert res.status == "ok" and res.periods_done == setup.domain.horizon
+    assert (res.kpis["taxis_in_network"] == M).all()
+    assert (res.counts.n_s.sum(-1) == M).all()
+    np.testing.assert_array_equal(res.counts.n_s[0, 0], setup.n_s0)
+
+
+def test_sumo_counts_satisfy_omega(run, setup):
+    run.result.counts.validate(setup.domain.fleet_size, setup.domain.valid)
+
+
+def test_served_never_exceeds_requested_and_every_passenger_is_booked_once(run, setup):
+    k = run.result.kpis
+    assert (k["served"] <= k["requests"]).all()
+    np.testing.assert_array_equal(k["served"] + k["lost"] + k["pending"], k["requests"])
+    np.testing.assert_array_equal(k["requests"], setup.demand.sum((1, 2)))
+    assert k["served"].sum() > 0.5 * k["requests"].sum()  # taxis are neither idle nor swamped
+
+
+def test_served_trips_are_ordered_request_pickup_dropoff(run):
+    trips = run.result.trips
+    served = trips[trips["status"] == "served"]
+    assert len(served) > 0
+    assert (served["request_s"] < served["pickup_s"]).all()
+    assert (served["pickup_s"] < served["dropoff_s"]).all()
+    assert (served["taxi"].str.startswith("taxi")).all() and (served["route_length_m"] > 0).all()
+    assert trips.loc[trips["status"] != "served", "pickup_s"].isna().all()
+
+
+def test_booked_fares_equal_the_trip_records(run, setup):
+    trips = run.result.trips
+    info = read_tripinfo(run.out_dir / "sumo.tripinfo.xml").set_index("person")
+    served_sumo = set(info.index[info["status"] == "served"])
+    booked = set(trips.loc[trips["booked_fare"] > 0, "person"])
+    assert booked == served_sumo  # what the bridge booked live is what SUMO says was delivered
+    np.testing.assert_allclose(trips["booked_fare"], trips["fare"])
+    zid = {z: k for k, z in enumerate(setup.zmap.zone_ids)}
+    want = setup.scenario.fare[trips["origin"].map(zid), trips["destination"].map(zid)]
+    np.testing.assert_allclose(trips["fare"], np.where(trips["status"] == "served", want, 0.0))
+    by_period = trips.groupby("period")["fare"].sum().reindex(range(setup.domain.horizon), fill_value=0)
+    np.testing.assert_allclose(run.result.kpis["revenue"], by_period)
+
+
+def test_empty_driving_is_booked_from_sumo_odometers(run, setup):
+    k = run.result.kpis
+    assert (k["empty_km"] > 0).all()
+    np.testing.assert_allclose(k["move_cost"], k["empty_km"] * 0.3)  # grid3: move_per_km = 0.3
+
+
+def test_outputs_on_disk_match_the_result(greedy, setup):
+    out, _ = greedy
+    sas = pd.read_parquet(out.out_dir / "counts_sas.parquet")
+    assert list(sas.columns) == ["episode", "period", "zone", "action", "next_zone", "count"]
+    assert sas["count"].sum() == setup.domain.fleet_size * setup.domain.horizon
+    assert set(sas["zone"]) <= set(setup.domain.state_labels)
+    kpis = pd.read_parquet(out.out_dir / "kpis.parquet")
+    pd.testing.assert_frame_equal(kpis, out.result.kpis, check_dtype=False)
+    trips = pd.read_parquet(out.out_dir / "trips.parquet")
+    assert len(trips) == len(setup.passengers)
+
+
+def test_policies_decide_and_native_never_repositions(greedy, native, planner):
+    assert greedy[0].result.kpis["moves"].sum() > 0
+    assert planner.result.kpis["moves"].sum() > 0
+    assert native.result.kpis["moves"].sum() == 0
+    n_sa = native.result.counts.n_sa
+    assert n_sa[..., 1:].sum() == 0  # every taxi on slot 0 (stay) in the native run
+
+
+def test_observer_sees_every_period_and_the_fleet(greedy, setup):
+    out, rec = greedy
+    H, M, Z = setup.domain.horizon, setup.domain.fleet_size, setup.domain.n_zones
+    assert [p[0] for p in rec.periods] == list(range(H))
+    for period, n_s, n_sa, series, kpis in rec.periods:
+        np.testing.assert_array_equal(n_s, out.result.counts.n_s[0, period])
+        np.testing.assert_array_equal(n_sa, out.result.counts.n_sa[0, period])
+        assert {"free", "demand", "served", "unserved"} <= set(series) and series["demand"].shape == (Z,)
+        assert kpis["period"] == period and "served" in kpis
+    assert len(rec.steps) >= H * setup.scenario.period_s / Observer.step_stride_s / 6 - 1
+    t, ids, xy, state = rec.steps[-1]
+    assert len(ids) == M and xy.shape == (M, 2) and np.isfinite(xy).all()
+    assert state.shape == (M,) and set(np.unique(state)) <= set(range(len(STATE_NAMES)))
+
+
+def test_repositioned_idle_taxis_arrive_in_their_target_zone_without_teleporting(setup, tmp_path):
+    scen = setup.scenario.with_overrides(demand_mean=np.zeros_like(setup.scenario.demand_mean))
+    empty = prepare(scen, seed=0)
+    assert len(empty.passengers) == 0
+    out = run_in_sumo(empty, "always-move", tmp_path, policy=AlwaysMove(), write=False)
+    res, dom = out.result, empty.domain
+    assert res.status == "ok" and res.teleports == 0
+    assert (res.kpis["moves"] == dom.fleet_size).all() and (res.kpis["move_failures"] == 0).all()
+    t, i, j, i2 = np.nonzero(res.counts.n_sas[0])
+    assert len(t) > 0
+    np.testing.assert_array_equal(dom.zone_of_state[i2], dom.target[i, j])  # landed where sent
+
+
+def test_same_seed_same_run(greedy, setup, tmp_path):
+    again = run_in_sumo(setup, "greedy", tmp_path, write=False)
+    a, b = greedy[0].result, again.result
+    np.testing.assert_array_equal(a.counts.n_sas, b.counts.n_sas)
+    np.testing.assert_array_equal(a.kpis["served"], b.kpis["served"])
+
+
+def test_counts_of_finished_periods_only(greedy):
+    res = greedy[0].result
+    c = res.counts
+    assert isinstance(c, CountTable) and c.horizon == res.periods_done and c.n_s.shape[1] == res.periods_done + 1
