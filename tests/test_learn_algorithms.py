@@ -38,9 +38,9 @@ def test_algorithm_runs_one_iteration_and_moves_the_policy(name, write_scenario)
     assert metrics["objective_global"] < 0  # the QoS penalty is part of the objective
     moved = sum(float((p.detach() - b).abs().sum()) for p, b in zip(learner.policy.parameters(), before))
     assert moved > 0
-    pi = learner.as_policy().probs(domain, domain.observation(np.full((1, domain.n_states), 5), 
-                                   domain.sample_global(np.random.default_rng(0), 1)[:, 0], 0),
-                                   None, None, 0)
+    d_t = domain.sample_global(np.random.default_rng(0), 1)[:, 0]
+    obs = domain.observation(np.full((1, domain.n_states), 5), d_t, 0)
+    pi = learner.as_policy().probs(domain, obs, None, d_t, 0)
     np.testing.assert_allclose(pi.sum(-1), 1.0)
     assert np.all(pi[:, ~domain.valid] == 0)
 

@@ -42,9 +42,9 @@ def test_checkpoint_round_trip_gives_the_same_policy(write_scenario, tmp_path, a
     assert meta["algo"] == algo and meta["iteration"] == 2 and meta["wall_s"] == 1.5
     assert meta["scenario"] == scen.fingerprint()
     assert [m["objective"] for m in meta["metrics"]] == [m["objective"] for m in metrics]
-    np.testing.assert_allclose(_probs(load_policy(path, scen, domain), domain), _probs(learner.as_policy(), domain))
-    np.testing.assert_allclose(_probs(make_policy(str(path), scen, domain), domain),
-                               _probs(learner.as_policy(), domain))
+    want = _probs(learner.as_policy(), domain)
+    np.testing.assert_allclose(_probs(load_policy(path, scen, domain), domain), want)
+    np.testing.assert_allclose(_probs(make_policy(str(path), scen, domain), domain), want)
 
 
 def test_resumed_training_continues_exactly(write_scenario, tmp_path):

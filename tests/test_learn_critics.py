@@ -55,7 +55,8 @@ def test_global_critic_follows_the_taxi_structure(write_scenario):
     S, A, Z, H = domain.n_states, domain.n_actions, domain.n_zones, domain.horizon
     rng = np.random.default_rng(0)
     pi = domain.valid / domain.valid.sum(1, keepdims=True)
-    n_sa = torch.as_tensor(rng.multinomial(rng.multinomial(100, domain.initial_distribution()), pi), dtype=torch.double)
+    n_s = rng.multinomial(100, domain.initial_distribution())
+    n_sa = torch.as_tensor(rng.multinomial(n_s, pi), dtype=torch.double)
     dz = torch.full((1, Z), 4.0, dtype=torch.double)
     last = torch.tensor([H - 1])
     # In the last period only f_reward counts: fare * min(d, nhat) per zone (move costs start at 0).

@@ -25,11 +25,11 @@ def _mean_objective(domain, policy, episodes=96, seed=7):
 def test_fafc_on_tiny_beats_stay_and_uniform_by_a_clear_margin():
     domain = TaxiDomain(load_scenario(ROOT / "scenarios" / "tiny"))
     learner = make_learner("fafc", domain, HyperParams(), seed=0)
-    for _ in run(learner, iters=150):
+    for _ in run(learner, iters=100):
         pass
     learned = _mean_objective(domain, learner.as_policy())
     baseline = max(_mean_objective(domain, Stay()), _mean_objective(domain, Uniform()))
-    assert learned > 1.10 * baseline, (learned, baseline)
+    assert learned > 1.15 * baseline, (learned, baseline)
 
 
 @pytest.mark.parametrize("actor", ["fA", "A", "gA", "rA"])

@@ -11,7 +11,7 @@ from conftest import scenario_toml
 
 def test_defaults_follow_appendix_b1():
     hp = HyperParams()
-    assert hp.batch == 48 and hp.hidden == (18, 18) and hp.lr_actor in (1e-5, 1e-4, 1e-3)
+    assert hp.batch == 48 and hp.hidden == (18, 18) == hp.critic_hidden and hp.critic_kind == "per_state"
 
 
 def test_cli_overrides_the_learning_table_which_overrides_defaults(write_scenario):

@@ -30,7 +30,8 @@ def test_lemma_5_1_holds_with_busy_states(write_scenario):
     c = ro.counts
     assert c.n_s[:, :, domain.n_zones:].sum() > 0  # some taxis are busy for more than one period
     Q, _ = individual_values(c.n_s, c.n_sa, c.n_sas, mean_local_rewards(domain, c.n_sa, ro.demand))
-    np.testing.assert_allclose((c.n_sa * Q).sum((2, 3)), returns_to_go(ro.reward_local), rtol=1e-12, atol=1e-8)
+    R = returns_to_go(ro.reward_local)
+    np.testing.assert_allclose((c.n_sa * Q).sum((2, 3)), R, rtol=1e-12, atol=1e-8)
 
 
 def test_individual_values_follow_the_recursion_of_theorem_5_2():

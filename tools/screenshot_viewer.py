@@ -94,7 +94,8 @@ class DevTools:
             os.close(fd)
         to_chrome_r, from_chrome_w = high
 
-        # Chromium reads commands on fd 3 and writes replies on fd 4; bash (not sh: dash has single-digit fds only) puts the pipe ends there.
+        # Chromium reads commands on fd 3 and writes replies on fd 4; bash puts the pipe ends there
+        # (not sh: dash redirects single-digit fds only).
         wrap = f'exec "$0" "$@" 3<&{to_chrome_r} 4>&{from_chrome_w} {to_chrome_r}<&- {from_chrome_w}>&-'
         args = [chromium, *CHROMIUM_FLAGS, *extra_flags, f"--user-data-dir={user_data_dir}",
                 f"--window-size={width},{height}", "--remote-debugging-pipe", "about:blank"]
@@ -197,7 +198,8 @@ def screenshot(recording: str | Path, out: str | Path, width: int = 1600, height
             server = subprocess.Popen(
                 [sys.executable, "-m", "rerun", "--serve-web", "--bind", "127.0.0.1", "--port", str(grpc_port),
                  "--web-viewer-port", str(web_port), "--hide-welcome-screen", str(recording)],
-                env=env, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                env=env, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                start_new_session=True)  # `python -m rerun` runs the viewer binary as its child: stop both
             wait_for_port(web_port, server, 30.0)
             wait_for_port(grpc_port, server, 30.0)
             proxy = f"rerun+http://127.0.0.1:{grpc_port}/proxy"
@@ -214,7 +216,7 @@ def screenshot(recording: str | Path, out: str | Path, width: int = 1600, height
         finally:
             if browser is not None:
                 browser.close()
-            stop(server)
+            stop(server, group=True)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_bytes(png)
     return out

@@ -80,7 +80,8 @@ def read_checkpoint(path: str | os.PathLike) -> tuple[dict[str, Any], dict]:
     except (TypeError, ValueError) as err:
         raise InputError(path, "meta", f"unreadable metadata: {err}") from None
     if meta.get("format") != FORMAT:
-        raise InputError(path, "format", f"unsupported checkpoint format {meta.get('format')!r} (want {FORMAT})")
+        raise InputError(path, "format",
+                         f"unsupported checkpoint format {meta.get('format')!r} (want {FORMAT})")
     if meta.get("algo") not in ALGORITHMS:
         raise InputError(path, "algo", f"unknown algorithm {meta.get('algo')!r}")
     return meta, payload["state"]

@@ -28,6 +28,7 @@ import pandas as pd
 from ..errors import InputError
 
 DEFAULT_ITERS = 100
+SCENARIO_HELP = "scenario .toml, directory with scenario.toml, or builtin:NAME (default: builtin:tiny)"
 SUMMARY_KPIS = ("objective", "revenue", "served_rate", "qos_penalty", "move_cost", "served", "unserved")
 
 
@@ -39,12 +40,13 @@ def add_train_args(p: argparse.ArgumentParser) -> None:
     from .algorithms import ALGORITHMS
 
     p.add_argument("scenario", nargs="?", default=DEFAULT_SCENARIO,
-                   help="scenario .toml, directory with scenario.toml, or builtin:NAME (default: builtin:tiny)")
+                   help=SCENARIO_HELP)
     p.add_argument("--algo", required=True, help=f"algorithm: {', '.join(ALGORITHMS)}")
     p.add_argument("--iters", type=int, default=None,
                    help=f"train until this iteration (default {DEFAULT_ITERS} unless --minutes is given)")
     p.add_argument("--minutes", type=float, default=None, help="wall-clock training budget in minutes")
-    p.add_argument("--out", default=None, help="output directory (default runs/train-<scenario>-<algo>-s<seed>)")
+    p.add_argument("--out", default=None,
+                   help="output directory (default runs/train-<scenario>-<algo>-s<seed>)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
     p.add_argument("--checkpoint-every", type=int, default=10, metavar="N",
                    help="write the checkpoint and metrics every N iterations (default 10)")
@@ -213,7 +215,7 @@ def add_evaluate_args(p: argparse.ArgumentParser) -> None:
     from ..registry import POLICY_NAMES
 
     p.add_argument("scenario", nargs="?", default=DEFAULT_SCENARIO,
-                   help="scenario .toml, directory with scenario.toml, or builtin:NAME (default: builtin:tiny)")
+                   help=SCENARIO_HELP)
     p.add_argument("--policy", required=True, help=f"{'|'.join(POLICY_NAMES)} or a checkpoint path")
     p.add_argument("--episodes", type=int, default=96, help="number of episodes (default 96)")
     p.add_argument("--batch", type=int, default=48, help="episodes sampled together (default 48)")

@@ -6,11 +6,12 @@
   and the period; all S networks are evaluated in one batched matmul), and ``"shared"``, one
   network for all states that gets the one-hot of the state (its first layer is a learned
   state embedding). **The per-state critic is the default**, measured on ``scenarios/tiny``
-  (3 seeds, hidden (18, 18) unless noted): held-out eq. 5.35 error / target variance after
-  150 critic-only iterations under the initial policy 0.066 (per-state) vs 0.070 (shared) and
-  0.054 (shared, hidden (64, 64)); after 200 fAfC iterations 0.039 vs 0.049 (0.037); objective
-  of the trained policy 2116 vs 2007 (2127). The shared critic needs 64-unit layers, about
-  8x the arithmetic of the per-state networks, to catch up, so B.2.1's design is kept.
+  (3 seeds, hidden (18, 18) unless noted, learning rate 1e-3, 4 critic steps). Held-out
+  eq. 5.35 error / target variance after 150 critic-only iterations under the initial policy:
+  0.066 per-state, 0.070 shared, 0.054 shared with hidden (64, 64); after 200 fAfC iterations
+  0.039, 0.049, 0.037; objective of the trained policy 2116, 2007, 2127. The shared critic
+  needs 64-unit layers, about 8x the arithmetic of the per-state networks, to catch up, so
+  B.2.1's design is kept.
   Its output is normalised by PopArt (adaptive target rescaling, van Hasselt et al. 2016,
   appendix B.1): ``f_w = mu + sigma * net``, with running target statistics and the last layer
   rescaled so that outputs are preserved when the statistics move.
@@ -81,10 +82,7 @@ class StateLinear(nn.Module):
         self.bias = nn.Parameter(torch.empty(n_states, n_out).uniform_(-bound, bound))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        lead = x.shape[:-2]
-        S, n_in = x.shape[-2:]
-        y = torch.bmm(x.reshape(-1, S, n_in).transpose(0, 1), self.weight)  # [S, N, n_out]
-        return y.transpose(0, 1).reshape(*lead, S, -1) + self.bias
+        return torch.einsum("...si,sio->...so", x, self.weight) + self.bias
 
 
 def state_mlp(n_states: int, n_in: int, hidden: tuple[int, ...], n_out: int) -> nn.Sequential:
@@ -172,7 +170,7 @@ class TaxiGlobalCritic(nn.Module):
         self.value_scale.fill_(float(reward.mean().clamp(min=1e-6)) / self.Z)
 
     def forward(self, n_sa: torch.Tensor, dz: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-        """``Q_w`` [...] from ``n_sa`` [..., S, A] (counts), zone demand ``dz`` [..., Z], period ``t`` [...]."""
+        """``Q_w`` [...] of counts ``n_sa`` [..., S, A], zone demand ``dz`` [..., Z], period ``t`` [...]."""
         nhat = n_sa.flatten(-2) @ self.arrive  # incoming taxis, [..., Z]
         served = torch.minimum(dz, nhat)  # dhat_t(z) = min(d_t(z), nhat_t(z))
         split = torch.softmax(self.trans, -1)  # w_t^trans(z, z'), rows sum to 1: [H, Z, Z]

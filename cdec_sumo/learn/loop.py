@@ -148,6 +148,7 @@ class Learner:
         self.iteration += 1
 
         total = rollout.reward.sum(1)  # [B] objective of each sampled episode
+        ci95 = float(1.96 * total.std(ddof=1) / np.sqrt(len(total))) if len(total) > 1 else 0.0
         with torch.no_grad():
             logp = self.policy(batch.obs, batch.t)
             ent = -(logp.exp() * logp).sum(-1)  # per state
@@ -156,7 +157,7 @@ class Learner:
         return {
             "iteration": self.iteration,
             "objective": float(total.mean()),
-            "objective_ci95": float(1.96 * total.std(ddof=1) / np.sqrt(len(total))) if len(total) > 1 else 0.0,
+            "objective_ci95": ci95,
             "objective_local": float(rollout.reward_local.sum(1).mean()),
             "objective_global": float(rollout.reward_global.sum(1).mean()),
             "critic_loss": critic_loss,

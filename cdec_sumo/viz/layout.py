@@ -109,7 +109,7 @@ def map_geometry(scenario) -> MapGeometry:
             tris.append(np.asarray(tri) + len(verts))
         verts.extend(ring.tolist())
         zone.extend([z] * len(ring))
-    v = np.zeros((len(verts), 3), np.float32)
+    v = np.full((len(verts), 3), Z_FILL * size, np.float32)
     if verts:
         v[:, :2] = verts
     return MapGeometry(

@@ -6,6 +6,7 @@ of one entity as a DataFrame over a timeline. Imports pandas and rerun.
 
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 
 import pandas as pd
@@ -20,7 +21,10 @@ def open_reader(path: str | Path) -> rr.chunk.RrdReader:
     if not path.is_file():
         raise InputError(path, None, "recording not found")
     try:
-        reader = rr.chunk.RrdReader(path)
+        with warnings.catch_warnings():
+            # A run that was cut short leaves no footer; the reader scans the whole file instead.
+            warnings.filterwarnings("ignore", message="RRD file has no footer")
+            reader = rr.chunk.RrdReader(path)
         if not reader.recordings():
             raise InputError(path, None, "not a Rerun recording (no recording store in the file)")
     except InputError:
