@@ -39,22 +39,12 @@ def best_time(run, repeats: int) -> float:
     return min(times)
 
 
-def time_collective(domain, policy, demand, repeats) -> float:
-    """Seconds per episode of the collective sampler at batch ``len(demand)``."""
+def time_per_episode(simulate, domain, policy, demand, repeats, seed=1) -> float:
+    """Seconds per episode of ``simulate`` (sample_episodes or simulate_agents) on ``demand``."""
     state = {"out": None}
 
     def run():
-        ro = sample_episodes(domain, policy, len(demand), np.random.default_rng(1), demand, out=state["out"])
-        state["out"] = ro.counts
-
-    return best_time(run, repeats) / len(demand)
-
-
-def time_agents(domain, policy, demand, repeats) -> float:
-    state = {"out": None}
-
-    def run():
-        ro = simulate_agents(domain, policy, len(demand), np.random.default_rng(2), demand, out=state["out"])
+        ro = simulate(domain, policy, len(demand), np.random.default_rng(seed), demand, out=state["out"])
         state["out"] = ro.counts
 
     return best_time(run, repeats) / len(demand)
@@ -75,8 +65,9 @@ def main() -> None:
     speedup = {}
     for M, agent_eps in ((8000, args.batch), (1_000_000, 1)):
         dom = TaxiDomain(base.with_overrides(fleet_size=M))
-        t_coll = time_collective(dom, policy, demand, args.repeats)
-        t_agent = time_agents(dom, policy, demand[:agent_eps], 1 if M > 10_000 else args.repeats)
+        t_coll = time_per_episode(sample_episodes, dom, policy, demand, args.repeats)
+        t_agent = time_per_episode(simulate_agents, dom, policy, demand[:agent_eps],
+                                   1 if M > 10_000 else args.repeats)
         speedup[M] = t_agent / t_coll
         print(f"{M:>9} {1 / t_coll:>16.2f} {1 / t_agent:>17.2f} {speedup[M]:>8.1f}"
               + ("   (agent-based on 1 episode)" if agent_eps == 1 else ""))
@@ -85,7 +76,7 @@ def main() -> None:
     per_ep = {}
     for M in (100, 10_000, 1_000_000):
         dom = TaxiDomain(base.with_overrides(fleet_size=M))
-        per_ep[M] = time_collective(dom, policy, demand, args.repeats)
+        per_ep[M] = time_per_episode(sample_episodes, dom, policy, demand, args.repeats)
         print(f"{M:>9} {per_ep[M]:>21.4f}")
     print(f"speedup_m8000={speedup[8000]:.2f} speedup_m1e6={speedup[1_000_000]:.1f} "
           f"m_scaling={per_ep[1_000_000] / per_ep[10_000]:.2f}")

@@ -210,9 +210,21 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--cells", default=str(ROOT / "results/thesis81_cells"))
     ap.add_argument("--out", default=str(ROOT / "results/thesis81.md"))
+    ap.add_argument("--policies", nargs="*", default=None,
+                    help="compute only these cells (all settings) and stop, e.g. to warm the cache")
     args = ap.parse_args()
+    import torch
+
+    torch.set_num_threads(1)  # the networks are small; a second thread only contends with the sampler
     cells = Path(args.cells)
     cells.mkdir(parents=True, exist_ok=True)
+    if args.policies:
+        for s in SETTINGS:
+            for p in args.policies:
+                if p in CONVERGENCE and s != "mv1_w0":
+                    continue
+                cell(cells, s, p, args)
+        return
     res: dict = {}
     for s in SETTINGS:
         res[s] = {}

@@ -49,12 +49,13 @@ class Uniform(Policy):
 
 
 class Greedy(Policy):
-    """Send a zone's surplus taxis to the reachable zone with the highest demand per free taxi.
+    """Send a zone's surplus taxis towards reachable zones that lack taxis.
 
-    Taxis look at this period's zone demand ``d_t[z]`` and free taxis ``n_s`` of the zones they
-    may reach. If a neighbour's ratio beats the own zone's, the share of taxis the own zone
-    cannot employ, ``max(0, 1 - d[z] / n[z])``, moves there; the others stay. (Sending every
-    taxi to the best zone would just move the glut.)
+    Taxis look at this period's zone demand ``d_t[z]`` and the free taxis ``n_s`` of the zones
+    they may reach. The share a zone cannot employ, ``max(0, 1 - d[z] / n[z])``, moves; it is
+    split over the valid neighbours in proportion to their shortfall ``max(0, d - n)``, the
+    rest stays. (Sending the surplus to the single best zone moves the glut along: every
+    neighbour of a busy zone would pick the same one.)
     """
 
     name = "greedy"
@@ -62,18 +63,17 @@ class Greedy(Policy):
     def probs(self, domain, obs, n_s, d_t, t):
         Z = domain.n_zones
         dz = domain.zone_demand(d_t).astype(float)  # [B, Z]
-        free = np.maximum(n_s[:, :Z].astype(float), 1.0)
-        ratio = dz / free
-        score = np.where(domain.valid, ratio[:, domain.slot_zone], -np.inf)  # [B, S, A]
-        score[..., 0] = -np.inf
-        best = score.argmax(-1)  # [B, S]
-        own = ratio[:, domain.slot_zone[:, 0]]  # [B, S]
-        gain = np.take_along_axis(score, best[..., None], -1)[..., 0] > own
-        move = np.where(gain, np.clip(1.0 - own, 0.0, 1.0), 0.0)
-        move[:, Z:] = 0.0  # busy taxis cannot move
-        pi = np.zeros(score.shape)
-        np.put_along_axis(pi, best[..., None], move[..., None], axis=-1)
-        pi[..., 0] += 1.0 - move
+        free = n_s[:, :Z].astype(float)
+        short = np.maximum(dz - free, 0.0)  # [B, Z]
+        weight = np.where(domain.valid, short[:, domain.slot_zone], 0.0)  # [B, S, A]
+        weight[..., 0] = 0.0
+        weight[:, Z:] = 0.0  # busy taxis cannot move
+        total = weight.sum(-1, keepdims=True)
+        own_free = np.maximum(free[:, domain.slot_zone[:, 0]], 1.0)  # [B, S]
+        surplus = np.clip(1.0 - dz[:, domain.slot_zone[:, 0]] / own_free, 0.0, 1.0)[..., None]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            pi = np.where(total > 0, surplus * weight / total, 0.0)
+        pi[..., 0] = 1.0 - pi[..., 1:].sum(-1)
         return pi
 
 

@@ -59,10 +59,11 @@ def test_global_critic_follows_the_taxi_structure(write_scenario):
     n_sa = torch.as_tensor(rng.multinomial(n_s, pi), dtype=torch.double)
     dz = torch.full((1, Z), 4.0, dtype=torch.double)
     last = torch.tensor([H - 1])
-    # In the last period only f_reward counts: fare * min(d, nhat) per zone (move costs start at 0).
+    # In the last period only f_reward counts: fare * min(d, nhat) per zone minus the move costs.
     nhat = torch.as_tensor(domain.incoming(n_sa.numpy()[None]))
-    expected = (critic.fare_scale * torch.minimum(dz, nhat)).sum()
-    torch.testing.assert_close(critic(n_sa[None], dz, last)[0], expected)
+    move_cost = domain.period_kpis(n_sa.numpy()[None], np.full((1, Z, Z), 4.0 / Z))["move_cost"][0]
+    expected = (critic.fare_scale * torch.minimum(dz, nhat)).sum() - move_cost
+    torch.testing.assert_close(critic(n_sa[None], dz, last)[0], expected, rtol=1e-6, atol=1e-5)
     # The gradient of a zone with more taxis than passengers has no fare part.
     g = count_gradient(critic, n_sa[None], dz, last)[0]
     full = nhat[0] > dz[0]
@@ -70,8 +71,8 @@ def test_global_critic_follows_the_taxi_structure(write_scenario):
         for j in range(A):
             if domain.valid[i, j]:
                 z = domain.target[i, j]
-                want = 0.0 if full[z] else float(critic.fare_scale)
-                assert float(g[i, j]) == pytest.approx(want)
+                want = (0.0 if full[z] else float(critic.fare_scale)) - domain.move_cost[i, z]
+                assert float(g[i, j]) == pytest.approx(want, abs=1e-6)
     # Earlier periods add (H - 1 - t) times the per-zone value networks.
     with torch.no_grad():
         assert critic(n_sa[None], dz, torch.tensor([0]))[0] > expected + 1.0

@@ -2,7 +2,8 @@
 
 - ``vanilla-ac``: the global critic ``Q_w(n_sa, d)`` trained on global returns, and the plain
   collective policy gradient ``sum_t Q_w(n_sa, d_t) sum_ij n_sa[i,j] grad log pi(j|i,o)``
-  (eq. 4.43 with Q_w for Q^pi): no credit assignment, so it fails with thousands of agents.
+  (eq. 4.43 with Q_w, PopArt-normalised as in B.1, for Q^pi): no credit assignment, so it
+  fails with thousands of agents.
 - ``fa-avg-flow`` (fA+avg-flow): an open-loop policy ``pi(j|i,t)``; the individual values come
   from the average flow (:mod:`.avgflow`) under the expected demand instead of count samples,
   and the actor is fA (eq. 4.47) with the flow ``x_sa`` in place of ``n_sa``.

@@ -11,7 +11,8 @@ Ctrl-C keeps the last finished iteration's checkpoint and metrics and exits 130.
 ``--episodes`` episodes and prints mean ± 95% CI of objective, revenue, served rate and QoS
 penalty per episode.
 
-The CLI (:mod:`cdec_sumo.cli`) calls the four functions at the bottom.
+The CLI (:mod:`cdec_sumo.cli`) calls ``add_train_args``, ``run_train``, ``add_evaluate_args``
+and ``run_evaluate``. Torch and the learners are imported only when a command runs.
 """
 
 from __future__ import annotations

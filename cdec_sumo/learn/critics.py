@@ -19,11 +19,19 @@
   CCAC and vanilla AC use ``dQ_w / dn_sa``). From the incoming taxis
   ``nhat[z] = sum_z' n_sa[z', z]`` it predicts served trips ``min(d, nhat)``, the passenger
   flow with a learnable destination split (soft-max per period), the next counts ``nhat_next``,
-  and ``Q_w = f_reward(nhat) + (H - 1 - t) * sum_z f_value(z, nhat_next)`` with a learnable fare
-  and QoS weight per zone and a learnable move cost per (state, slot) in ``f_reward``. It is
-  trained on the global return ``R_t`` (the sum of local and global rewards).
+  and ``Q_w = f_reward(nhat) + (H - 1 - t) * sum_z f_value(z, nhat_next[z], t)``, with a
+  learnable fare and QoS weight per zone in ``f_reward``. It is trained on the global return
+  ``R_t`` (local plus global rewards). Two departures from B.2.2, both because with thousands
+  of agents the sampled ``n_sa`` hardly leave their mean, so the critic's slopes in ``n_sa`` are
+  only identified where its structure fixes them: each zone's value network sees its own
+  predicted count (and the period), not the whole vector; and ``f_reward`` subtracts the
+  domain's move costs times one learnable scale (a free cost per (state, slot) learned staying
+  as dear as moving). On thesis81 (seed 0) MCAC and CCAC with the whole vector got worse from
+  iteration 20 on (objective 973k -> 930k by iteration 40, below the initial 951k); with these
+  changes they reach 1155k and 1158k by iteration 40 (stay: 1152k).
 
-Imports numpy and torch; the global critic reads the taxi domain's zones and action targets.
+Imports numpy and torch; the global critic reads the taxi domain's zones, slot targets and move
+costs.
 """
 
 from __future__ import annotations
@@ -102,7 +110,9 @@ class FactoredCritic(nn.Module):
         super().__init__()
         self.layout, self.kind = layout, kind
         c0, c1 = layout.counts
-        self.norm = nn.LayerNorm(c1 - c0)
+        # Without its own affine part (the first layer has one), the input does not depend on
+        # w and is computed once per batch for all critic steps (features).
+        self.norm = nn.LayerNorm(c1 - c0, elementwise_affine=False)
         if kind == "per_state":
             # B.2.1: one network f(i, .) per state i; its own-state one-hot would be a constant.
             n_in = (c1 - c0) + (layout.period[1] - layout.period[0])
@@ -113,14 +123,18 @@ class FactoredCritic(nn.Module):
             raise ValueError(f"unknown factored critic kind {kind!r}")
         self.popart = PopArt(popart_beta)
 
-    def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        """The normalised critic ``(f_w - mu) / sigma`` [..., S, A]."""
+    def features(self, obs: torch.Tensor) -> torch.Tensor:
+        """The network input of observations [..., S, D]: layer-normed counts, the period (, state)."""
         c0, c1 = self.layout.counts
         counts = self.norm(obs[..., c0:c1])
         if self.kind == "per_state":
             p0, p1 = self.layout.period
-            return self.net(torch.cat([counts, obs[..., p0:p1]], -1))
-        return self.net(torch.cat([obs[..., :c0], counts, obs[..., c1:]], -1))
+            return torch.cat([counts, obs[..., p0:p1]], -1)
+        return torch.cat([obs[..., :c0], counts, obs[..., c1:]], -1)
+
+    def forward(self, obs: torch.Tensor | None = None, features: torch.Tensor | None = None) -> torch.Tensor:
+        """The normalised critic ``(f_w - mu) / sigma`` [..., S, A] of ``obs`` (or of its features)."""
+        return self.net(self.features(obs) if features is None else features)
 
     def values(self, obs: torch.Tensor) -> torch.Tensor:
         """``f_w(i, j, o)`` in reward units."""
@@ -145,17 +159,22 @@ class TaxiGlobalCritic(nn.Module):
         rows = np.flatnonzero(free.ravel())
         arrive[rows, domain.target.ravel()[rows]] = 1.0
         self.register_buffer("arrive", torch.as_tensor(arrive))
+        # Empty-drive cost of each (state, slot), from the domain's zone-to-zone move costs.
+        cost = np.where(free, domain.move_cost[domain.zone_of_state[:, None], domain.slot_zone], 0.0)
+        self.register_buffer("slot_cost", torch.as_tensor(cost, dtype=torch.float32))
         # Scales set from the first batch (calibrate), so that all parameters start at O(1).
         self.register_buffer("fare_scale", torch.ones(()))
         self.register_buffer("value_scale", torch.ones(()))
         self.log_fare = nn.Parameter(torch.zeros(Z))  # pbar_z = fare_scale * exp(log_fare)
         self.qos = nn.Parameter(torch.zeros(Z))  # w_z / fare_scale
-        self.move = nn.Parameter(torch.zeros(S, A))  # move cost per agent / fare_scale
+        self.log_move = nn.Parameter(torch.zeros(()))  # move costs = exp(log_move) * slot_cost
         self.trans = nn.Parameter(torch.zeros(H, Z, Z))  # w_t^trans logits (soft-max over z')
-        # f_value(z, nhat_next, t): one network per zone; all zones read the same input, so the
-        # first layers of all Z networks are one Linear with Z * h outputs.
-        self.value_in = nn.Linear(Z + H, Z * hidden[0])
-        self.value = state_mlp(Z, hidden[0], hidden[1:], 1)
+        # f_value(z, nhat_next[z], t): one network per zone on its own predicted count and the
+        # period; the first layer is a weight on the count plus a per-(period, zone) offset.
+        h0, bound = hidden[0], 1.0 / math.sqrt(1 + H)  # as nn.Linear on [count, one-hot period]
+        self.value_count = nn.Parameter(torch.empty(Z, h0).uniform_(-bound, bound))
+        self.value_period = nn.Parameter(torch.empty(H, Z, h0).uniform_(-bound, bound))
+        self.value = state_mlp(Z, h0, hidden[1:], 1)
         with torch.no_grad():
             self.value[-1].weight.mul_(0.1)
             self.value[-1].bias.fill_(1.0)  # start at the mean reward per zone and period
@@ -183,10 +202,9 @@ class TaxiGlobalCritic(nn.Module):
         fare = self.fare_scale * self.log_fare.exp()
         reward = (fare * served).sum(-1) \
             + self.fare_scale * (self.qos * torch.clamp(nhat - self.alpha * dz, max=0.0)).sum(-1) \
-            - self.fare_scale * (self.move * n_sa).sum((-2, -1))  # f_reward
-        period = nn.functional.one_hot(t, self.H).to(n_sa.dtype)
-        x = torch.cat([nhat_next / self.M, period], -1)  # [..., Z + H]
-        hidden = torch.relu(self.value_in(x)).unflatten(-1, (self.Z, -1))  # [..., Z, h]
+            - self.log_move.exp() * (self.slot_cost * n_sa).sum((-2, -1))  # f_reward
+        share = nhat_next * (self.Z / self.M)  # 1 = a uniform share of the fleet
+        hidden = torch.relu(share.unsqueeze(-1) * self.value_count + self.value_period[t])  # [..., Z, h]
         per_zone = self.value(hidden)[..., 0]
         remaining = (self.H - 1 - t).to(n_sa.dtype)
         return reward + remaining * self.value_scale * per_zone.sum(-1)  # + f_value

@@ -11,6 +11,8 @@ actors, with ``f`` the PopArt-normalised critic and ``b(i) = sum_j' pi(j'|i,o) f
 
 Algorithms: ``fafc`` = fA + fC, ``fafc-0`` = fA + fC with the open-loop policy ``pi(j|i,t)``,
 ``ac`` = A + C, ``afc`` = A + fC, ``fac`` = fA + C, ``ga`` = gA + fC, ``ra`` = rA + fC.
+All learn from the local rewards only: a global reward such as the QoS penalty is part of the
+reported objective but not of their critics (the chapter 6 algorithms learn from it).
 """
 
 from __future__ import annotations
@@ -29,7 +31,7 @@ class FactoredActorCritic(Learner):
         logp = self.policy(batch.obs, batch.t)  # log pi(j | i, o), [B, H, S, A]
         pi = logp.exp()
         with torch.no_grad():
-            f = self.critic(batch.obs)  # f_w rescaled by PopArt: advantages in units of sigma
+            f = self.f_w(batch)  # f_w rescaled by PopArt: advantages in units of sigma
             adv = f - (pi * f).sum(-1, keepdim=True)  # f_w - b(i, n_s, d) (eq. 4.47)
         n_sa, n_s = batch.n_sa, batch.n_s.unsqueeze(-1)
         if self.actor == "fA":

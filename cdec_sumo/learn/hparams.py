@@ -5,9 +5,10 @@ norm on count inputs, adaptively rescaled targets), except the learning rates: B
 from {1e-5, 1e-4, 1e-3} for long runs; for the wall-clock budgets here (minutes), 3e-3 with 8
 critic steps per sample reaches the same plateau on ``scenarios/tiny`` in about half the
 iterations (fAfC after 100 iterations: 2143 vs 1955 at 1e-3 and 4 steps; MCAC and CCAC
-likewise), and stays there (300 iterations, 2 seeds).
+likewise), and stays there (300 iterations, 2 seeds). On thesis81, fAfC at 3e-3 scores 1125k
+after 40 iterations (1e-3: 977k) and 1180k over iterations 91-100 (1e-3: 1144k; stay 1152k).
 They are overridden, in this order, by the scenario's ``[learning]`` table and by CLI flags
-(:func:`resolve`). Imports the standard library only.
+(:func:`resolve`). Imports the standard library and :mod:`cdec_sumo.errors` only (no torch).
 """
 
 from __future__ import annotations
@@ -34,7 +35,8 @@ class HyperParams:
     critic_hidden: tuple[int, ...] = (18, 18)
     """Hidden layer sizes of each critic network (B.2.1: like the policy network)."""
     critic_kind: str = "per_state"
-    """Factored critic f_w: "per_state" (one network per state, B.2.1) or "shared" (one network)."""
+    """Factored critic f_w: "per_state" (one network per state, B.2.1; fits better, see
+    :mod:`.critics`) or "shared" (one network with a state embedding)."""
     critic_steps: int = 8
     """Critic gradient steps per iteration, all on the iteration's count sample."""
     actor_steps: int = 1

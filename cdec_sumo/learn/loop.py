@@ -18,7 +18,8 @@ or ``None`` (the average-flow baselines, whose values come from the flow). An al
 Targets and advantages are rescaled adaptively (PopArt, appendix B.1); sums over agents are
 divided by ``B * M`` so that a loss is per agent and episode.
 
-Nothing here knows taxis; imports numpy, torch and the core's sampler.
+Imports numpy, torch and the core's sampler; it knows taxis only through the global critic
+of :mod:`.critics` (the thesis's B.2.2 design is taxi-specific).
 """
 
 from __future__ import annotations
@@ -57,6 +58,7 @@ class Batch:
         self.t = torch.arange(H).expand(B, H)
         self.n_s = torch.from_numpy(c.n_s[:, :H].astype(np.float32))
         self.n_sa = torch.from_numpy(c.n_sa.astype(np.float32))
+        self.critic_features: torch.Tensor | None = None  # set by the first factored-critic call
 
     @cached_property
     def q_individual(self) -> torch.Tensor:
@@ -189,11 +191,17 @@ class Learner:
         if self.critic_update == "Q":
             q = self.critic(batch.n_sa, batch.zone_demand, batch.t)
             return (((q - batch.returns_total) / self.critic.popart.sigma) ** 2).mean()
-        f = self.critic(batch.obs)  # normalised f_w [B, H, S, A]
+        f = self.f_w(batch)  # normalised f_w [B, H, S, A]
         q = self.critic.popart.normalise(batch.q_individual)
         if self.critic_update == "fC":
             return (batch.n_sa * (f - q) ** 2).sum() / batch.n_sa.sum()  # eq. 5.35
         return (((batch.n_sa * (f - q)).sum((-2, -1)) / batch.M) ** 2).mean()  # Alg. 3 line 7
+
+    def f_w(self, batch: Batch) -> torch.Tensor:
+        """The factored critic on the batch, normalised by PopArt: [B, H, S, A]."""
+        if batch.critic_features is None:
+            batch.critic_features = self.critic.features(batch.obs)
+        return self.critic(features=batch.critic_features)
 
     def value_scale(self) -> torch.Tensor:
         """sigma of one agent's return: advantages are divided by it (B.1)."""
