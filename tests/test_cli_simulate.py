@@ -29,7 +29,7 @@ def test_simulate_writes_counts_and_kpis_that_agree(tmp_path, capsys):
                         "next_zone": sas["next_zone"].map(s_idx), "count": sas["count"]})
     table = from_long(idx, 5, scen.horizon, dom.n_states, dom.n_actions)
     table.validate(scen.fleet_size, dom.valid)
-    cost = (table.n_sa * dom._slot_cost).sum((2, 3)).ravel()
+    cost = (table.n_sa * dom.slot_cost).sum((2, 3)).ravel()
     np.testing.assert_allclose(kpis.sort_values(["episode", "period"])["move_cost"].to_numpy(), cost)
     s = pd.read_parquet(out / "counts_s.parquet")
     assert (s.groupby(["episode", "period"])["count"].sum() == scen.fleet_size).all()

@@ -87,3 +87,16 @@ def test_evaluate_prints_confidence_intervals_for_heuristics_and_checkpoints(sce
                  "--no-progress"]) == 0
     assert "objective" in capsys.readouterr().out
     assert main(["evaluate", scenario, "--policy", str(tmp_path / "missing.pt"), "--no-progress"]) == 2
+
+
+def test_cli_lists_every_algorithm_without_importing_torch():
+    import subprocess
+    import sys
+
+    from cdec_sumo.learn.algorithms import ALGORITHMS
+    from cdec_sumo.learn.commands import ALGORITHM_NAMES
+
+    assert tuple(ALGORITHMS) == ALGORITHM_NAMES
+    code = "import sys, cdec_sumo.cli as c; c.build_parser(); print('torch' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "False"

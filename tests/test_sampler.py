@@ -73,7 +73,7 @@ def test_sampler_matches_agent_based_in_distribution(busy, policy):
     # Short periods make trips last several periods, so C = 2 really uses the busy states.
     domain = _tiny(max_busy_periods=busy, period_s=240.0) if busy else _tiny()
     if busy:
-        assert domain.scenario.max_busy_periods == 2 and domain._busy_next.max() == 2
+        assert domain.scenario.max_busy_periods == 2 and domain.busy_next.max() == 2
     pvals = _agreement_pvalues(domain, policy, episodes=600, seed=11)
     # Bonferroni over all comparisons at a family-wise level of 0.1%.
     assert pvals.min() > 1e-3 / len(pvals), f"min p = {pvals.min():.2g} over {len(pvals)} tests"

@@ -192,3 +192,18 @@ def test_state_names_match_the_bridge():
     from cdec_sumo.sumo import fleet
 
     assert tuple(fleet.STATE_NAMES) == STATE_NAMES
+
+
+def test_evaluate_recording_holds_the_evaluated_episodes(tmp_path, capsys):
+    """``evaluate --rerun`` logs the same episodes a ``simulate`` with that seed samples."""
+    rrd = tmp_path / "eval.rrd"
+    assert main(["evaluate", "--policy", "greedy", "--episodes", "2", "--batch", "2", "--seed", "6",
+                 "--no-progress", "--rerun", str(rrd)]) == 0
+    assert set(MODEL_ENTITIES) <= entity_paths(rrd)
+    assert main(["simulate", "--policy", "greedy", "--episodes", "2", "--batch", "2", "--seed", "6",
+                 "--out", str(tmp_path / "sim")]) == 0
+    scen = load_scenario("builtin:tiny")
+    dom = TaxiDomain(scen)
+    logged = np.stack(recorded(rrd, "model/zones/free")["value"].to_numpy()).reshape(2, scen.horizon, -1)
+    want = free_per_zone(pd.read_parquet(tmp_path / "sim" / "counts_s.parquet"), dom, 2, scen.horizon)
+    np.testing.assert_array_equal(logged, want)

@@ -54,14 +54,14 @@ class TaxiDomain(Domain):
         free_valid[Z:] = False
         self._free_valid = free_valid
         self._arrive_zone = self.slot_zone[:Z].ravel()  # [Z * A]; invalid slots hold no taxis
-        self._busy_next = busy_periods(scen)  # [Z, Z] extra busy periods of a trip
+        self.busy_next = busy_periods(scen)  # [Z, Z] extra busy periods of a trip
         # Transition group of each (state, slot): the target zone, or "still busy" for busy states.
         self._group = self.slot_zone.copy()
         self._group[Z:, :] = np.arange(Z, S)[:, None]
         self.fare = scen.fare
         self.move_cost = scen.move_cost
         # cost[i, j] of each (state, slot): the empty drive of a free taxi.
-        self._slot_cost = np.where(free_valid, scen.move_cost[self.zone_of_state[:, None], self.slot_zone], 0.0)
+        self.slot_cost = np.where(free_valid, scen.move_cost[self.zone_of_state[:, None], self.slot_zone], 0.0)
 
         self.state_labels = [
             scen.zone_ids[z] if c == 0 else f"{scen.zone_ids[z]}+{c}"
@@ -148,7 +148,7 @@ class TaxiDomain(Domain):
         # land[b, z', s']: where a free taxi that drove to z' is at the next period.
         # Groups: Z "drove to z'" groups, then one per busy state.
         free = np.zeros((B, Z, S))
-        dest_state = self._busy_next * Z + np.arange(Z)[None, :]  # [Z, Z] state after trip z'->z''
+        dest_state = self.busy_next * Z + np.arange(Z)[None, :]  # [Z, Z] state after trip z'->z''
         # Distinct z'' give distinct states, so a plain scatter (no accumulation) is exact.
         flat = (np.arange(Z)[:, None] * S + dest_state).ravel()
         free.reshape(B, -1)[:, flat] = (p_pick[..., None] * q).reshape(B, -1)
@@ -167,7 +167,7 @@ class TaxiDomain(Domain):
         """eq. A.4: ``-cost[z, z'] + min(d[z']/nhat[z'], 1) * mean fare of z'`` per free (z, slot)."""
         _, _, p_pick, _ = self._pickup(n_sa, d_t)
         gain = (p_pick * self.mean_fare(d_t))[:, self.slot_zone]
-        return np.where(self._free_valid, gain, 0.0) - self._slot_cost
+        return np.where(self._free_valid, gain, 0.0) - self.slot_cost
 
     def global_reward(self, n_sa: np.ndarray, d_t: np.ndarray, t: int) -> np.ndarray:
         """eq. A.6: ``sum_z w_z min(0, nhat[z] - alpha d[z])`` over the QoS zones."""
@@ -184,7 +184,7 @@ class TaxiDomain(Domain):
         dz, nhat, p_pick, _ = self._pickup(n_sa, d_t)
         served_z = np.minimum(dz, nhat)  # = nhat * min(d/nhat, 1), the expected pickups
         revenue = (served_z * self.mean_fare(d_t)).sum(-1)
-        move_cost = (n_sa * self._slot_cost).sum((1, 2))
+        move_cost = (n_sa * self.slot_cost).sum((1, 2))
         qos = -self.global_reward(n_sa, d_t, 0)
         requests = dz.sum(-1)
         return {

@@ -29,6 +29,10 @@ import pandas as pd
 from ..errors import InputError
 
 DEFAULT_ITERS = 100
+# The names of .algorithms.ALGORITHMS, repeated so that building the CLI does not import torch
+# (a test keeps the two equal).
+ALGORITHM_NAMES = ("fafc", "fafc-0", "ac", "afc", "fac", "ga", "ra", "mcac", "ccac", "vanilla-ac",
+                   "fa-avg-flow", "smfu")
 SCENARIO_HELP = "scenario .toml, directory with scenario.toml, or builtin:NAME (default: builtin:tiny)"
 SUMMARY_KPIS = ("objective", "revenue", "served_rate", "qos_penalty", "move_cost", "served", "unserved")
 
@@ -38,11 +42,9 @@ SUMMARY_KPIS = ("objective", "revenue", "served_rate", "qos_penalty", "move_cost
 def add_train_args(p: argparse.ArgumentParser) -> None:
     from ..cli import DEFAULT_SCENARIO, add_scenario_overrides
 
-    from .algorithms import ALGORITHMS
-
     p.add_argument("scenario", nargs="?", default=DEFAULT_SCENARIO,
                    help=SCENARIO_HELP)
-    p.add_argument("--algo", required=True, help=f"algorithm: {', '.join(ALGORITHMS)}")
+    p.add_argument("--algo", required=True, help=f"algorithm: {', '.join(ALGORITHM_NAMES)}")
     p.add_argument("--iters", type=int, default=None,
                    help=f"train until this iteration (default {DEFAULT_ITERS} unless --minutes is given)")
     p.add_argument("--minutes", type=float, default=None, help="wall-clock training budget in minutes")
@@ -222,12 +224,16 @@ def add_evaluate_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--batch", type=int, default=48, help="episodes sampled together (default 48)")
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--rerun", default=None, metavar="PATH.rrd", help="also write a Rerun recording")
     add_scenario_overrides(p)
 
 
 def evaluate_policy(domain, policy, episodes: int, seed: int, batch: int = 48,
-                    progress: bool = False) -> pd.DataFrame:
-    """Per-episode KPI totals of ``episodes`` sampled episodes (columns: the period KPIs, served_rate)."""
+                    progress: bool = False, on_batch=None) -> pd.DataFrame:
+    """Per-episode KPI totals of ``episodes`` sampled episodes (columns: the period KPIs, served_rate).
+
+    ``on_batch(rollout, episode_offset)`` sees every batch before its tables are reused.
+    """
     from tqdm import tqdm
 
     from ..sampler import sample_episodes
@@ -242,6 +248,8 @@ def evaluate_policy(domain, policy, episodes: int, seed: int, batch: int = 48,
             ro = sample_episodes(domain, policy, b, rng, out=table if b == batch else None)
             table = ro.counts
             frames.append(kpi_table(domain, ro, done))
+            if on_batch is not None:
+                on_batch(ro, done)
             done += b
             bar.update(b)
     per_ep = pd.concat(frames, ignore_index=True).groupby("episode")[list(KPI_COLUMNS)].sum()
@@ -261,7 +269,17 @@ def run_evaluate(args) -> int:
     scen, seed = load_with_overrides(args)
     domain = TaxiDomain(scen)
     policy = make_policy(args.policy, scen, domain)
-    per_ep = evaluate_policy(domain, policy, args.episodes, seed, args.batch, progress=not args.no_progress)
+    recorder = None
+    if args.rerun:
+        from ..viz.record import ModelRecorder
+
+        recorder = ModelRecorder(args.rerun, scen, domain, application="evaluate")
+    try:
+        per_ep = evaluate_policy(domain, policy, args.episodes, seed, args.batch, progress=not args.no_progress,
+                                 on_batch=recorder.log_rollout if recorder else None)
+    finally:
+        if recorder is not None:
+            recorder.close()
     print(f"{scen.name}: policy {args.policy}, {args.episodes} episodes of {scen.horizon} periods, "
           f"{scen.fleet_size} taxis, MaxVar {scen.max_var:g}, QoS weight {scen.qos_weight:g}, seed {seed}")
     print(format_ci(per_ep))

@@ -160,8 +160,7 @@ class TaxiGlobalCritic(nn.Module):
         arrive[rows, domain.target.ravel()[rows]] = 1.0
         self.register_buffer("arrive", torch.as_tensor(arrive))
         # Empty-drive cost of each (state, slot), from the domain's zone-to-zone move costs.
-        cost = np.where(free, domain.move_cost[domain.zone_of_state[:, None], domain.slot_zone], 0.0)
-        self.register_buffer("slot_cost", torch.as_tensor(cost, dtype=torch.float32))
+        self.register_buffer("slot_cost", torch.as_tensor(domain.slot_cost, dtype=torch.float32))
         # Scales set from the first batch (calibrate), so that all parameters start at O(1).
         self.register_buffer("fare_scale", torch.ones(()))
         self.register_buffer("value_scale", torch.ones(()))
