@@ -205,14 +205,30 @@ def _net_label(net: sumolib.net.Net) -> str:
 # ---------------------------------------------------------------------------------------------
 
 
+_NET_CACHE: dict[tuple, sumolib.net.Net] = {}
+
+
 def load_net(net_path: str | os.PathLike) -> sumolib.net.Net:
     """Read a SUMO ``.net.xml`` (or ``.net.xml.gz``) without internal edges.
 
-    Raises :class:`InputError` (one line) for a missing, unparsable or edge-less file.
+    The bridge, the zone checks and the Rerun map all need the network of one run; a parsed
+    network is kept (per path, size and modification time) so it is read once. Callers treat
+    it as read-only. Raises :class:`InputError` (one line) for a missing, unparsable or
+    edge-less file.
     """
     path = Path(net_path)
     if not path.is_file():
         raise InputError(path, None, "network file not found")
+    stat = path.stat()
+    key = (str(path.resolve()), stat.st_size, stat.st_mtime_ns)
+    if key not in _NET_CACHE:
+        if len(_NET_CACHE) >= 4:
+            _NET_CACHE.pop(next(iter(_NET_CACHE)))
+        _NET_CACHE[key] = _read_net(path)
+    return _NET_CACHE[key]
+
+
+def _read_net(path: Path) -> sumolib.net.Net:
     try:
         net = sumolib.net.readNet(str(path), withInternal=False)
     # sumolib parses with xml.sax (or lxml if installed, whose errors derive from SyntaxError)
