@@ -153,7 +153,8 @@ def claims(res: dict) -> list[tuple[str, bool, str]]:
                     worst > best_avg, f"min(fAfC, fAfC-0) {worst:.4g} vs max(avg-flow) {best_avg:.4g}"))
     gap = {s: (min(obj(s, "fafc"), obj(s, "fafc-0")) - max(obj(s, "smfu"), obj(s, "fa-avg-flow")))
            / abs(max(obj(s, "smfu"), obj(s, "fa-avg-flow"))) for s in ("mv1_w0", "mv10_w0")}
-    out.append(("the gap to the average-flow methods grows with MaxVar", gap["mv10_w0"] > gap["mv1_w0"],
+    out.append(("fAfC's lead over the average-flow methods grows with MaxVar",
+                gap["mv10_w0"] > max(gap["mv1_w0"], 0.0),
                 f"relative gap {gap['mv1_w0']:+.1%} at MaxVar 1, {gap['mv10_w0']:+.1%} at MaxVar 10"))
     out.append(("closed-loop fAfC beats open-loop fAfC-0 at MaxVar 10",
                 obj("mv10_w0", "fafc") > obj("mv10_w0", "fafc-0"),
@@ -177,7 +178,7 @@ def claims(res: dict) -> list[tuple[str, bool, str]]:
         drop = 1 - s1["qos_shortfall"] / max(s0["qos_shortfall"], 1e-9)
         profit = s1["profit"] / s0["profit"]
         out.append((f"{LABEL[a]}: w 0 -> 1 cuts the QoS shortfall (>= 15%, thesis ~32%) at equal profit (>= 95%)",
-                    drop >= 0.15 and profit >= 0.95, f"shortfall -{drop:.0%}, profit x{profit:.3f}"))
+                    drop >= 0.15 and profit >= 0.95, f"shortfall {-drop:+.0%}, profit x{profit:.3f}"))
     return out
 
 
@@ -211,7 +212,9 @@ def main() -> None:
     ap.add_argument("--cells", default=str(ROOT / "results/thesis81_cells"))
     ap.add_argument("--out", default=str(ROOT / "results/thesis81.md"))
     ap.add_argument("--policies", nargs="*", default=None,
-                    help="compute only these cells (all settings) and stop, e.g. to warm the cache")
+                    help="compute only these cells and stop, e.g. to warm the cache from a second process")
+    ap.add_argument("--settings", nargs="*", default=None, choices=list(SETTINGS),
+                    help="with --policies: only these settings")
     args = ap.parse_args()
     import torch
 
@@ -219,7 +222,7 @@ def main() -> None:
     cells = Path(args.cells)
     cells.mkdir(parents=True, exist_ok=True)
     if args.policies:
-        for s in SETTINGS:
+        for s in args.settings or SETTINGS:
             for p in args.policies:
                 if p in CONVERGENCE and s != "mv1_w0":
                     continue
