@@ -19,9 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -30,6 +28,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from cdec_sumo.counts import write_text  # noqa: E402
 from cdec_sumo.domains.taxi import TaxiDomain  # noqa: E402
 from cdec_sumo.registry import make_policy  # noqa: E402
 from cdec_sumo.sampler import sample_episodes  # noqa: E402
@@ -47,14 +46,6 @@ CONVERGENCE = ["ga", "ra", "fac"]  # only in mv1_w0
 LABEL = {"stay": "stay", "greedy": "greedy", "plus-one": "plus-one", "min-cost-flow": "min-cost-flow",
          "oaa": "OAA", "smfu": "SMFU", "fa-avg-flow": "fA+avg-flow", "fafc-0": "fAfC-0", "fafc": "fAfC",
          "ac": "AC", "mcac": "MCAC", "ccac": "CCAC", "ga": "gA", "ra": "rA", "fac": "fAC"}
-
-
-def write_atomic(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    with os.fdopen(fd, "w") as fh:
-        fh.write(text)
-    os.replace(tmp, path)
 
 
 def evaluate(domain, policy, episodes: int, seed: int, batch: int = 48) -> dict:
@@ -122,7 +113,7 @@ def cell(cells: Path, setting: str, policy: str, args) -> dict:
         episodes = args.episodes
     result.update(evaluate(domain, pol, episodes, args.seed + 1000))
     result["eval_wall_s"] = time.perf_counter() - t0 - result["train_wall_s"]
-    write_atomic(path, json.dumps(result))
+    write_text(path, json.dumps(result))
     print(f"[{setting}] {LABEL[policy]:<14} objective {result['objective']:.4g} ± {result['objective_ci95']:.2g}",
           flush=True)
     return result
@@ -240,7 +231,7 @@ def main() -> None:
     to95 = minutes_to_fraction(res["mv1_w0"]["fafc"].get("curve", []))
     last = f"thesis_claims_held={held}/{len(claim_rows)} mcac_vs_oaa={ratio:.3f} fafc_minutes_to_95={to95:.2f}"
     text = render(res, claim_rows, last, args.minutes)
-    write_atomic(Path(args.out), text)
+    write_text(Path(args.out), text)
     print(text)
 
 

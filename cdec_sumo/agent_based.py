@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .counts import COUNT_DTYPE, CountTable  # noqa: F401
+from .counts import COUNT_DTYPE, CountTable
 from .domain import Domain
 from .sampler import Rollout, reuse_table, draw_rows as _draw, row_cdf as _cdf
 

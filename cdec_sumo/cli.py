@@ -54,7 +54,8 @@ def load_with_overrides(args):
 def _simulate(args) -> int:
     from .domains.taxi import TaxiDomain
     from .registry import make_policy
-    from .simulate import format_summary, run_simulation, summarise, write_json
+    from .counts import write_json
+    from .simulate import format_summary, run_simulation, summarise
 
     if args.episodes <= 0:
         raise InputError("--episodes", None, f"must be positive (got {args.episodes})")
@@ -75,8 +76,8 @@ def _simulate(args) -> int:
         if recorder is not None:
             recorder.close()
     summary = summarise(result.kpis)
-    write_json({"scenario": scen.name, "policy": args.policy, "seed": seed, "episodes": args.episodes,
-                "summary": summary.to_dict(orient="index")}, out / "summary.json")
+    write_json(out / "summary.json", {"scenario": scen.name, "policy": args.policy, "seed": seed,
+                                      "episodes": args.episodes, "summary": summary.to_dict(orient="index")})
     print(f"{scen.name}: policy {args.policy}, {args.episodes} episodes of {scen.horizon} periods, "
           f"{scen.fleet_size} taxis, seed {seed}")
     print(format_summary(summary))

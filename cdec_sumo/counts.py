@@ -14,6 +14,7 @@ SUMO bridge write the same tables.
 
 from __future__ import annotations
 
+import json
 import os
 import tempfile
 from dataclasses import dataclass
@@ -137,6 +138,26 @@ def write_table(df: pd.DataFrame, path: str | os.PathLike) -> Path:
         if os.path.exists(tmp):
             os.unlink(tmp)
     return path
+
+
+def write_text(path: str | os.PathLike, text: str) -> Path:
+    """Write a text file atomically (tmp file + ``os.replace``)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as fh:
+            fh.write(text)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return path
+
+
+def write_json(path: str | os.PathLike, obj) -> Path:
+    """Write JSON atomically; numpy scalars are written as floats."""
+    return write_text(path, json.dumps(obj, indent=2, default=float))
 
 
 def from_long(df: pd.DataFrame, batch: int, horizon: int, n_states: int, n_actions: int) -> CountTable:

@@ -9,9 +9,6 @@ finished batch is written at once (atomically), so Ctrl-C keeps what is done.
 
 from __future__ import annotations
 
-import json
-import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -55,13 +52,6 @@ def format_summary(summary: pd.DataFrame) -> str:
         ci = "" if np.isnan(row["ci95"]) else f"{row['ci95']:.4g}"
         lines.append(f"{name:<20}{row['mean']:>14.6g}{ci:>14}")
     return "\n".join(lines)
-
-
-def write_json(obj, path: Path) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    with os.fdopen(fd, "w") as fh:
-        json.dump(obj, fh, indent=2, default=float)
-    os.replace(tmp, path)
 
 
 @dataclass

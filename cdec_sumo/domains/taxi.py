@@ -125,7 +125,7 @@ class TaxiDomain(Domain):
 
     def observation(self, n_s: np.ndarray, d_t: np.ndarray, t: int) -> np.ndarray:
         """Own zone (one-hot), busy level, free taxis and demand of each slot's zone / M, period."""
-        B, Z, S, A, M = n_s.shape[0], self.n_zones, self.n_states, self.n_actions, self.fleet_size
+        B, Z, S, M = n_s.shape[0], self.n_zones, self.n_states, self.fleet_size
         parts = [np.broadcast_to(np.eye(Z)[self.zone_of_state], (B, S, Z))]
         if self.max_busy:
             parts.append(np.broadcast_to(np.eye(self.max_busy + 1)[self.busy_of_state], (B, S, self.max_busy + 1)))

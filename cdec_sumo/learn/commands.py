@@ -18,7 +18,6 @@ and ``run_evaluate``. Torch and the learners are imported only when a command ru
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import tempfile
 from pathlib import Path
@@ -26,6 +25,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from ..counts import write_json
 from ..errors import InputError
 
 DEFAULT_ITERS = 100
@@ -121,7 +121,7 @@ def run_train(args) -> int:
         history, wall = [], 0.0
     iters = args.iters if args.iters is not None or args.minutes is not None else DEFAULT_ITERS
     out.mkdir(parents=True, exist_ok=True)
-    _write_json(out / "run.json", {"algo": algo, "scenario": scen.name, "source": scen.source, "seed": seed,
+    write_json(out / "run.json", {"algo": algo, "scenario": scen.name, "source": scen.source, "seed": seed,
                                    "max_var": scen.max_var, "qos_weight": scen.qos_weight,
                                    "fleet_size": scen.fleet_size, "hparams": learner.hp.to_dict()})
 
@@ -202,13 +202,6 @@ def plot_learning_curve(history: list[dict], path: Path, title: str) -> None:
         plt.close(fig)
         if os.path.exists(tmp):
             os.unlink(tmp)
-
-
-def _write_json(path: Path, obj) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    with os.fdopen(fd, "w") as fh:
-        json.dump(obj, fh, indent=2)
-    os.replace(tmp, path)
 
 
 # --------------------------------------------------------------------------- evaluate

@@ -24,10 +24,7 @@ policy brings its own).
 
 from __future__ import annotations
 
-import json
 import math
-import os
-import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -35,7 +32,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from ..counts import CountTable, write_table
+from ..counts import CountTable, write_json, write_table
 from ..domains.taxi import TaxiDomain
 from ..sampler import Rollout, sample_episodes
 from .bridge import Bridge, BridgeResult, Observer, finalise
@@ -133,7 +130,7 @@ def run_in_sumo(setup: Setup, policy_spec: str | None, out_dir: str | Path, *, n
     outcome = SumoOutcome(name, result, out, time.perf_counter() - t0)
     if write:
         _write_outputs(out, dom, result.counts, result.kpis, result.trips)
-        _write_json(out / "summary.json", {
+        write_json(out / "summary.json", {
             "scenario": setup.scenario.name, "policy": name, "seed": setup.seed, "status": result.status,
             "message": result.message, "periods_done": result.periods_done, "teleports": result.teleports,
             "totals": outcome.totals(), "sim_s": result.sim_s, "wall_s": outcome.wall_s,
@@ -147,13 +144,6 @@ def _write_outputs(out: Path, domain, counts: CountTable, kpis: pd.DataFrame, tr
         write_table(counts.to_long(level, domain.state_labels, domain.action_labels), out / f"counts_{level}.parquet")
     write_table(kpis, out / "kpis.parquet")
     write_table(trips, out / "trips.parquet")
-
-
-def _write_json(path: Path, obj) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    with os.fdopen(fd, "w") as fh:
-        json.dump(obj, fh, indent=2, default=float)
-    os.replace(tmp, path)
 
 
 # ---------------------------------------------------------------------- the model side
@@ -180,7 +170,7 @@ def compare(setup: Setup, outcome: SumoOutcome, rollout: Rollout) -> pd.DataFram
     dom = setup.domain
     res = outcome.result
     h = res.periods_done
-    Z, M = dom.n_zones, dom.fleet_size
+    M = dom.fleet_size
     served_m = np.zeros(h)
     revenue_m = np.zeros(h)
     for t in range(h):
