@@ -4,11 +4,13 @@ Settings: MaxVar 1 and 10 with the local reward (w = 0), and MaxVar 1 with the Q
 (w = 1; its w = 0 counterpart is the first setting). In each, the non-learned policies (stay,
 greedy, plus-one, min-cost-flow, OAA) are evaluated and every learner (SMFU, fA+avg-flow,
 fAfC-0, fAfC, AC, MCAC, CCAC; plus gA, rA and fAC for the convergence claim) trains for the
-same wall-clock budget, then is evaluated on the same episodes. Each finished cell is a JSON
+same wall-clock budget (``--clock cpu``: CPU budget, the fair measure while other jobs share
+the machine), then is evaluated on the same episodes; learners of local rewards only reuse their
+w = 0 policy in the w = 1 setting (w is not in their rewards). Each finished cell is a JSON
 file (and a checkpoint) under ``--cells``; a rerun skips finished cells, so the table can run
 in the background and resume after an interruption (an interrupted cell restarts).
 
-    python benchmarks/thesis_table.py [--minutes 10] [--episodes 96] [--cells results/thesis81_cells]
+    python benchmarks/thesis_table.py [--minutes 10] [--clock wall|cpu] [--episodes 96] [--cells results/thesis81_cells]
 
 Prints the table and one line per qualitative thesis result (SPEC §3, end) saying whether it
 holds here; the last line, also the last line of the file, is
@@ -43,6 +45,9 @@ SETTINGS = {  # name: (MaxVar, QoS weight w)
 FIXED = ["stay", "greedy", "plus-one", "min-cost-flow", "oaa"]
 LEARNERS = ["smfu", "fa-avg-flow", "fafc-0", "fafc", "ac", "mcac", "ccac"]
 CONVERGENCE = ["ga", "ra", "fac"]  # only in mv1_w0
+# Learners of local rewards only: the QoS weight w is not part of what they learn from, so their
+# w = 1 cells evaluate the MaxVar-1 policy trained at w = 0 (same scenario otherwise).
+LOCAL = ["smfu", "fa-avg-flow", "fafc-0", "fafc", "ac"]
 LABEL = {"stay": "stay", "greedy": "greedy", "plus-one": "plus-one", "min-cost-flow": "min-cost-flow",
          "oaa": "OAA", "smfu": "SMFU", "fa-avg-flow": "fA+avg-flow", "fafc-0": "fAfC-0", "fafc": "fAfC",
          "ac": "AC", "mcac": "MCAC", "ccac": "CCAC", "ga": "gA", "ra": "rA", "fac": "fAC"}
@@ -76,7 +81,7 @@ def evaluate(domain, policy, episodes: int, seed: int, batch: int = 48) -> dict:
     return out
 
 
-def train(name: str, domain, scen, minutes: float, seed: int, ckpt: Path) -> tuple:
+def train(name: str, domain, scen, minutes: float, seed: int, ckpt: Path, clock: str = "wall") -> tuple:
     from cdec_sumo.learn.algorithms import make_learner
     from cdec_sumo.learn.checkpoint import save_checkpoint
     from cdec_sumo.learn.hparams import from_scenario
@@ -85,8 +90,8 @@ def train(name: str, domain, scen, minutes: float, seed: int, ckpt: Path) -> tup
     learner = make_learner(name, domain, from_scenario(scen), seed)
     curve = []
     start = time.perf_counter()
-    for m in run(learner, minutes=minutes):
-        curve.append((m["wall_s"], m["objective"]))
+    for m in run(learner, minutes=minutes, clock=clock):
+        curve.append((m["cpu_s"] if clock == "cpu" else m["wall_s"], m["objective"]))
     wall = time.perf_counter() - start
     save_checkpoint(ckpt, learner, scen)
     return learner.as_policy(), curve, wall, learner.iteration
@@ -105,11 +110,17 @@ def cell(cells: Path, setting: str, policy: str, args) -> dict:
         pol = make_policy(policy, scen, domain)
         episodes = args.oaa_episodes if policy == "oaa" else args.episodes
         result["train_wall_s"] = 0.0
+    elif setting == "mv1_w1" and policy in LOCAL:
+        trained = cell(cells, "mv1_w0", policy, args)  # the same learner: w is not in its rewards
+        pol = make_policy(str(cells / f"mv1_w0__{policy}.pt"), scen, domain)
+        result.update(train_wall_s=trained["train_wall_s"], iterations=trained["iterations"],
+                      trained_in="mv1_w0")
+        episodes = args.episodes
     else:
-        print(f"[{setting}] training {LABEL[policy]} for {args.minutes:g} min ...", flush=True)
+        print(f"[{setting}] training {LABEL[policy]} for {args.minutes:g} {args.clock} min ...", flush=True)
         pol, curve, wall, iters = train(policy, domain, scen, args.minutes, args.seed,
-                                        cells / f"{setting}__{policy}.pt")
-        result.update(train_wall_s=wall, iterations=iters, curve=curve)
+                                        cells / f"{setting}__{policy}.pt", args.clock)
+        result.update(train_wall_s=wall, iterations=iters, curve=curve, clock=args.clock)
         episodes = args.episodes
     result.update(evaluate(domain, pol, episodes, args.seed + 1000))
     result["eval_wall_s"] = time.perf_counter() - t0 - result["train_wall_s"]
@@ -173,10 +184,12 @@ def claims(res: dict) -> list[tuple[str, bool, str]]:
     return out
 
 
-def render(res: dict, claim_rows, last_line: str, minutes: float) -> str:
+def render(res: dict, claim_rows, last_line: str, minutes: float, clock: str) -> str:
     lines = ["# thesis81: collective RL against the baselines", "",
-             f"Regenerate with `python benchmarks/thesis_table.py --minutes {minutes:g}` "
-             f"(every learner trains {minutes:g} wall-clock minutes; cells cached in `results/thesis81_cells/`).",
+             f"Regenerate with `python benchmarks/thesis_table.py --minutes {minutes:g} --clock {clock}` "
+             f"(every learner trains {minutes:g} {'CPU' if clock == 'cpu' else 'wall-clock'} minutes, one thread; "
+             "cells cached in `results/thesis81_cells/`). Learners of local rewards only (SMFU, fA+avg-flow, "
+             "fAfC-0, fAfC, AC) do not see w: their w = 1 rows evaluate the policy trained at w = 0.",
              "Objective = revenue - move cost - QoS penalty per episode (mean ± 95% CI); "
              "QoS shortfall = sum over the 15 QoS zones of max(0, 0.95 d - nhat).", ""]
     for s, (mv, w) in SETTINGS.items():
@@ -199,6 +212,8 @@ def main() -> None:
     ap.add_argument("--minutes", type=float, default=10.0, help="training budget per learner (default 10)")
     ap.add_argument("--episodes", type=int, default=96, help="evaluation episodes per cell (default 96)")
     ap.add_argument("--oaa-episodes", type=int, default=24, help="evaluation episodes of OAA (default 24)")
+    ap.add_argument("--clock", choices=("wall", "cpu"), default="wall",
+                    help="count the budget in wall-clock or CPU minutes (cpu: fair on a shared machine)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--cells", default=str(ROOT / "results/thesis81_cells"))
     ap.add_argument("--out", default=str(ROOT / "results/thesis81.md"))
@@ -230,7 +245,7 @@ def main() -> None:
         res["mv1_w0"]["oaa"]["objective"]
     to95 = minutes_to_fraction(res["mv1_w0"]["fafc"].get("curve", []))
     last = f"thesis_claims_held={held}/{len(claim_rows)} mcac_vs_oaa={ratio:.3f} fafc_minutes_to_95={to95:.2f}"
-    text = render(res, claim_rows, last, args.minutes)
+    text = render(res, claim_rows, last, args.minutes, args.clock)
     write_text(Path(args.out), text)
     print(text)
 

@@ -26,6 +26,7 @@ class Domain(ABC):
     obs_dim: int
     state_labels: list[str]
     action_labels: list[list[str]]  # [S][A]
+    noop_action: int | None = None  # the slot that leaves an agent where it is, if there is one
 
     @abstractmethod
     def initial_distribution(self) -> np.ndarray:

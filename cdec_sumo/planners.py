@@ -39,7 +39,7 @@ import scipy.sparse as sp
 from scipy.optimize import linprog
 from scipy.stats import truncnorm
 
-from .scenario import busy_periods
+from .scenario import busy_periods, qos_weights
 
 
 def round_counts(flow: np.ndarray, n_s: np.ndarray, valid: np.ndarray) -> np.ndarray:
@@ -269,6 +269,7 @@ class OAA:
         nx = self.nx = len(self.fz)
         self.xcols = np.arange(nx)
         self.w = float(scen.qos_weight)
+        self.qos_w = qos_weights(scen)  # [Z] penalty per passenger short (eq. A.6)
         self.qz = np.flatnonzero(scen.qos_zones) if self.w > 0 else np.zeros(0, int)
         self.nq = len(self.qz)
         self.nv = nx + Z + self.nq  # variables per block: [x, y, u]
@@ -358,7 +359,7 @@ class OAA:
                     b_ub[r_ub + Z : r_ub + n_ub] = -self.alpha * dz[b, self.qz]
 
         c = np.concatenate([weight[:, None] * self.fcost, -weight[:, None] * fbar,
-                            weight[:, None] * np.full(nq, self.w)], axis=1).ravel()
+                            weight[:, None] * self.qos_w[self.qz]], axis=1).ravel()
         upper = np.concatenate([np.full((n_blocks, nx), np.inf), dz, np.full((n_blocks, nq), np.inf)], 1)
         bounds = np.stack([np.zeros(n_blocks * nv), upper.ravel()], 1)
         return dict(c=c, A_ub=ub.csr((n_blocks * n_ub, n_blocks * nv)), b_ub=b_ub,

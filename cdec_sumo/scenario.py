@@ -445,10 +445,24 @@ def period_hours(scen: Scenario) -> np.ndarray:
     return (scen.start_hour + np.arange(scen.horizon) * scen.period_s / 3600.0) % 24.0
 
 
+def qos_weights(scen: Scenario) -> np.ndarray:
+    """``w_z`` [Z] of the QoS penalty ``w_z min(0, nhat[z] - alpha d[z])`` (eq. A.6).
+
+    As in thesis §6.4.1, ``w = 1`` means a passenger missed below the QoS level costs as much as
+    the average fare of a trip from that zone earns: ``w_z = w * mean fare of z`` (over the day's
+    expected demand) in the QoS zones, 0 elsewhere.
+    """
+    dz = scen.demand_mean.sum((0, 2))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        fare = np.where(dz > 0, (scen.demand_mean * scen.fare[None]).sum((0, 2)) / dz, 0.0)
+    return scen.qos_weight * fare * scen.qos_zones
+
+
 def busy_periods(scen: Scenario) -> np.ndarray:
     """Extra periods a trip z -> z'' keeps a taxi busy, clipped to [0, C]: [Z, Z] int."""
     periods = np.ceil(scen.time_s / scen.period_s - 1e-9).astype(int) - 1
     return np.clip(periods, 0, scen.max_busy_periods) if scen.max_busy_periods else np.zeros_like(periods)
 
 
-__all__ = ["Scenario", "load_scenario", "resolve_path", "daily_profile_demand", "busy_periods", "period_hours"]
+__all__ = ["Scenario", "load_scenario", "resolve_path", "daily_profile_demand", "busy_periods", "period_hours",
+           "qos_weights"]

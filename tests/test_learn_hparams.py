@@ -9,9 +9,28 @@ from cdec_sumo.scenario import load_scenario
 from conftest import scenario_toml
 
 
-def test_defaults_follow_appendix_b1():
+def test_defaults_follow_appendix_b2_network_sizes():
     hp = HyperParams()
-    assert hp.batch == 48 and hp.hidden == (18, 18) == hp.critic_hidden and hp.critic_kind == "per_state"
+    assert hp.hidden == (18, 18) == hp.critic_hidden and hp.critic_kind == "per_state"
+
+
+def test_a_new_policy_starts_near_stay_unless_told_otherwise(write_scenario):
+    import dataclasses
+
+    import numpy as np
+
+    from cdec_sumo.domains.taxi import TaxiDomain
+    from cdec_sumo.learn.algorithms import make_learner
+    from cdec_sumo.sampler import sample_episodes
+
+    domain = TaxiDomain(load_scenario(write_scenario(scenario_toml())))
+    moving = {}
+    for logit in (HyperParams().init_noop_logit, 0.0):
+        learner = make_learner("fafc", domain, dataclasses.replace(HyperParams(), init_noop_logit=logit), seed=0)
+        n_sa = sample_episodes(domain, learner.as_policy(), 8, np.random.default_rng(0)).counts.n_sa
+        moving[logit] = 1.0 - n_sa[..., 0].sum() / n_sa.sum()
+    # uniform start: most taxis drive off (all but 1 of A slots); noop start: most stay
+    assert moving[0.0] > 0.5 > moving[HyperParams().init_noop_logit]
 
 
 def test_cli_overrides_the_learning_table_which_overrides_defaults(write_scenario):

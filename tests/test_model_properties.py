@@ -33,7 +33,11 @@ def _recomputed_rewards(scen, n_sa, d, target, valid):
             local += nhat[z] * min(dz / nhat[z], 1.0) * mean_fare
             served += nhat[z] * min(dz / nhat[z], 1.0)
         if scen.qos_zones[z]:
-            qos += scen.qos_weight * min(0.0, nhat[z] - scen.qos_alpha * dz)
+            # w_z = w x the average fare of a trip from z over the day (thesis §6.4.1)
+            trips = sum(scen.demand_mean[t, z, k] for t in range(scen.horizon) for k in range(Z))
+            day_fare = sum(scen.demand_mean[t, z, k] * scen.fare[z, k]
+                           for t in range(scen.horizon) for k in range(Z)) / trips if trips > 0 else 0.0
+            qos += scen.qos_weight * day_fare * min(0.0, nhat[z] - scen.qos_alpha * dz)
     return local, qos, served
 
 

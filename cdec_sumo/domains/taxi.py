@@ -21,11 +21,13 @@ import numpy as np
 from scipy.stats import truncnorm
 
 from ..domain import Domain
-from ..scenario import Scenario, busy_periods
+from ..scenario import Scenario, busy_periods, qos_weights
 
 
 class TaxiDomain(Domain):
     """The taxi city of a :class:`~cdec_sumo.scenario.Scenario` as a collective domain."""
+
+    noop_action = 0  # slot 0: stay in the zone
 
     def __init__(self, scenario: Scenario):
         self.scenario = scen = scenario
@@ -59,6 +61,7 @@ class TaxiDomain(Domain):
         self._group = self.slot_zone.copy()
         self._group[Z:, :] = np.arange(Z, S)[:, None]
         self.fare = scen.fare
+        self.qos_w = qos_weights(scen)  # [Z] w_z, 0 outside the QoS zones
         self.move_cost = scen.move_cost
         # cost[i, j] of each (state, slot): the empty drive of a free taxi.
         self.slot_cost = np.where(free_valid, scen.move_cost[self.zone_of_state[:, None], self.slot_zone], 0.0)
@@ -170,13 +173,13 @@ class TaxiDomain(Domain):
         return np.where(self._free_valid, gain, 0.0) - self.slot_cost
 
     def global_reward(self, n_sa: np.ndarray, d_t: np.ndarray, t: int) -> np.ndarray:
-        """eq. A.6: ``sum_z w_z min(0, nhat[z] - alpha d[z])`` over the QoS zones."""
+        """eq. A.6: ``sum_z w_z min(0, nhat[z] - alpha d[z])``, ``w_z`` = w x the zone's mean fare."""
         scen = self.scenario
         if scen.qos_weight == 0:
             return np.zeros(n_sa.shape[0])
         dz = self.zone_demand(d_t)
         gap = np.minimum(0.0, self.incoming(n_sa) - scen.qos_alpha * dz)
-        return scen.qos_weight * (gap * scen.qos_zones).sum(-1)
+        return (gap * self.qos_w).sum(-1)
 
     # ------------------------------------------------------------------ KPIs
     def period_kpis(self, n_sa: np.ndarray, d_t: np.ndarray) -> dict[str, np.ndarray]:

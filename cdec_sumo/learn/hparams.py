@@ -24,11 +24,15 @@ from ..errors import InputError
 class HyperParams:
     """Hyper-parameters shared by all algorithms; each algorithm reads the ones it uses."""
 
-    batch: int = 48
-    """Episodes sampled per iteration (B.1: 48 for the taxi domain)."""
-    lr_actor: float = 3e-3
-    """Adam learning rate of the policy network (B.1: chosen from {1e-5, 1e-4, 1e-3})."""
-    lr_critic: float = 3e-3
+    batch: int = 16
+    """Episodes sampled per iteration (B.1 uses 48 for taxi; with 8000 agents per episode the
+    factored gradients are already smooth, and 16 gives three times the iterations per minute:
+    on thesis81 at MaxVar 10, fAfC reached 1.19e6 after 3 minutes with 16 against 0.95e6 with 48)."""
+    lr_actor: float = 1e-2
+    """Adam learning rate of the policy network (B.1 picks from {1e-5, 1e-4, 1e-3}; under a
+    minutes-long wall-clock budget 1e-2 learns fastest here and stayed stable for every algorithm
+    of the thesis table)."""
+    lr_critic: float = 1e-2
     """Adam learning rate of the critic f_w or Q_w."""
     hidden: tuple[int, ...] = (18, 18)
     """Hidden layer sizes of the policy network (B.2: (18, 18) for taxi)."""
@@ -41,6 +45,11 @@ class HyperParams:
     """Critic gradient steps per iteration, all on the iteration's count sample."""
     actor_steps: int = 1
     """Actor gradient steps per iteration (on the same sample; 1 is Algorithm 3/4 as written)."""
+    init_noop_logit: float = 3.0
+    """Initial logit bonus of the domain's no-op slot (taxi: stay): a new policy starts near
+    "stay" (probability ~0.7 with 8 neighbours) instead of driving at random, so every learner
+    starts from a sensible fleet rather than spending its first minutes undoing random moves
+    (0 is the thesis's uniform start)."""
     popart_beta: float = 0.05
     """Step size of the running target mean / second moment (PopArt, van Hasselt et al. 2016)."""
     max_grad_norm: float = 10.0

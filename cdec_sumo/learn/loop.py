@@ -100,7 +100,8 @@ class Learner:
         torch.manual_seed(seed)
         self.rng = np.random.default_rng(seed)
         self.layout = obs_layout(domain)
-        self.policy = PolicyNet(self.layout, domain.valid, domain.horizon, hp.hidden, self.open_loop)
+        self.policy = PolicyNet(self.layout, domain.valid, domain.horizon, hp.hidden, self.open_loop,
+                                getattr(domain, "noop_action", None), hp.init_noop_logit)
         S, A = domain.n_states, domain.n_actions
         if self.critic_update in ("fC", "C"):
             self.critic = FactoredCritic(self.layout, S, A, hp.critic_hidden, hp.critic_kind, hp.popart_beta)
@@ -231,16 +232,24 @@ class Learner:
 
 
 def run(learner: Learner, iters: int | None = None, minutes: float | None = None,
-        wall_s: float = 0.0) -> Iterator[dict[str, float]]:
+        wall_s: float = 0.0, clock: str = "wall") -> Iterator[dict[str, float]]:
     """Iterate until ``learner.iteration == iters`` or ``minutes`` of training time are used.
 
     Yields each iteration's metrics with ``wall_s``, the cumulative training time (starting
-    from ``wall_s`` when a run is resumed). With neither limit it runs until stopped.
+    from ``wall_s`` when a run is resumed), and ``cpu_s``, the process CPU time it took.
+    ``clock="cpu"`` counts the budget in CPU seconds instead of wall seconds: on a shared
+    machine every learner then gets the same compute (the same as wall time on an idle one
+    with one thread). With neither limit it runs until stopped.
     """
+    if clock not in ("wall", "cpu"):
+        raise ValueError(f"clock must be 'wall' or 'cpu' (got {clock!r})")
     budget = None if minutes is None else 60.0 * minutes
-    while (iters is None or learner.iteration < iters) and (budget is None or wall_s < budget):
-        start = time.perf_counter()
+    cpu_s = 0.0
+    while (iters is None or learner.iteration < iters) and \
+            (budget is None or (cpu_s if clock == "cpu" else wall_s) < budget):
+        start, cpu0 = time.perf_counter(), time.process_time()
         metrics = learner.step()
         wall_s += time.perf_counter() - start
-        metrics["wall_s"] = wall_s
+        cpu_s += time.process_time() - cpu0
+        metrics["wall_s"], metrics["cpu_s"] = wall_s, cpu_s
         yield metrics

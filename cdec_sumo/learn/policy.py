@@ -73,7 +73,8 @@ class PolicyNet(nn.Module):
     """``log pi(j | i, o, t)`` for every state: [..., S, D] observations -> [..., S, A]."""
 
     def __init__(self, layout: ObsLayout, valid: np.ndarray, horizon: int,
-                 hidden: tuple[int, ...] = (18, 18), open_loop: bool = False):
+                 hidden: tuple[int, ...] = (18, 18), open_loop: bool = False,
+                 noop_action: int | None = None, noop_logit: float = 0.0):
         super().__init__()
         self.layout, self.horizon, self.open_loop = layout, horizon, open_loop
         S, A = valid.shape
@@ -85,6 +86,9 @@ class PolicyNet(nn.Module):
             c0, c1 = layout.counts
             self.norm = nn.LayerNorm(c1 - c0)  # B.1: counts differ in magnitude between domains
             self.net = mlp(layout.dim, hidden, A)
+        if noop_action is not None and noop_logit:
+            with torch.no_grad():  # start near "do nothing" (HyperParams.init_noop_logit)
+                self.net[-1].bias[noop_action] += noop_logit
 
     def logits(self, obs: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
         """Unmasked logits [..., S, A]; ``t`` [...] (long) is the period of each leading index."""
