@@ -1,23 +1,24 @@
-"""Policies in SUMO on grid9 (81 zones, 300 taxis, 6 periods): served, revenue, drift from the model.
+"""Policies in SUMO on grid4 (16 zones, 300 taxis, 6 periods): served, revenue, drift from the model.
 
 For stay, greedy, plus-one, min-cost-flow, SUMO's own dispatch (sumo-native) and the learned
-fAfC and MCAC, one SUMO run each on the same passengers and the same initial fleet (one seed),
+fAfC, MCAC and CCAC, one SUMO run each on the same passengers and the same initial fleet, for
+each of ``--seeds`` (the figures are means over the seeds),
 printing served rate, revenue, empty km, waiting time and real-time factor, and for every
 policy that runs in both simulators the relative error of the count model's prediction
 (``sample_episodes`` with the same policy, demand realisation and ``n_s(0)``) against SUMO:
-``(model - sumo) / sumo`` of served trips and revenue. The learned policies come from
-``--fafc`` / ``--mcac`` checkpoints or are trained here on the scenario's count model for
-``--train-minutes`` each (0: leave them out).
+``(model - sumo) / sumo`` of served trips and revenue. The learned policies are trained here
+on the scenario's count model for ``--train-minutes`` each, or read from ``--checkpoints DIR``
+(``DIR/fafc.pt`` ...; trained ones are saved there, so a rerun skips training).
 
 Bridge overhead = wall time of the bridged stay run / wall time of the sumo-native run (same
 fleet, passengers and outputs); also shown: the bridged run's wall time over the time SUMO
 spent in its own simulation steps (the Python share).
 
-    python benchmarks/sumo_validate.py [--scenario scenarios/grid9] [--seed 0] [--train-minutes 3]
-                                       [--fafc CKPT] [--mcac CKPT] [--episodes 16] [--traci]
+    python benchmarks/sumo_validate.py [--scenario scenarios/grid4] [--seeds 0 1 2] [--train-minutes 3]
+                                       [--learned fafc mcac ccac] [--checkpoints DIR] [--episodes 16] [--traci]
 
 Last line: ``served_gain_vs_sumo_native=<x> bridge_overhead=<y> abs_vs_sumo_served_err=<z>``:
-x = served by the best learned policy / served by sumo-native (nan without learned policies),
+x = mean served by the best learned policy / mean served by sumo-native (nan without learned policies),
 z = mean over the bridged policies of |model - SUMO| / SUMO of total served trips.
 """
 
@@ -42,64 +43,41 @@ from cdec_sumo.scenario import load_scenario  # noqa: E402
 from cdec_sumo.sumo.validate import NATIVE, compare, model_rollout, prepare, run_in_sumo, total_errors  # noqa: E402
 
 HEURISTIC = ("stay", "greedy", "plus-one", "min-cost-flow")
-LEARNED = ("fafc", "mcac")
+LEARNED = ("fafc", "mcac", "ccac")
 
 
-def learned_policy(algo: str, scenario, domain, checkpoint: str | None, minutes: float, seed: int):
-    """A checkpoint's policy, or one trained here on the count model for ``minutes``."""
+def learned_policy(algo: str, scenario, domain, checkpoint: str | None, minutes: float, seed: int,
+                   save: Path | None = None):
+    """A checkpoint's policy, or one trained here on the count model for ``minutes`` (saved to ``save``)."""
     if checkpoint:
         return make_policy(checkpoint, scenario, domain), f"checkpoint {checkpoint}"
     # Trained in this process on the count model; needs cdec_sumo.learn (torch).
     import torch
 
     from cdec_sumo.learn.algorithms import make_learner
+    from cdec_sumo.learn.checkpoint import save_checkpoint
     from cdec_sumo.learn.hparams import from_scenario
     from cdec_sumo.learn.loop import run
 
     torch.set_num_threads(1)
     learner = make_learner(algo, domain, from_scenario(scenario), seed)
-    for _ in run(learner, minutes=minutes):
+    for _ in run(learner, minutes=minutes, clock="cpu"):  # CPU minutes: the same on a busy machine
         pass
-    return learner.as_policy(), f"trained {learner.iteration} iterations ({minutes:g} min)"
+    if save is not None:
+        save_checkpoint(save, learner, scenario)
+    return learner.as_policy(), f"trained {learner.iteration} iterations ({minutes:g} CPU min)"
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--scenario", default=str(ROOT / "scenarios" / "grid9"))
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--episodes", type=int, default=16, help="count-model episodes per prediction")
-    ap.add_argument("--train-minutes", type=float, default=3.0, help="training budget per learned policy")
-    ap.add_argument("--fafc", default=None, help="fAfC checkpoint (skips training)")
-    ap.add_argument("--mcac", default=None, help="MCAC checkpoint (skips training)")
-    ap.add_argument("--traci", action="store_true", help="run SUMO through traci instead of libsumo")
-    args = ap.parse_args(argv)
-
-    scen = load_scenario(args.scenario)
-    setup = prepare(scen, args.seed)
-    dom = setup.domain
-    print(f"{scen.name}: {dom.n_zones} zones, {scen.fleet_size} taxis, {scen.horizon} periods of "
-          f"{scen.period_s:g} s, {len(setup.passengers)} passengers, seed {args.seed}, "
-          f"dispatch scope {setup.settings.dispatch_scope}, patience {setup.settings.patience_s:g} s")
-
-    policies: dict[str, object] = {name: make_policy(name, scen, dom) for name in HEURISTIC}
-    for algo, ckpt in zip(LEARNED, (args.fafc, args.mcac)):
-        if ckpt is None and args.train_minutes <= 0:
-            continue
-        t0 = time.perf_counter()
-        try:
-            policies[algo], how = learned_policy(algo, scen, dom, ckpt, args.train_minutes, args.seed)
-        except ImportError as err:  # the learning side is not installed
-            print(f"{algo}: unavailable ({err})")
-            continue
-        print(f"{algo}: {how} in {time.perf_counter() - t0:.0f} s")
-
+def run_seed(scen, seed: int, policies: dict, episodes: int, traci: bool) -> dict[str, dict]:
+    """Every policy and sumo-native in SUMO on the passengers and fleet of ``seed``."""
+    setup = prepare(scen, seed)
     rows = {}
     # stay and sumo-native run last, one after the other, so the overhead compares two warm runs
     order = [n for n in policies if n != "stay"] + ["stay", NATIVE]
     with tempfile.TemporaryDirectory() as tmp:
         for name in order:
             native = name == NATIVE
-            outcome = run_in_sumo(setup, name, Path(tmp) / name, native=native, use_traci=args.traci,
+            outcome = run_in_sumo(setup, name, Path(tmp) / name, native=native, use_traci=traci,
                                   policy=None if native else policies[name], write=False)
             res = outcome.result
             tot = outcome.totals()
@@ -110,19 +88,75 @@ def main(argv=None) -> int:
                        teleports=res.teleports, wall_s=outcome.wall_s, sumo_s=res.wall_sumo_s,
                        rtf=outcome.real_time_factor, served_err=math.nan, revenue_err=math.nan)
             if not native:
-                err = total_errors(compare(setup, outcome, model_rollout(setup, policies[name], args.episodes)))
+                err = total_errors(compare(setup, outcome, model_rollout(setup, policies[name], episodes)))
                 row["served_err"], row["revenue_err"] = err["served_err"], err["revenue_err"]
             rows[name] = row
-    rows = [rows[n] for n in (*policies, NATIVE)]
+    return rows
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--scenario", default=str(ROOT / "scenarios" / "grid4"))
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2],
+                    help="SUMO seeds (passengers, fleet placement, demand); figures are means over them")
+    ap.add_argument("--episodes", type=int, default=16, help="count-model episodes per prediction")
+    ap.add_argument("--train-minutes", type=float, default=3.0, help="training budget per learned policy")
+    ap.add_argument("--learned", nargs="*", default=list(LEARNED), choices=list(LEARNED),
+                    help="learned policies to train and run (default: fafc mcac ccac)")
+    ap.add_argument("--checkpoints", default=None,
+                    help="directory of ALGO.pt checkpoints: used where present, written where trained")
+    ap.add_argument("--traci", action="store_true", help="run SUMO through traci instead of libsumo")
+    args = ap.parse_args(argv)
+
+    scen = load_scenario(args.scenario)
+    setup = prepare(scen, args.seeds[0])
+    dom = setup.domain
+    print(f"{scen.name}: {dom.n_zones} zones, {scen.fleet_size} taxis, {scen.horizon} periods of "
+          f"{scen.period_s:g} s, ~{len(setup.passengers)} passengers per seed, seeds {args.seeds}, "
+          f"dispatch scope {setup.settings.dispatch_scope}, patience {setup.settings.patience_s:g} s")
+
+    policies: dict[str, object] = {name: make_policy(name, scen, dom) for name in HEURISTIC}
+    ckdir = Path(args.checkpoints) if args.checkpoints else None
+    if ckdir is not None:
+        ckdir.mkdir(parents=True, exist_ok=True)
+    for algo in args.learned:
+        if args.train_minutes <= 0 and not (ckdir and (ckdir / f"{algo}.pt").exists()):
+            continue
+        ckpt = ckdir / f"{algo}.pt" if ckdir else None
+        t0 = time.perf_counter()
+        try:
+            policies[algo], how = learned_policy(algo, scen, dom, str(ckpt) if ckpt and ckpt.exists() else None,
+                                                 args.train_minutes, 0, ckpt)
+        except ImportError as err:  # the learning side is not installed
+            print(f"{algo}: unavailable ({err})")
+            continue
+        print(f"{algo}: {how} in {time.perf_counter() - t0:.0f} s", flush=True)
+
+    per_seed = []
+    for seed in args.seeds:
+        per_seed.append(run_seed(scen, seed, policies, args.episodes, args.traci))
+        r = per_seed[-1]
+        print(f"seed {seed}: served " + ", ".join(f"{n} {r[n]['served']:.0f}" for n in (*policies, NATIVE)),
+              flush=True)
+    names = (*policies, NATIVE)
+    numeric = ("served", "rate", "revenue", "empty_km", "wait_s", "teleports", "wall_s", "sumo_s", "rtf",
+               "served_err", "revenue_err")
+    rows = []
+    for n in names:
+        row = {"policy": n, "status": "/".join(sorted({r[n]["status"] for r in per_seed}))}
+        for k in numeric:
+            row[k] = float(np.mean([r[n][k] for r in per_seed]))
+        rows.append(row)
 
     print()
+    print(f"means over {len(args.seeds)} seed(s):")
     print(f"{'policy':<15}{'status':>8}{'served':>8}{'rate':>7}{'revenue':>10}{'empty km':>10}{'wait s':>8}"
           f"{'telep.':>7}{'wall s':>8}{'RTF':>7}{'model-SUMO served':>19}{'revenue':>9}")
     for r in rows:
         errs = ("" if math.isnan(r["served_err"]) else f"{r['served_err']:+.1%}",
                 "" if math.isnan(r["revenue_err"]) else f"{r['revenue_err']:+.1%}")
-        print(f"{r['policy']:<15}{r['status']:>8}{r['served']:>8.0f}{r['rate']:>7.1%}{r['revenue']:>10.1f}"
-              f"{r['empty_km']:>10.1f}{r['wait_s']:>8.0f}{r['teleports']:>7d}{r['wall_s']:>8.2f}{r['rtf']:>7.0f}"
+        print(f"{r['policy']:<15}{r['status']:>8}{r['served']:>8.1f}{r['rate']:>7.1%}{r['revenue']:>10.1f}"
+              f"{r['empty_km']:>10.1f}{r['wait_s']:>8.0f}{r['teleports']:>7.0f}{r['wall_s']:>8.2f}{r['rtf']:>7.0f}"
               f"{errs[0]:>19}{errs[1]:>9}")
 
     by = {r["policy"]: r for r in rows}
@@ -138,8 +172,11 @@ def main(argv=None) -> int:
     top = max(non_learned, key=lambda r: r["served"])
     print()
     if best:
-        print(f"best learned policy {best['policy']}: served {best['served']:.0f} vs best non-learned "
-              f"{top['policy']} {top['served']:.0f} and sumo-native {native['served']:.0f}")
+        wins = sum(r[best["policy"]]["served"] > max(r[n]["served"] for n in names if n not in LEARNED)
+                   for r in per_seed)
+        print(f"best learned policy {best['policy']}: served {best['served']:.1f} vs best non-learned "
+              f"{top['policy']} {top['served']:.1f} and sumo-native {native['served']:.1f} (mean); "
+              f"it beats every non-learned policy in {wins}/{len(per_seed)} seeds")
     print(f"bridge: stay run {by['stay']['wall_s']:.2f} s vs sumo-native {native['wall_s']:.2f} s; "
           f"stay run / its SUMO steps = {py_share:.2f}; SUMO real-time factor {by['stay']['rtf']:.0f} (stay), "
           f"{native['rtf']:.0f} (native)")

@@ -4,6 +4,9 @@
   junction-internal lanes; used by tests and the tiny scenario (~1 MB).
 * ``grid9``: 9x9 zones of 2x2 blocks (19x19 junctions, 200 m blocks), traffic lights but no
   junction-internal lanes, which keeps the file ~1.5 MB instead of ~4 MB.
+* ``grid4``: 4x4 zones of 4x4 blocks (17x17 junctions, 200 m blocks, 800 m zones), like grid9
+  otherwise: the SUMO benchmark city, with zones large enough that a zone's own taxis serve
+  its passengers (the count model's pickup rule) and ~20 taxis per zone at 300 taxis.
 
 Each gives ``NAME.net.xml``, ``NAME.taz.xml`` and ``NAME.zones.json`` next to this script.
 Real city networks are NOT copied here: load them from the installed eclipse-sumo package
@@ -30,6 +33,8 @@ NETWORKS: dict[str, dict] = {
     "grid3": dict(zones_x=3, zones_y=3, blocks_per_zone=3, block_length_m=200.0, lanes=1,
                   speed_mps=13.89, seed=0, junction_type="traffic_light", internal_links=True),
     "grid9": dict(zones_x=9, zones_y=9, blocks_per_zone=2, block_length_m=200.0, lanes=1,
+                  speed_mps=13.89, seed=0, junction_type="traffic_light", internal_links=False),
+    "grid4": dict(zones_x=4, zones_y=4, blocks_per_zone=4, block_length_m=200.0, lanes=1,
                   speed_mps=13.89, seed=0, junction_type="traffic_light", internal_links=False),
 }
 

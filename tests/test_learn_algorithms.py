@@ -61,3 +61,14 @@ def test_names_are_matched_loosely_and_unknown_names_are_input_errors():
     assert canonical_name("Vanilla_AC") == "vanilla-ac"
     with pytest.raises(InputError, match="unknown algorithm 'ppo'"):
         canonical_name("ppo")
+
+
+def test_cpu_clock_budget_stops_training_and_counts_cpu_time(write_scenario):
+    domain = TaxiDomain(load_scenario(write_scenario(scenario_toml())))
+    learner = make_learner("fafc", domain, HyperParams(batch=4, critic_steps=2), seed=0)
+    metrics = list(run(learner, minutes=0.02, clock="cpu"))  # 1.2 CPU seconds
+    cpu = [m["cpu_s"] for m in metrics]
+    assert len(metrics) >= 1 and cpu == sorted(cpu)
+    assert cpu[-1] >= 1.2 and (len(cpu) == 1 or cpu[-2] < 1.2)  # stopped at the first step past the budget
+    with pytest.raises(ValueError, match="clock"):
+        next(run(learner, iters=1, clock="sun"))

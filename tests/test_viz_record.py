@@ -207,3 +207,108 @@ def test_evaluate_recording_holds_the_evaluated_episodes(tmp_path, capsys):
     logged = np.stack(recorded(rrd, "model/zones/free")["value"].to_numpy()).reshape(2, scen.horizon, -1)
     want = free_per_zone(pd.read_parquet(tmp_path / "sim" / "counts_s.parquet"), dom, 2, scen.horizon)
     np.testing.assert_array_equal(logged, want)
+
+
+# --------------------------------------------------------------------------- the writer process
+
+WORKER_CHECK = """
+import sys
+from cdec_sumo.cli import main
+rc = main(sys.argv[1:])
+assert "rerun" not in sys.modules, "the recording process imported rerun"
+sys.exit(rc)
+"""
+
+
+def _cli(args, tmp_path, worker: bool):
+    """``cdec-sumo ARGS`` in a fresh process (where rerun is not imported yet), with or without the writer process."""
+    import os
+    import subprocess
+    import sys
+
+    env = dict(os.environ, CDEC_SUMO_RERUN_WORKER="1" if worker else "0")
+    done = subprocess.run([sys.executable, "-c", WORKER_CHECK if worker else "from cdec_sumo.cli import main; "
+                           "import sys; sys.exit(main(sys.argv[1:]))", *args], cwd=ROOT, env=env,
+                          capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
+
+
+@pytest.mark.skipif(not hasattr(__import__("os"), "fork"), reason="no fork: recordings are written in-process")
+def test_writer_process_and_in_process_writer_record_the_same_data(tmp_path):
+    paths = []
+    for worker in (True, False):
+        rrd = tmp_path / f"{worker}.rrd"
+        _cli(["simulate", "--episodes", "2", "--seed", "11", "--out", str(tmp_path / f"o{worker}"),
+              "--rerun", str(rrd)], tmp_path, worker)
+        paths.append(rrd)
+    a, b = (_content(p) for p in paths)
+    assert a.keys() == b.keys() and set(MODEL_ENTITIES) <= {k[0] for k in a}
+    for key in a:
+        assert a[key] == b[key], key
+    assert len(rr.chunk.RrdReader(paths[0]).blueprints()) == 1
+
+
+@pytest.mark.skipif(not hasattr(__import__("os"), "fork"), reason="no fork: recordings are written in-process")
+def test_validate_recording_from_the_writer_process_equals_the_in_process_one(validate_run, tmp_path):
+    """The SUMO side too: vehicles, periods and the prediction, as the in-process writer of ``validate_run`` has them."""
+    *_, local = validate_run
+    rrd = tmp_path / "val.rrd"
+    _cli(["validate", str(GRID3), "--episodes", "3", "--out", str(tmp_path / "run"), "--rerun", str(rrd)],
+         tmp_path, worker=True)
+    a, b = _content(local), _content(rrd)
+    assert a.keys() == b.keys()
+    for key in a:
+        assert a[key] == b[key], key
+
+
+FAILING_WRITER = """
+import sys
+from cdec_sumo.domains.taxi import TaxiDomain
+from cdec_sumo.scenario import load_scenario
+from cdec_sumo.viz.record import FleetRecording
+scen = load_scenario("builtin:tiny")
+rec = FleetRecording(sys.argv[1], scen, TaxiDomain(scen), "test")
+assert rec.in_worker
+rec.send("no_such_command", 1)
+try:
+    rec.close()
+except RuntimeError as err:
+    assert "no_such_command" in str(err) and sys.argv[1] in str(err), err
+    print("raised")
+"""
+
+
+@pytest.mark.skipif(not hasattr(__import__("os"), "fork"), reason="no fork: recordings are written in-process")
+def test_a_failure_in_the_writer_process_is_raised_by_close(tmp_path):
+    import subprocess
+    import sys
+
+    done = subprocess.run([sys.executable, "-c", FAILING_WRITER, str(tmp_path / "bad.rrd")], cwd=ROOT,
+                          capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0 and done.stdout.strip() == "raised", done.stdout + done.stderr
+
+
+def test_fleet_positions_mark_taxis_off_the_network_nan():
+    """``Fleet.positions``: one call per taxi; SUMO's invalid value (teleporting) and a taxi that left are NaN."""
+    from types import SimpleNamespace
+
+    from cdec_sumo.sumo.fleet import INVALID_DOUBLE, Fleet
+
+    where = {"a": (1.0, 2.0), "b": (INVALID_DOUBLE, INVALID_DOUBLE), "c": (5.0, 6.0)}
+
+    def get(v):
+        if v not in where:
+            raise KeyError(v)  # libsumo / traci raise for an unknown vehicle
+        return where[v]
+
+    api = SimpleNamespace(vehicle=SimpleNamespace(getPosition=get, getIDList=lambda: ("a", "c"),
+                                                  getTaxiFleet=lambda flag: {1: ("c",), 2: ("a",)}.get(flag, ())))
+    fleet = Fleet.__new__(Fleet)
+    fleet.api, fleet.ids, fleet.n = api, ["a", "b", "c"], 3
+    fleet.index = {v: k for k, v in enumerate(fleet.ids)}
+    fleet.target = np.array([-1, 2, -1])
+    np.testing.assert_array_equal(fleet.positions(), [[1, 2], [np.nan, np.nan], [5, 6]])
+    fleet.ids, fleet.n = ["a", "gone", "c"], 3  # a taxi that left the simulation
+    np.testing.assert_array_equal(fleet.positions(), [[1, 2], [np.nan, np.nan], [5, 6]])
+    fleet.ids = ["a", "b", "c"]
+    np.testing.assert_array_equal(fleet.states(), [2, 3, 1])  # occupied, repositioning (free, target), to pickup

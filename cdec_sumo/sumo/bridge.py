@@ -106,6 +106,7 @@ class Bridge:
         self.zmap = zmap
         self.native = native
         self.observer = observer
+        self._kpi_cache: tuple | None = None  # ((periods done, sim time), kpis()) of the last call
         self.rng = rng
         self.demand = np.asarray(demand)  # [H, Z, Z]
         self.settings = runner.settings
@@ -339,8 +340,16 @@ class Bridge:
         })
 
     def kpis(self, trips: pd.DataFrame | None = None) -> pd.DataFrame:
-        """Per-period KPIs of the finished periods (the abstract simulator's columns first)."""
-        return period_kpis(self, self.trips() if trips is None else trips)
+        """Per-period KPIs of the finished periods (the abstract simulator's columns first).
+
+        Without ``trips`` the table is computed once per simulated instant: the observer and the
+        period-end callback of the same period share it."""
+        if trips is not None:
+            return period_kpis(self, trips)
+        key = (self.periods_done, self._sim_time())
+        if self._kpi_cache is None or self._kpi_cache[0] != key:
+            self._kpi_cache = (key, period_kpis(self, self.trips()))
+        return self._kpi_cache[1]
 
     def _sim_time(self) -> float:
         try:

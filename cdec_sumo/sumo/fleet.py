@@ -18,6 +18,7 @@ numpy only; the count model is the bridge's business.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from itertools import chain
 
 import numpy as np
 
@@ -26,6 +27,7 @@ from .demand import ZoneMap
 # Taxi state codes, as the observer sees them.
 FREE, TO_PICKUP, OCCUPIED, REPOSITIONING = 0, 1, 2, 3
 STATE_NAMES = ("free", "to_pickup", "occupied", "repositioning")
+INVALID_DOUBLE = -1073741824.0  # SUMO's "no value" (libsumo / traci INVALID_DOUBLE_VALUE)
 
 
 @dataclass
@@ -88,19 +90,33 @@ class Fleet:
 
     def states(self) -> np.ndarray:
         """[N] state codes FREE / TO_PICKUP / OCCUPIED / REPOSITIONING."""
-        veh = self.api.vehicle
+        fleet, index = self.api.vehicle.getTaxiFleet, self.index
         code = np.full(self.n, FREE, np.int8)
-        for flag, c in ((1, TO_PICKUP), (2, OCCUPIED), (3, OCCUPIED)):
-            for v in veh.getTaxiFleet(flag):
-                k = self.index.get(v)
-                if k is not None:
-                    code[k] = c
-        moving = (code == FREE) & (self.target >= 0)
-        code[moving] = REPOSITIONING
+        # getTaxiFleet(flag) lists the taxis whose state has all bits of flag: 1 pickup, 2 occupied;
+        # state 3 (both) is in both lists and ends up occupied.
+        for flag, c in ((1, TO_PICKUP), (2, OCCUPIED)):
+            hit = [index[v] for v in fleet(flag) if v in index]
+            if hit:
+                code[hit] = c
+        code[(code == FREE) & (self.target >= 0)] = REPOSITIONING
         return code
 
     def positions(self) -> np.ndarray:
-        """[N, 2] x, y in metres (NaN for a taxi off the network)."""
+        """[N, 2] x, y in metres (NaN for a taxi off the network: teleporting, or gone).
+
+        One ``getPosition`` per taxi and no per-taxi Python work; SUMO answers a taxi that is
+        not on the road (teleporting) with its invalid value, one that left the simulation with
+        an error (then the taxis still there are asked one by one).
+        """
+        get = self.api.vehicle.getPosition
+        try:
+            xy = np.fromiter(chain.from_iterable(map(get, self.ids)), float, 2 * self.n).reshape(self.n, 2)
+        except Exception:  # a taxi left the simulation
+            xy = self._positions_one_by_one()
+        xy[(xy == INVALID_DOUBLE).any(1)] = np.nan
+        return xy
+
+    def _positions_one_by_one(self) -> np.ndarray:
         veh = self.api.vehicle
         present = set(veh.getIDList())
         xy = np.full((self.n, 2), np.nan)

@@ -19,17 +19,21 @@ down. The supply-demand gap of a zone is ``incoming - demand`` (taxis that look 
 there in the period minus requests), scaled by the mean fleet per zone: red is a shortage,
 blue a surplus.
 
-Imports numpy and rerun; sumolib (through :mod:`cdec_sumo.sumo.network`) only to draw the roads
-of a network scenario.
+Imports numpy; rerun only in the functions that log or build the blueprint (the map geometry is
+computed where rerun is not loaded, see :mod:`cdec_sumo.viz.record`); sumolib (through
+:mod:`cdec_sumo.sumo.network`) only to draw the roads of a network scenario.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
-import rerun as rr
-import rerun.blueprint as rrb
+
+if TYPE_CHECKING:
+    import rerun as rr
+    import rerun.blueprint as rrb
 
 SERIES = ("free", "incoming", "demand", "served", "unserved")
 SERIES_TITLES = {"free": "free taxis", "incoming": "taxis looking (incoming)", "demand": "demand",
@@ -102,7 +106,7 @@ def map_geometry(scenario) -> MapGeometry:
         borders = [c + square for c in centroid]
     verts, tris, zone = [], [], []
     for z, poly in enumerate(borders):
-        ring = poly[:-1] if len(poly) > 1 and np.allclose(poly[0], poly[-1]) else poly
+        ring = poly[:-1] if len(poly) > 1 and _same_point(poly[0], poly[-1]) else poly
         if len(ring) < 3:
             continue
         for tri in triangulate(ring):
@@ -119,6 +123,11 @@ def map_geometry(scenario) -> MapGeometry:
     )
 
 
+def _same_point(a, b) -> bool:
+    """``np.allclose(a, b)`` of two points, without its per-call overhead."""
+    return all(abs(x - y) <= 1e-8 + 1e-5 * abs(y) for x, y in zip(a, b))
+
+
 def _zone_size(centroid: np.ndarray) -> float:
     if len(centroid) < 2:
         return 1.0
@@ -130,17 +139,33 @@ def _zone_size(centroid: np.ndarray) -> float:
 
 
 def _closed(poly: np.ndarray) -> np.ndarray:
-    if len(poly) and not np.allclose(poly[0], poly[-1]):
+    if len(poly) and not _same_point(poly[0], poly[-1]):
         poly = np.vstack([poly, poly[:1]])
     return poly
 
 
 def road_strips_km(net_path: str) -> list[np.ndarray]:
-    """One polyline per (non-internal) edge of a SUMO network, in km."""
+    """One polyline per (non-internal) edge of a SUMO network, in km: its lanes' mean centre line."""
     from ..sumo.network import load_net
 
     net = load_net(net_path)
-    return [np.asarray(e.getShape(), float)[:, :2] / 1000.0 for e in net.getEdges(withInternal=False)]
+    return [_edge_shape(e) / 1000.0 for e in net.getEdges(withInternal=False)]
+
+
+def _edge_shape(edge) -> np.ndarray:
+    """``edge.getShape()`` [K, 2] (sumolib's segment-wise mean of the lane shapes) from the lane
+    shapes the network reader already holds, without sumolib building every edge's shape."""
+    lanes = edge.getLanes()
+    if not lanes:
+        return np.asarray(edge.getShape(), float)[:, :2]
+    if len(lanes) % 2:  # sumolib takes the middle lane
+        return np.asarray(lanes[len(lanes) // 2].getShape(), float)[:, :2]
+    shapes = [np.asarray(lane.getShape(), float)[:, :2] for lane in lanes]
+    k = min(len(p) for p in shapes)
+    total = np.zeros((k, 2))
+    for p in shapes:
+        total += p[:k]
+    return total / float(len(lanes))
 
 
 def triangulate(ring: np.ndarray) -> list[tuple[int, int, int]]:
@@ -198,7 +223,15 @@ def zone_palette(n: int) -> np.ndarray:
 
 def log_static_map(rec: rr.RecordingStream, geo: MapGeometry) -> None:
     """Borders, roads and zone labels, once."""
+    import rerun as rr
+
     def lift(polys, height):
+        # Strips of one length (grid networks: straight edges, square zones) go as one [K, L, 3]
+        # array, which rerun converts at once instead of strip by strip.
+        if len({len(p) for p in polys}) == 1:
+            out = np.full((len(polys), len(polys[0]), 3), height, np.float32)
+            out[:, :, :2] = np.stack(polys)
+            return out
         return [np.column_stack([p, np.full(len(p), height)]).astype(np.float32) for p in polys]
 
     rec.log("map/borders", rr.LineStrips3D(lift(geo.borders_km, geo.layer(Z_BORDER)),
@@ -216,6 +249,8 @@ def log_static_map(rec: rr.RecordingStream, geo: MapGeometry) -> None:
 
 def log_static_side(rec: rr.RecordingStream, geo: MapGeometry, root: str, vehicles: bool) -> None:
     """A simulator's static parts: fill triangles, series names and colours, vehicle state classes."""
+    import rerun as rr
+
     rec.log(entity(root, "zones", "fill"),
             rr.Mesh3D(vertex_positions=geo.fill_vertices, triangle_indices=geo.fill_triangles), static=True)
     palette = zone_palette(geo.n_zones)
@@ -240,6 +275,8 @@ def log_static_side(rec: rr.RecordingStream, geo: MapGeometry, root: str, vehicl
 
 def blueprint(geo: MapGeometry, sides: list[str]) -> rrb.Blueprint:
     """Map views side by side on top, per-zone series (tabs) and KPIs below."""
+    import rerun.blueprint as rrb
+
     lo, hi = geo.extent_km()
     centre = (lo + hi) / 2.0
     span = float(max(hi - lo)) if len(lo) else 1.0
