@@ -223,7 +223,7 @@ def test_load_net_errors_are_one_line(tmp_path):
         load_net(empty)
 
 
-@pytest.mark.parametrize("name,n_zones", [("grid3", 9), ("grid9", 81)])
+@pytest.mark.parametrize("name,n_zones", [("grid3", 9), ("grid4", 16), ("grid9", 81)])
 def test_shipped_networks_are_consistent(name, n_zones):
     net = load_net(REPO / "networks" / f"{name}.net.xml")
     zones = read_taz(REPO / "networks" / f"{name}.taz.xml", net)
