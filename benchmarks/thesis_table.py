@@ -189,7 +189,8 @@ def render(res: dict, claim_rows, last_line: str, minutes: float, clock: str) ->
              f"Regenerate with `python benchmarks/thesis_table.py --minutes {minutes:g} --clock {clock}` "
              f"(every learner trains {minutes:g} {'CPU' if clock == 'cpu' else 'wall-clock'} minutes, one thread; "
              "cells cached in `results/thesis81_cells/`). Learners of local rewards only (SMFU, fA+avg-flow, "
-             "fAfC-0, fAfC, AC) do not see w: their w = 1 rows evaluate the policy trained at w = 0.",
+             "fAfC-0, fAfC, AC) do not see w: their w = 1 rows evaluate the policy trained at w = 0. "
+             "Learners start near \"stay\" (`init_noop_logit`), except rA, which starts uniform.",
              "Objective = revenue - move cost - QoS penalty per episode (mean ± 95% CI); "
              "QoS shortfall = sum over the 15 QoS zones of max(0, 0.95 d - nhat).", ""]
     for s, (mv, w) in SETTINGS.items():

@@ -24,13 +24,14 @@ def test_a_new_policy_starts_near_stay_unless_told_otherwise(write_scenario):
     from cdec_sumo.sampler import sample_episodes
 
     domain = TaxiDomain(load_scenario(write_scenario(scenario_toml())))
-    moving = {}
-    for logit in (HyperParams().init_noop_logit, 0.0):
-        learner = make_learner("fafc", domain, dataclasses.replace(HyperParams(), init_noop_logit=logit), seed=0)
+    def moving(algo, **hp):
+        learner = make_learner(algo, domain, dataclasses.replace(HyperParams(), **hp), seed=0)
         n_sa = sample_episodes(domain, learner.as_policy(), 8, np.random.default_rng(0)).counts.n_sa
-        moving[logit] = 1.0 - n_sa[..., 0].sum() / n_sa.sum()
+        return 1.0 - n_sa[..., 0].sum() / n_sa.sum()
+
     # uniform start: most taxis drive off (all but 1 of A slots); noop start: most stay
-    assert moving[0.0] > 0.5 > moving[HyperParams().init_noop_logit]
+    assert moving("fafc", init_noop_logit=0.0) > 0.5 > moving("fafc")
+    assert moving("ra") > 0.5  # replicator dynamics start uniform (see learn.fafc.RA)
 
 
 def test_cli_overrides_the_learning_table_which_overrides_defaults(write_scenario):

@@ -85,6 +85,14 @@ class GA(FactoredActorCritic):
 
 
 class RA(FactoredActorCritic):
-    """rA: replicator dynamics with the factored critic."""
+    """rA: replicator dynamics with the factored critic.
+
+    It starts from the uniform policy, not near "stay" (``HyperParams.init_noop_logit`` is not
+    applied): eq. 5.55 weights each action's update by its own probability, so from a start
+    where the moves have probability ~0.04 they grow slowly. On thesis81 (MaxVar 1, 5 CPU
+    minutes) rA reached 1.14e6 from the near-stay start against fAfC's 1.23e6, and 1.20e6
+    after 2.2 minutes from the uniform start.
+    """
 
     name, actor, critic_update = "ra", "rA", "fC"
+    noop_start = False

@@ -49,7 +49,7 @@ class HyperParams:
     """Initial logit bonus of the domain's no-op slot (taxi: stay): a new policy starts near
     "stay" (probability ~0.7 with 8 neighbours) instead of driving at random, so every learner
     starts from a sensible fleet rather than spending its first minutes undoing random moves
-    (0 is the thesis's uniform start)."""
+    (0 is the thesis's uniform start; rA always starts uniform, see :class:`.fafc.RA`)."""
     popart_beta: float = 0.05
     """Step size of the running target mean / second moment (PopArt, van Hasselt et al. 2016)."""
     max_grad_norm: float = 10.0

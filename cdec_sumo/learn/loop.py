@@ -94,14 +94,16 @@ class Learner:
     name = ""
     critic_update: str | None = "fC"  # "fC" (eq. 5.35), "C" (Alg. 3 line 7), "Q" (global), None
     open_loop = False  # pi(j | i, t) instead of pi(j | i, o, t)
+    noop_start = True  # start near the no-op action (HyperParams.init_noop_logit); False: uniform
 
     def __init__(self, domain, hp: HyperParams, seed: int = 0):
         self.domain, self.hp, self.seed = domain, hp, seed
         torch.manual_seed(seed)
         self.rng = np.random.default_rng(seed)
         self.layout = obs_layout(domain)
+        noop_logit = hp.init_noop_logit if self.noop_start else 0.0
         self.policy = PolicyNet(self.layout, domain.valid, domain.horizon, hp.hidden, self.open_loop,
-                                getattr(domain, "noop_action", None), hp.init_noop_logit)
+                                getattr(domain, "noop_action", None), noop_logit)
         S, A = domain.n_states, domain.n_actions
         if self.critic_update in ("fC", "C"):
             self.critic = FactoredCritic(self.layout, S, A, hp.critic_hidden, hp.critic_kind, hp.popart_beta)
