@@ -5,7 +5,9 @@ critic and actor updates) after one warm-up iteration, and prints iterations per
 simulated agent-steps per second (batch x horizon x fleet per iteration). The last line is
 ``fafc_iters_per_s=<a> mcac_iters_per_s=<b>``.
 
-    python benchmarks/train_speed.py [--iters 3] [--batch 48] [--threads 1] [--scenario DIR]
+    python benchmarks/train_speed.py [--iters 3] [--batch 16] [--threads 1] [--scenario DIR]
+
+``--batch`` defaults to the training default (16 episodes); the thesis's B.1 uses 48.
 """
 
 from __future__ import annotations
@@ -41,16 +43,17 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scenario", default=str(ROOT / "scenarios" / "thesis81"))
     ap.add_argument("--iters", type=int, default=3, help="timed iterations per algorithm (default 3)")
-    ap.add_argument("--batch", type=int, default=48, help="episodes per iteration (default 48)")
+    ap.add_argument("--batch", type=int, default=None,
+                    help=f"episodes per iteration (default {HyperParams().batch}, as in training; the thesis uses 48)")
     ap.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     scen = load_scenario(args.scenario)
     domain = TaxiDomain(scen)
-    hp = HyperParams(batch=args.batch)
-    steps = args.batch * scen.horizon * scen.fleet_size
+    hp = HyperParams() if args.batch is None else HyperParams(batch=args.batch)
+    steps = hp.batch * scen.horizon * scen.fleet_size
     print(f"{scen.name}: {scen.n_zones} zones, {domain.n_states} states x {domain.n_actions} slots, "
-          f"{scen.fleet_size} taxis, H = {scen.horizon}, batch {args.batch}, torch threads {args.threads}")
+          f"{scen.fleet_size} taxis, H = {scen.horizon}, batch {hp.batch}, torch threads {args.threads}")
     rates = {}
     for algo in ("fafc", "mcac"):
         rate, parts = iters_per_second(domain, algo, hp, args.iters)
