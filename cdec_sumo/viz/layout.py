@@ -35,6 +35,7 @@ if TYPE_CHECKING:
     import rerun as rr
     import rerun.blueprint as rrb
 
+APPLICATION_PREFIX = "cdec-sumo"  # of every recording's application id (letters, digits, "-" and "_")
 SERIES = ("free", "incoming", "demand", "served", "unserved")
 SERIES_TITLES = {"free": "free taxis", "incoming": "taxis looking (incoming)", "demand": "demand",
                  "served": "served", "unserved": "unserved"}

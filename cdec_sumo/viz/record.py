@@ -39,9 +39,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
-from .layout import map_geometry
-
-APPLICATION_PREFIX = "cdec-sumo"  # application ids allow letters, digits, "-" and "_"
+from .layout import APPLICATION_PREFIX, map_geometry
 WORKER_ENV = "CDEC_SUMO_RERUN_WORKER"  # "0": write in this process
 
 

@@ -23,10 +23,8 @@ import traceback
 import numpy as np
 import rerun as rr
 
-from .layout import (KPIS, SERIES, STATE_NAMES, Z_FLOW, Z_VEHICLE, blueprint, entity, gap_colors,
-                     log_static_map, log_static_side, map_geometry)
-
-APPLICATION_PREFIX = "cdec-sumo"  # application ids allow letters, digits, "-" and "_"
+from .layout import (APPLICATION_PREFIX, KPIS, SERIES, STATE_NAMES, Z_FLOW, Z_VEHICLE, blueprint, entity,
+                     gap_colors, log_static_map, log_static_side, map_geometry)
 
 
 def fleet_scale(scenario) -> float:
