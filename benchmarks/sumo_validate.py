@@ -120,12 +120,13 @@ def main(argv=None) -> int:
     if ckdir is not None:
         ckdir.mkdir(parents=True, exist_ok=True)
     for algo in args.learned:
-        if args.train_minutes <= 0 and not (ckdir and (ckdir / f"{algo}.pt").exists()):
-            continue
         ckpt = ckdir / f"{algo}.pt" if ckdir else None
+        saved = ckpt is not None and ckpt.exists()
+        if args.train_minutes <= 0 and not saved:
+            continue
         t0 = time.perf_counter()
         try:
-            policies[algo], how = learned_policy(algo, scen, dom, str(ckpt) if ckpt and ckpt.exists() else None,
+            policies[algo], how = learned_policy(algo, scen, dom, str(ckpt) if saved else None,
                                                  args.train_minutes, 0, ckpt)
         except ImportError as err:  # the learning side is not installed
             print(f"{algo}: unavailable ({err})")

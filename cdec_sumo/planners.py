@@ -268,9 +268,8 @@ class OAA:
         self.fz, self.fk, self.fto, self.fcost = _free_slots(domain)
         nx = self.nx = len(self.fz)
         self.xcols = np.arange(nx)
-        self.w = float(scen.qos_weight)
         self.qos_w = qos_weights(scen)  # [Z] penalty per passenger short (eq. A.6)
-        self.qz = np.flatnonzero(scen.qos_zones) if self.w > 0 else np.zeros(0, int)
+        self.qz = np.flatnonzero(scen.qos_zones) if scen.qos_weight > 0 else np.zeros(0, int)
         self.nq = len(self.qz)
         self.nv = nx + Z + self.nq  # variables per block: [x, y, u]
         self.busy = busy_periods(scen)  # [Z, Z]

@@ -382,8 +382,8 @@ def period_kpis(bridge: Bridge, trips: pd.DataFrame) -> pd.DataFrame:
     empty_km = bridge.empty_m[:h] / 1000.0
     move_cost = empty_km * bridge.move_per_km
     n_sa = bridge.table.n_sa[0, :h].astype(float)
-    qos = np.array([-dom.global_reward(n_sa[t][None], bridge.demand[t][None], t)[0] for t in range(h)])
     model = [dom.period_kpis(n_sa[t][None], bridge.demand[t][None]) for t in range(h)]
+    qos = np.array([m["qos_penalty"][0] for m in model])
     tele_t = np.array([tt for tt, _ in bridge.runner.stats.teleported])
     teleports = np.array([((tele_t >= bridge.sim_start[t]) & (tele_t < (t + 1) * bridge.period_s)).sum()
                           if len(tele_t) else 0 for t in range(h)])

@@ -108,10 +108,14 @@ class Writer:
         H = n_sa.shape[0]
         n_s, n_sa, demand = np.asarray(n_s)[:H], np.asarray(n_sa), np.asarray(demand)
         # The domain's per-period functions take a batch; the periods of one episode are that batch.
+        series, kpis = self._zone_values(n_s, n_sa, demand)
+        self.periods(root, episode * self.horizon + np.arange(H), n_sa, series, kpis)
+
+    def _zone_values(self, n_s: np.ndarray, n_sa: np.ndarray, demand: np.ndarray) -> tuple[dict, dict]:
+        """Per-zone series (with ``incoming``) and KPIs of a batch of periods: ([B, Z] each, [B] each)."""
         series = self.domain.zone_series(n_s, n_sa, demand)
         series["incoming"] = self.domain.incoming(n_sa.astype(float))
-        kpis = self.domain.period_kpis(n_sa, demand)
-        self.periods(root, episode * self.horizon + np.arange(H), n_sa, series, kpis)
+        return series, self.domain.period_kpis(n_sa, demand)
 
     def prediction(self, root: str, n_s: np.ndarray, n_sa: np.ndarray, demand: np.ndarray, episode: int) -> None:
         """Per period the mean over episodes ``n_s`` [B, H(+1), S], ``n_sa`` [B, H, S, A], ``demand`` [B, H, Z, Z].
@@ -120,15 +124,13 @@ class Writer:
         :func:`~cdec_sumo.sumo.validate.compare` takes them); the flows are the mean ``n_sa``.
         """
         H = n_sa.shape[1]
-        dom = self.domain
         series: dict[str, list] = {}
         kpis: dict[str, list] = {}
         for t in range(H):
-            zs = dom.zone_series(n_s[:, t], n_sa[:, t], demand[:, t])
-            zs["incoming"] = dom.incoming(n_sa[:, t].astype(float))
+            zs, kp = self._zone_values(n_s[:, t], n_sa[:, t], demand[:, t])  # the batch: episodes
             for k, v in zs.items():
                 series.setdefault(k, []).append(v.mean(0))
-            for k, v in dom.period_kpis(n_sa[:, t], demand[:, t]).items():
+            for k, v in kp.items():
                 kpis.setdefault(k, []).append(v.mean())
         self.periods(root, episode * self.horizon + np.arange(H), n_sa.mean(0),
                      {k: np.stack(v) for k, v in series.items()}, {k: np.array(v) for k, v in kpis.items()})
