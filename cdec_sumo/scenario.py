@@ -54,6 +54,7 @@ class Scenario:
     qos_weight: float
     qos_zones: np.ndarray  # [Z] bool, zones with the QoS penalty
     max_busy_periods: int  # C: 0 is exactly the thesis model
+    moves_take_time: bool = False  # a mover serves in its target zone only after its drive (False: thesis)
     network: dict[str, str] = field(default_factory=dict)  # net/taz paths for SUMO, if any
     sumo: dict[str, Any] = field(default_factory=dict)  # SUMO-side settings, passed through
     learning: dict[str, Any] = field(default_factory=dict)  # learning hyper-parameters
@@ -184,6 +185,7 @@ def _build(r: _Reader, base: Path) -> Scenario:
     busy = r.sub("busy")
     max_busy = busy.get("max_periods", int, default=0, check=_nonneg, why="must be >= 0")
     speed_kmh = busy.get("speed_kmh", float, default=25.0, check=_positive, why="must be positive")
+    moves_take_time = busy.get("moves_take_time", bool, default=False)
     if not network:
         # Without a network, free-flow time is distance over the nominal taxi speed.
         time_s = dist_km / speed_kmh * 3600.0
@@ -226,7 +228,7 @@ def _build(r: _Reader, base: Path) -> Scenario:
         time_s=time_s, initial=initial, demand_mean=demand_mean, max_var=max_var,
         demand_sampling=sampling, sigma=_sigma(seed, n_z, max_var), fare=fare, move_cost=move_cost,
         qos_alpha=alpha, qos_weight=weight, qos_zones=qos_zones, max_busy_periods=max_busy,
-        network=network, sumo=dict(r.table.get("sumo", {})), learning=dict(r.table.get("learning", {})),
+        moves_take_time=moves_take_time, network=network, sumo=dict(r.table.get("sumo", {})), learning=dict(r.table.get("learning", {})),
     )
 
 
@@ -330,20 +332,51 @@ def _zones_from_json(path: Path):
 
 def _demand(d: _Reader, base: Path, zone_ids, index, horizon, period_s, start_hour, dist_km) -> np.ndarray:
     n_z = len(zone_ids)
-    if d.has("file"):
-        return _demand_file(d, base / d.get("file", str), index, horizon)
-    gen = d.get("generator", str, default="daily_profile",
-                check=lambda s: s == "daily_profile", why="the only generator is 'daily_profile'")
-    assert gen == "daily_profile"
-    trips = d.get("trips_per_period", float, check=_nonneg, why="must be >= 0")
-    business = _zone_list(d, "business_zones", index)
-    residential = _zone_list(d, "residential_zones", index)
-    peak_factor = d.get("peak_factor", float, default=2.5, check=_positive, why="must be positive")
-    night_factor = d.get("night_factor", float, default=0.3, check=_positive, why="must be positive")
     decay_km = d.get("distance_decay_km", float, default=5.0, check=_positive, why="must be positive")
-    hours = (start_hour + (np.arange(horizon) + 0.5) * period_s / 3600.0) % 24.0
-    return daily_profile_demand(n_z, hours, trips, business, residential, dist_km,
-                                peak_factor, night_factor, decay_km)
+    if d.has("file"):
+        out = _demand_file(d, base / d.get("file", str), index, horizon)
+    else:
+        gen = d.get("generator", str, default="daily_profile",
+                    check=lambda s: s == "daily_profile", why="the only generator is 'daily_profile'")
+        assert gen == "daily_profile"
+        trips = d.get("trips_per_period", float, check=_nonneg, why="must be >= 0")
+        business = _zone_list(d, "business_zones", index)
+        residential = _zone_list(d, "residential_zones", index)
+        peak_factor = d.get("peak_factor", float, default=2.5, check=_positive, why="must be positive")
+        night_factor = d.get("night_factor", float, default=0.3, check=_positive, why="must be positive")
+        hours = (start_hour + (np.arange(horizon) + 0.5) * period_s / 3600.0) % 24.0
+        out = daily_profile_demand(n_z, hours, trips, business, residential, dist_km,
+                                   peak_factor, night_factor, decay_km)
+    events = d.get("events", list, default=[])
+    for k, ev in enumerate(events):
+        if not isinstance(ev, dict):
+            raise d.error(f"events[{k}]", "must be a table (zone, periods, trips)")
+        add_event(out, _Reader(d.source, ev, f"{d.prefix}events[{k}]."), index, dist_km, decay_km)
+    return out
+
+
+def add_event(demand: np.ndarray, ev: "_Reader", index, dist_km: np.ndarray, decay_km: float) -> None:
+    """Add an event's crowd to ``demand`` [H, Z, Z] in place: ``trips`` extra passengers per period
+    leaving ``zone`` in each of ``periods``, to the other zones by ``exp(-dist / decay_km)``.
+
+    A venue letting out (a stadium, a concert hall, a station at a train's arrival): demand
+    that is known in advance, so a policy that sees the period can bring taxis in before it.
+    """
+    zone = ev.get("zone", str)
+    if zone not in index:
+        raise ev.error("zone", f"unknown zone {zone!r}")
+    horizon = demand.shape[0]
+    periods = ev.get("periods", list)
+    if not periods or not all(isinstance(t, int) and not isinstance(t, bool) and 0 <= t < horizon for t in periods):
+        raise ev.error("periods", f"must be a non-empty list of periods in [0, {horizon}) (got {periods!r})")
+    trips = ev.get("trips", float, check=_nonneg, why="must be >= 0")
+    z = index[zone]
+    w = np.exp(-dist_km[z] / decay_km)
+    w[z] = 0.0
+    if w.sum() <= 0:
+        raise ev.error("zone", f"{zone!r} has no other zone to send its crowd to")
+    for t in sorted(set(periods)):
+        demand[t, z] += trips * w / w.sum()
 
 
 def _zone_list(d: _Reader, key: str, index) -> np.ndarray:
@@ -456,6 +489,19 @@ def qos_weights(scen: Scenario) -> np.ndarray:
     with np.errstate(divide="ignore", invalid="ignore"):
         fare = np.where(dz > 0, (scen.demand_mean * scen.fare[None]).sum((0, 2)) / dz, 0.0)
     return scen.qos_weight * fare * scen.qos_zones
+
+
+def move_availability(scen: Scenario) -> np.ndarray:
+    """[Z, Z] share of a period a taxi that drove z -> z' can still look for passengers in z'.
+
+    ``1 - time_s[z, z'] / period_s`` (at least 0; 1 when staying) with ``moves_take_time``;
+    all ones otherwise (the thesis model: a mover arrives at once).
+    """
+    if not scen.moves_take_time:
+        return np.ones_like(scen.time_s, dtype=float)
+    avail = np.clip(1.0 - scen.time_s / scen.period_s, 0.0, 1.0)
+    np.fill_diagonal(avail, 1.0)
+    return avail
 
 
 def busy_periods(scen: Scenario) -> np.ndarray:

@@ -118,3 +118,33 @@ def test_demand_file_in_parquet(write_scenario):
     pd.DataFrame({"period": [0], "origin": ["b"], "destination": ["a"], "count": [3.0]}).to_parquet(
         path.parent / "demand.parquet")
     assert np.isclose(load_scenario(path).demand_mean.sum(), 3.0)
+
+
+def test_demand_events_add_a_crowd_leaving_one_zone(write_scenario):
+    base = load_scenario(write_scenario(scenario_toml(max_var=0.0)))
+    scen = load_scenario(write_scenario(scenario_toml(max_var=0.0, extra="""
+        [[demand.events]]
+        zone = "z4"
+        periods = [2, 3]
+        trips = 40
+    """), "event.toml"))
+    extra = scen.demand_mean - base.demand_mean
+    assert np.allclose(extra[[2, 3]].sum((1, 2)), 40.0)  # 40 more trips in each event period
+    assert np.allclose(extra[[0, 1, 4, 5]], 0.0)  # nothing elsewhere in time
+    assert np.allclose(extra[2].sum(1)[[0, 1, 2, 3, 5, 6, 7, 8]], 0.0)  # all leave z4
+    assert extra[2, 4, 4] == 0.0 and (extra[2, 4, [1, 3, 5, 7]] > extra[2, 4, [0, 2, 6, 8]]).all()  # nearer first
+
+
+@pytest.mark.parametrize("event, field", [
+    ('zone = "z99"\nperiods = [1]\ntrips = 5', "demand.events[0].zone"),
+    ('zone = "z1"\nperiods = [6]\ntrips = 5', "demand.events[0].periods"),
+    ('zone = "z1"\nperiods = []\ntrips = 5', "demand.events[0].periods"),
+    ('zone = "z1"\nperiods = [1]\ntrips = -5', "demand.events[0].trips"),
+    ('zone = "z1"\nperiods = [1]', "demand.events[0].trips"),
+])
+def test_broken_event_names_its_field(event, field, write_scenario, capsys):
+    text = scenario_toml() + "\n[[demand.events]]\n" + event + "\n"
+    path = write_scenario(text)
+    assert main(["simulate", str(path), "--episodes", "1", "--out", str(path.parent / "o")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and field in err and str(path) in err
