@@ -1,4 +1,4 @@
-"""Policies in SUMO on grid4 (16 zones, 300 taxis, 6 periods): served, revenue, drift from the model.
+"""Policies in SUMO on grid4-event (16 zones, 300 taxis, 6 periods): served, revenue, drift from the model.
 
 For stay, greedy, plus-one, min-cost-flow, SUMO's own dispatch (sumo-native) and the learned
 fAfC, MCAC and CCAC, one SUMO run each on the same passengers and the same initial fleet, for
@@ -14,7 +14,7 @@ Bridge overhead = wall time of the bridged stay run / wall time of the sumo-nati
 fleet, passengers and outputs); also shown: the bridged run's wall time over the time SUMO
 spent in its own simulation steps (the Python share).
 
-    python benchmarks/sumo_validate.py [--scenario scenarios/grid4] [--seeds 0 1 2] [--train-minutes 3]
+    python benchmarks/sumo_validate.py [--scenario scenarios/grid4-event] [--seeds 0 1 2] [--train-minutes 3]
                                        [--learned fafc mcac ccac] [--checkpoints DIR] [--episodes 16] [--traci]
 
 Last line: ``served_gain_vs_sumo_native=<x> bridge_overhead=<y> abs_vs_sumo_served_err=<z>``:
@@ -96,7 +96,8 @@ def run_seed(scen, seed: int, policies: dict, episodes: int, traci: bool) -> dic
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--scenario", default=str(ROOT / "scenarios" / "grid4"))
+    ap.add_argument("--scenario", default=str(ROOT / "scenarios" / "grid4-event"),
+                    help="scenario with a [network] (default: grid4-event)")
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2],
                     help="SUMO seeds (passengers, fleet placement, demand); figures are means over them")
     ap.add_argument("--episodes", type=int, default=16, help="count-model episodes per prediction")

@@ -54,7 +54,6 @@ class Scenario:
     qos_weight: float
     qos_zones: np.ndarray  # [Z] bool, zones with the QoS penalty
     max_busy_periods: int  # C: 0 is exactly the thesis model
-    moves_take_time: bool = False  # a mover serves in its target zone only after its drive (False: thesis)
     network: dict[str, str] = field(default_factory=dict)  # net/taz paths for SUMO, if any
     sumo: dict[str, Any] = field(default_factory=dict)  # SUMO-side settings, passed through
     learning: dict[str, Any] = field(default_factory=dict)  # learning hyper-parameters
@@ -185,7 +184,6 @@ def _build(r: _Reader, base: Path) -> Scenario:
     busy = r.sub("busy")
     max_busy = busy.get("max_periods", int, default=0, check=_nonneg, why="must be >= 0")
     speed_kmh = busy.get("speed_kmh", float, default=25.0, check=_positive, why="must be positive")
-    moves_take_time = busy.get("moves_take_time", bool, default=False)
     if not network:
         # Without a network, free-flow time is distance over the nominal taxi speed.
         time_s = dist_km / speed_kmh * 3600.0
@@ -228,7 +226,7 @@ def _build(r: _Reader, base: Path) -> Scenario:
         time_s=time_s, initial=initial, demand_mean=demand_mean, max_var=max_var,
         demand_sampling=sampling, sigma=_sigma(seed, n_z, max_var), fare=fare, move_cost=move_cost,
         qos_alpha=alpha, qos_weight=weight, qos_zones=qos_zones, max_busy_periods=max_busy,
-        moves_take_time=moves_take_time, network=network, sumo=dict(r.table.get("sumo", {})), learning=dict(r.table.get("learning", {})),
+        network=network, sumo=dict(r.table.get("sumo", {})), learning=dict(r.table.get("learning", {})),
     )
 
 
@@ -489,19 +487,6 @@ def qos_weights(scen: Scenario) -> np.ndarray:
     with np.errstate(divide="ignore", invalid="ignore"):
         fare = np.where(dz > 0, (scen.demand_mean * scen.fare[None]).sum((0, 2)) / dz, 0.0)
     return scen.qos_weight * fare * scen.qos_zones
-
-
-def move_availability(scen: Scenario) -> np.ndarray:
-    """[Z, Z] share of a period a taxi that drove z -> z' can still look for passengers in z'.
-
-    ``1 - time_s[z, z'] / period_s`` (at least 0; 1 when staying) with ``moves_take_time``;
-    all ones otherwise (the thesis model: a mover arrives at once).
-    """
-    if not scen.moves_take_time:
-        return np.ones_like(scen.time_s, dtype=float)
-    avail = np.clip(1.0 - scen.time_s / scen.period_s, 0.0, 1.0)
-    np.fill_diagonal(avail, 1.0)
-    return avail
 
 
 def busy_periods(scen: Scenario) -> np.ndarray:

@@ -16,21 +16,14 @@ from conftest import scenario_toml
 
 
 def _recomputed_rewards(scen, n_sa, d, target, valid):
-    """SPEC §2 by plain loops over zones: served x mean fare - move cost, and the QoS term.
-
-    With ``moves_take_time`` a mover z -> z' counts as ``1 - time_s[z, z'] / period_s`` of a taxi.
-    """
+    """SPEC §2 by plain loops over zones: served x mean fare - move cost, and the QoS term."""
     Z = scen.n_zones
     nhat = np.zeros(Z)
     cost = 0.0
     for i in range(Z):  # free states are the first Z
         for j in range(n_sa.shape[1]):
             if valid[i, j] and n_sa[i, j]:
-                to = target[i, j]
-                share = 1.0
-                if scen.moves_take_time and to != i:
-                    share = max(0.0, 1.0 - scen.time_s[i, to] / scen.period_s)
-                nhat[to] += n_sa[i, j] * share
+                nhat[target[i, j]] += n_sa[i, j]
                 cost += n_sa[i, j] * scen.move_cost[i, target[i, j]]
     local, qos, served = -cost, 0.0, 0.0
     for z in range(Z):
@@ -53,14 +46,13 @@ def _recomputed_rewards(scen, n_sa, d, target, valid):
     nx=st.integers(1, 3), ny=st.integers(1, 3), fleet=st.integers(1, 80), horizon=st.integers(1, 4),
     busy=st.integers(0, 2), period_s=st.sampled_from([240.0, 1800.0]), trips=st.floats(0.0, 60.0),
     max_var=st.floats(0.0, 10.0), qos=st.sampled_from([0.0, 1.0, 10.0]), seed=st.integers(0, 2**16),
-    policy=st.sampled_from([Stay(), Uniform(), Greedy()]), move_time=st.booleans(),
+    policy=st.sampled_from([Stay(), Uniform(), Greedy()]),
 )
 def test_sampled_episodes_satisfy_omega_and_reward_formulas(nx, ny, fleet, horizon, busy, period_s, trips,
-                                                            max_var, qos, seed, policy, move_time):
+                                                            max_var, qos, seed, policy):
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "s.toml"
-        extra = "moves_take_time = true\n" if move_time else ""  # lands in [busy], the last table
-        path.write_text(scenario_toml(nx, ny, fleet, horizon, period_s, busy, max_var, trips, qos, seed, extra))
+        path.write_text(scenario_toml(nx, ny, fleet, horizon, period_s, busy, max_var, trips, qos, seed))
         scen = load_scenario(path)
     dom = TaxiDomain(scen)
     ro = sample_episodes(dom, policy, 2, np.random.default_rng(seed))
@@ -77,32 +69,3 @@ def test_sampled_episodes_satisfy_omega_and_reward_formulas(nx, ny, fleet, horiz
             assert np.isclose(kpi["served"][0], served)
             # Busy taxis make no choice: all of them take slot 0.
             assert (n_sa[scen.n_zones:, 1:] == 0).all()
-
-
-def test_a_mover_serves_only_the_part_of_the_period_left_after_its_drive(write_scenario):
-    """moves_take_time: a taxi that drove z -> z' gets a passenger with probability
-    a * min(d / nhat, 1), a = 1 - time_s / period_s, and ends the period in z' otherwise;
-    the zone's expected pickups are min(d, nhat) with movers weighted by a."""
-    path = write_scenario(scenario_toml(nx=2, ny=1, fleet=10, horizon=1, period_s=600, max_var=0.0,
-                                        extra="moves_take_time = true\n"))
-    scen = load_scenario(path)
-    dom = TaxiDomain(scen)
-    a = 1.0 - scen.time_s[0, 1] / 600.0
-    assert 0.0 < a < 1.0  # 2 km at 25 km/h: 288 s of a 600-s period
-    n_sa = np.zeros((1, dom.n_states, dom.n_actions))
-    n_sa[0, 0, 1] = 6  # six taxis drive z0 -> z1
-    n_sa[0, 1, 0] = 2  # two wait in z1
-    d = np.zeros((1, 2, 2))
-    d[0, 1, 0] = 5.0  # five passengers z1 -> z0
-    nhat = 2 + 6 * a
-    p = min(5.0 / nhat, 1.0)
-    P = dom.transition(n_sa, d, 0)[0]
-    assert np.allclose(P.sum(-1)[dom.valid], 1.0)
-    assert np.isclose(P[0, 1, 0], a * p) and np.isclose(P[0, 1, 1], 1 - a * p)  # mover
-    assert np.isclose(P[1, 0, 0], p) and np.isclose(P[1, 0, 1], 1 - p)  # stayer
-    assert np.isclose(dom.period_kpis(n_sa, d)["served"][0], min(5.0, nhat))
-    r = dom.local_reward(n_sa, d, 0)[0]
-    assert np.isclose(r[0, 1], a * p * scen.fare[1, 0] - scen.move_cost[0, 1])
-    # the thesis model (off): the mover counts as a whole taxi
-    off = TaxiDomain(scen.with_overrides(moves_take_time=False))
-    assert np.isclose(off.transition(n_sa, d, 0)[0, 0, 1, 0], min(5.0 / 8.0, 1.0))

@@ -35,6 +35,13 @@ def test_shipped_scenarios_load_with_the_documented_sizes():
     # The daily profile has a morning peak above the night level.
     total = big.demand_mean.sum((1, 2))
     assert total[16] > 2 * total[6]
+    # The SUMO benchmark: 16 zones of its network, 300 taxis, an event doubling periods 3 and 4.
+    event = load_scenario(ROOT / "scenarios/grid4-event")
+    assert (event.n_zones, event.fleet_size, event.horizon) == (16, 300, 6)
+    per_period = event.demand_mean.sum((1, 2))
+    assert np.allclose(per_period[[3, 4]] - 150.0, per_period[[2, 5]], rtol=0.05)
+    assert np.isclose(event.demand_mean[3, event.zone_ids.index("z3")].sum()
+                      - event.demand_mean[2, event.zone_ids.index("z3")].sum(), 150.0, rtol=0.05)
 
 
 def test_explicit_zones_and_demand_table(write_scenario):
@@ -148,3 +155,15 @@ def test_broken_event_names_its_field(event, field, write_scenario, capsys):
     assert main(["simulate", str(path), "--episodes", "1", "--out", str(path.parent / "o")]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and field in err and str(path) in err
+
+
+def test_the_readme_scenario_example_loads(tmp_path):
+    """The annotated scenario of README's "Scenario format" is a valid scenario."""
+    text = (ROOT / "README.md").read_text().split("## Scenario format", 1)[1]
+    block = text.split("```toml", 1)[1].split("```", 1)[0]
+    (tmp_path / "s.toml").write_text(block)
+    scen = load_scenario(tmp_path / "s.toml")
+    assert (scen.n_zones, scen.fleet_size, scen.horizon) == (9, 50, 12)
+    base = load_scenario(ROOT / "scenarios/tiny")
+    extra = (scen.demand_mean - base.demand_mean).sum((1, 2))
+    assert np.allclose(extra[[4, 5]], 40.0) and np.allclose(np.delete(extra, [4, 5]), 0.0, atol=1e-9)

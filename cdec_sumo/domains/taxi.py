@@ -12,12 +12,6 @@ taxis arrive there), gets a passenger with probability ``min(d_t[z'] / nhat[z'],
 ``pbar[z', z'']``, otherwise stays in z' (A.3). Moving z -> z' costs ``cost[z, z']``.
 Local reward A.4 (trip revenue A.5 minus move cost), global QoS reward A.6.
 
-With ``moves_take_time`` (a calibration for SUMO, off in the thesis model) a taxi that drove
-z -> z' looks for passengers in z' only for the share ``a[z, z'] = 1 - time_s[z, z'] / period_s``
-of the period left after its drive: it counts as ``a`` of a taxi in the zone's supply
-``nhat[z'] = sum_z a[z, z'] n_sa[z, z']`` and gets a passenger with probability
-``a[z, z'] min(d_t[z'] / nhat[z'], 1)``, so the expected pickups stay ``min(d_t[z'], nhat[z'])``.
-
 Knows nothing about learning or SUMO; imports numpy and scipy only.
 """
 
@@ -27,7 +21,7 @@ import numpy as np
 from scipy.stats import truncnorm
 
 from ..domain import Domain
-from ..scenario import Scenario, busy_periods, move_availability, qos_weights
+from ..scenario import Scenario, busy_periods, qos_weights
 
 
 class TaxiDomain(Domain):
@@ -63,19 +57,9 @@ class TaxiDomain(Domain):
         self._free_valid = free_valid
         self._arrive_zone = self.slot_zone[:Z].ravel()  # [Z * A]; invalid slots hold no taxis
         self.busy_next = busy_periods(scen)  # [Z, Z] extra busy periods of a trip
-        # avail[i, j]: the share of a taxi that (state i, slot j) adds to its target zone's supply
-        # (1 for every free slot in the thesis model, 0 for busy states and invalid slots).
-        self.avail = np.where(free_valid, move_availability(scen)[self.zone_of_state[:, None], self.slot_zone], 0.0)
-        # Transition groups: one per distinct (target zone, availability) of the free slots (the
-        # target zone alone in the thesis model, group z' = zone z'), then one per busy state.
-        pairs = sorted({(int(self.slot_zone[i, j]), float(self.avail[i, j])) for i, j in zip(*np.nonzero(free_valid))})
-        self._g_zone = np.array([z for z, _ in pairs], int)
-        self._g_avail = np.array([a for _, a in pairs])
-        gid = {pair: g for g, pair in enumerate(pairs)}
-        self._group = np.zeros((S, A), int)
-        for i, j in zip(*np.nonzero(free_valid)):
-            self._group[i, j] = gid[(int(self.slot_zone[i, j]), float(self.avail[i, j]))]
-        self._group[Z:, :] = len(pairs) + np.arange(S - Z)[:, None]
+        # Transition group of each (state, slot): the target zone, or "still busy" for busy states.
+        self._group = self.slot_zone.copy()
+        self._group[Z:, :] = np.arange(Z, S)[:, None]
         self.fare = scen.fare
         self.qos_w = qos_weights(scen)  # [Z] w_z, 0 outside the QoS zones
         self.move_cost = scen.move_cost
@@ -107,17 +91,9 @@ class TaxiDomain(Domain):
         code = np.arange(B)[:, None] * self.n_zones + self._arrive_zone[None, :]
         return np.bincount(code.ravel(), weights=free.ravel(), minlength=B * self.n_zones).reshape(B, -1)
 
-    def supply(self, n_sa: np.ndarray) -> np.ndarray:
-        """``nhat[z'] = sum_z a[z, z'] n_sa[z, z']``: [B, Z], the free taxis looking for passengers
-        in each zone (movers weighted by the share of the period left after their drive;
-        :meth:`incoming` when moves take no time)."""
-        if not self.scenario.moves_take_time:
-            return self.incoming(n_sa)
-        return self.incoming(n_sa * self.avail)
-
     def _pickup(self, n_sa: np.ndarray, d_t: np.ndarray):
         dz = self.zone_demand(d_t).astype(float)
-        nhat = self.supply(n_sa)
+        nhat = self.incoming(n_sa)
         with np.errstate(divide="ignore", invalid="ignore"):
             p_pick = np.where(nhat > 0, np.minimum(dz / nhat, 1.0), (dz > 0).astype(float))  # eq. A.1
             q = np.where(dz[..., None] > 0, d_t / dz[..., None], 0.0)  # destination split, eq. A.2
@@ -172,21 +148,18 @@ class TaxiDomain(Domain):
         """
         B, Z, S = n_sa.shape[0], self.n_zones, self.n_states
         _, _, p_pick, q = self._pickup(n_sa, d_t)
-        # dest[b, z', s']: where a taxi that got a passenger in z' is at the next period (eq. A.2).
-        dest = np.zeros((B, Z, S))
+        # land[b, z', s']: where a free taxi that drove to z' is at the next period.
+        # Groups: Z "drove to z'" groups, then one per busy state.
+        free = np.zeros((B, Z, S))
         dest_state = self.busy_next * Z + np.arange(Z)[None, :]  # [Z, Z] state after trip z'->z''
         # Distinct z'' give distinct states, so a plain scatter (no accumulation) is exact.
         flat = (np.arange(Z)[:, None] * S + dest_state).ravel()
-        dest.reshape(B, -1)[:, flat] = q.reshape(B, -1)
-        # land[b, g, s']: free groups g (drove to zone z_g, availability a_g), then busy states.
-        gz = self._g_zone
-        G = len(gz)
-        pick = self._g_avail[None] * p_pick[:, gz]  # [B, G] chance of a passenger
-        land = np.zeros((B, G + S - Z, S))
-        land[:, :G] = pick[..., None] * dest[:, gz]
-        land[:, np.arange(G), gz] += 1.0 - pick  # eq. A.3: no passenger, stay in z_g
+        free.reshape(B, -1)[:, flat] = (p_pick[..., None] * q).reshape(B, -1)
+        free[:, np.arange(Z), np.arange(Z)] += 1.0 - p_pick  # eq. A.3: no passenger, stay in z'
+        land = np.zeros((B, S, S))
+        land[:, :Z] = free
         busy = np.arange(Z, S)
-        land[:, G + busy - Z, busy - Z] = 1.0  # a busy taxi has one period less to go
+        land[:, busy, busy - Z] = 1.0  # a busy taxi has one period less to go
         return land, self._group
 
     def transition(self, n_sa: np.ndarray, d_t: np.ndarray, t: int) -> np.ndarray:
@@ -196,8 +169,8 @@ class TaxiDomain(Domain):
     def local_reward(self, n_sa: np.ndarray, d_t: np.ndarray, t: int) -> np.ndarray:
         """eq. A.4: ``-cost[z, z'] + min(d[z']/nhat[z'], 1) * mean fare of z'`` per free (z, slot)."""
         _, _, p_pick, _ = self._pickup(n_sa, d_t)
-        gain = (p_pick * self.mean_fare(d_t))[:, self.slot_zone] * self.avail
-        return gain - self.slot_cost
+        gain = (p_pick * self.mean_fare(d_t))[:, self.slot_zone]
+        return np.where(self._free_valid, gain, 0.0) - self.slot_cost
 
     def global_reward(self, n_sa: np.ndarray, d_t: np.ndarray, t: int) -> np.ndarray:
         """eq. A.6: ``sum_z w_z min(0, nhat[z] - alpha d[z])``, ``w_z`` = w x the zone's mean fare."""
@@ -205,7 +178,7 @@ class TaxiDomain(Domain):
         if scen.qos_weight == 0:
             return np.zeros(n_sa.shape[0])
         dz = self.zone_demand(d_t)
-        gap = np.minimum(0.0, self.supply(n_sa) - scen.qos_alpha * dz)
+        gap = np.minimum(0.0, self.incoming(n_sa) - scen.qos_alpha * dz)
         return (gap * self.qos_w).sum(-1)
 
     # ------------------------------------------------------------------ KPIs

@@ -154,10 +154,10 @@ class TaxiGlobalCritic(nn.Module):
         Z, S, A, H = domain.n_zones, domain.n_states, domain.n_actions, domain.horizon
         self.Z, self.S, self.A, self.H, self.M = Z, S, A, H, float(domain.fleet_size)
         self.alpha = float(domain.scenario.qos_alpha)
-        arrive = np.zeros((S * A, Z), np.float32)  # nhat = n_sa @ arrive: supply of free taxis in z
+        arrive = np.zeros((S * A, Z), np.float32)  # nhat = n_sa @ arrive: free taxis driving to z
         free = (np.arange(S)[:, None] < Z) & domain.valid
         rows = np.flatnonzero(free.ravel())
-        arrive[rows, domain.target.ravel()[rows]] = domain.avail.ravel()[rows]  # 1 in the thesis model
+        arrive[rows, domain.target.ravel()[rows]] = 1.0
         self.register_buffer("arrive", torch.as_tensor(arrive))
         # Empty-drive cost of each (state, slot), from the domain's zone-to-zone move costs.
         self.register_buffer("slot_cost", torch.as_tensor(domain.slot_cost, dtype=torch.float32))
