@@ -10,6 +10,12 @@ policy that runs in both simulators the relative error of the count model's pred
 on the scenario's count model for ``--train-minutes`` each, or read from ``--checkpoints DIR``
 (``DIR/fafc.pt`` ...; trained ones are saved there, so a rerun skips training).
 
+The default city is grid4-event (scenarios/grid4-event): demand that changes in a way known in
+advance (a crowd leaving the corner zone z3 in periods 3 and 4), the case repositioning exists
+for. On grid4 (stationary demand, 400 trips per period for 300 taxis) hardly a taxi is free at a
+period start after the first period, so every policy serves about the same (all within 2.5% of
+each other, min-cost-flow ahead of the learned ones by 0.3 passengers of ~2140).
+
 Bridge overhead = wall time of the bridged stay run / wall time of the sumo-native run (same
 fleet, passengers and outputs); also shown: the bridged run's wall time over the time SUMO
 spent in its own simulation steps (the Python share).
