@@ -1,7 +1,9 @@
 """Policies in SUMO on grid4-event (16 zones, 300 taxis, 6 periods): served, revenue, drift from the model.
 
-For stay, greedy, plus-one, min-cost-flow, SUMO's own dispatch (sumo-native) and the learned
-fAfC, MCAC and CCAC, one SUMO run each on the same passengers and the same initial fleet, for
+For stay, greedy, plus-one, min-cost-flow, SUMO's own dispatch (sumo-native), the learned
+fAfC, MCAC and CCAC, and the thesis's anticipatory planner OAA as a reference (it samples the
+future from the scenario's demand model, so it is the bar to approach rather than a peer;
+``--no-oaa`` skips it), one SUMO run each on the same passengers and the same initial fleet, for
 each of ``--seeds`` (the figures are means over the seeds),
 printing served rate, revenue, empty km, waiting time and real-time factor, and for every
 policy that runs in both simulators the relative error of the count model's prediction
@@ -50,6 +52,10 @@ from cdec_sumo.sumo.validate import NATIVE, compare, model_rollout, prepare, run
 
 HEURISTIC = ("stay", "greedy", "plus-one", "min-cost-flow")
 LEARNED = ("fafc", "mcac", "ccac")
+# The thesis's anticipatory planner: it samples future demand from the scenario's own demand model
+# and solves the horizon's fleet LP each period, so it is the bar the learned policies approach
+# (thesis: MCAC ~97% of it), not a rule an operator runs; shown, but not among the peers of x.
+REFERENCE = ("oaa",)
 
 
 def learned_policy(algo: str, scenario, domain, checkpoint: str | None, minutes: float, seed: int,
@@ -113,6 +119,7 @@ def main(argv=None) -> int:
     ap.add_argument("--checkpoints", default=None,
                     help="directory of ALGO.pt checkpoints: used where present, written where trained")
     ap.add_argument("--traci", action="store_true", help="run SUMO through traci instead of libsumo")
+    ap.add_argument("--no-oaa", action="store_true", help="skip the OAA reference planner")
     args = ap.parse_args(argv)
 
     scen = load_scenario(args.scenario)
@@ -123,6 +130,8 @@ def main(argv=None) -> int:
           f"dispatch scope {setup.settings.dispatch_scope}, patience {setup.settings.patience_s:g} s")
 
     policies: dict[str, object] = {name: make_policy(name, scen, dom) for name in HEURISTIC}
+    if not args.no_oaa:
+        policies.update({name: make_policy(name, scen, dom) for name in REFERENCE})
     ckdir = Path(args.checkpoints) if args.checkpoints else None
     if ckdir is not None:
         ckdir.mkdir(parents=True, exist_ok=True)
@@ -176,15 +185,20 @@ def main(argv=None) -> int:
     py_share = by["stay"]["wall_s"] / by["stay"]["sumo_s"]
     errs = [abs(r["served_err"]) for r in rows if not math.isnan(r["served_err"])]
     abs_err = float(np.mean(errs)) if errs else math.nan
-    non_learned = [r for r in rows if r["policy"] not in LEARNED]
+    peers = [n for n in names if n not in LEARNED and n not in REFERENCE]  # what an operator runs
+    non_learned = [by[n] for n in peers]
     top = max(non_learned, key=lambda r: r["served"])
     print()
     if best:
-        wins = sum(r[best["policy"]]["served"] > max(r[n]["served"] for n in names if n not in LEARNED)
+        wins = sum(r[best["policy"]]["served"] > max(r[n]["served"] for n in peers)
                    for r in per_seed)
         print(f"best learned policy {best['policy']}: served {best['served']:.1f} vs best non-learned "
               f"{top['policy']} {top['served']:.1f} and sumo-native {native['served']:.1f} (mean); "
-              f"it beats every non-learned policy in {wins}/{len(per_seed)} seeds")
+              f"it beats every non-learned policy ({', '.join(peers)}) in {wins}/{len(per_seed)} seeds")
+        for n in REFERENCE:
+            if n in by:
+                print(f"reference {n} (samples future demand from the scenario's model, plans the horizon): "
+                      f"served {by[n]['served']:.1f}; {best['policy']} / {n} = {best['served'] / by[n]['served']:.3f}")
     print(f"bridge: stay run {by['stay']['wall_s']:.2f} s vs sumo-native {native['wall_s']:.2f} s; "
           f"stay run / its SUMO steps = {py_share:.2f}; SUMO real-time factor {by['stay']['rtf']:.0f} (stay), "
           f"{native['rtf']:.0f} (native)")
