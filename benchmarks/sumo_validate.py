@@ -23,7 +23,8 @@ fleet, passengers and outputs); also shown: the bridged run's wall time over the
 spent in its own simulation steps (the Python share).
 
     python benchmarks/sumo_validate.py [--scenario scenarios/grid4-event] [--seeds 0 1 2] [--train-minutes 3]
-                                       [--learned fafc mcac ccac] [--checkpoints DIR] [--episodes 16] [--traci]
+                                       [--train-seed 0] [--learned fafc mcac ccac] [--checkpoints DIR]
+                                       [--episodes 16] [--no-oaa] [--traci]
 
 Last line: ``served_gain_vs_sumo_native=<x> bridge_overhead=<y> abs_vs_sumo_served_err=<z>``:
 x = mean served by the best learned policy / mean served by sumo-native (nan without learned policies),
@@ -114,6 +115,7 @@ def main(argv=None) -> int:
                     help="SUMO seeds (passengers, fleet placement, demand); figures are means over them")
     ap.add_argument("--episodes", type=int, default=16, help="count-model episodes per prediction")
     ap.add_argument("--train-minutes", type=float, default=3.0, help="training budget per learned policy")
+    ap.add_argument("--train-seed", type=int, default=0, help="seed of the learners (default 0)")
     ap.add_argument("--learned", nargs="*", default=list(LEARNED), choices=list(LEARNED),
                     help="learned policies to train and run (default: fafc mcac ccac)")
     ap.add_argument("--checkpoints", default=None,
@@ -143,7 +145,7 @@ def main(argv=None) -> int:
         t0 = time.perf_counter()
         try:
             policies[algo], how = learned_policy(algo, scen, dom, str(ckpt) if saved else None,
-                                                 args.train_minutes, 0, ckpt)
+                                                 args.train_minutes, args.train_seed, ckpt)
         except ImportError as err:  # the learning side is not installed
             print(f"{algo}: unavailable ({err})")
             continue
