@@ -349,11 +349,11 @@ def _demand(d: _Reader, base: Path, zone_ids, index, horizon, period_s, start_ho
     for k, ev in enumerate(events):
         if not isinstance(ev, dict):
             raise d.error(f"events[{k}]", "must be a table (zone, periods, trips)")
-        add_event(out, _Reader(d.source, ev, f"{d.prefix}events[{k}]."), index, dist_km, decay_km)
+        _add_event(out, _Reader(d.source, ev, f"{d.prefix}events[{k}]."), index, dist_km, decay_km)
     return out
 
 
-def add_event(demand: np.ndarray, ev: "_Reader", index, dist_km: np.ndarray, decay_km: float) -> None:
+def _add_event(demand: np.ndarray, ev: _Reader, index, dist_km: np.ndarray, decay_km: float) -> None:
     """Add an event's crowd to ``demand`` [H, Z, Z] in place: ``trips`` extra passengers per period
     leaving ``zone`` in each of ``periods``, to the other zones by ``exp(-dist / decay_km)``.
 
