@@ -64,12 +64,23 @@ def _run(capsys, *argv):
     return code, err[-1] if err else ""
 
 
+_EVENT = "\n[[demand.events]]\n{}\n"
 BROKEN = {
     "missing field": (scenario_toml().replace("fleet_size = 50\n", ""), "fleet_size: missing field"),
     "negative fleet": (scenario_toml(fleet=-3), "fleet_size: must be a positive number of taxis"),
     "unknown adjacency": (EXPLICIT.replace('b = ["c"]', 'b = ["x"]'), "zones.adjacency.b: unknown zone 'x'"),
     "not toml": ("fleet_size = = 3", "not valid TOML"),
     "wrong type": (scenario_toml().replace("horizon = 6", 'horizon = "six"'), "horizon: must be int"),
+    "event zone": (scenario_toml() + _EVENT.format('zone = "z99"\nperiods = [1]\ntrips = 5'),
+                   "demand.events[0].zone: unknown zone 'z99'"),
+    "event period": (scenario_toml() + _EVENT.format('zone = "z1"\nperiods = [6]\ntrips = 5'),
+                     "demand.events[0].periods: must be a non-empty list of periods in [0, 6)"),
+    "event no periods": (scenario_toml() + _EVENT.format('zone = "z1"\nperiods = []\ntrips = 5'),
+                         "demand.events[0].periods: must be a non-empty list"),
+    "event negative": (scenario_toml() + _EVENT.format('zone = "z1"\nperiods = [1]\ntrips = -5'),
+                       "demand.events[0].trips: must be >= 0"),
+    "event no trips": (scenario_toml() + _EVENT.format('zone = "z1"\nperiods = [1]'),
+                       "demand.events[0].trips: missing field"),
 }
 
 
@@ -140,21 +151,6 @@ def test_demand_events_add_a_crowd_leaving_one_zone(write_scenario):
     assert np.allclose(extra[[0, 1, 4, 5]], 0.0)  # nothing elsewhere in time
     assert np.allclose(extra[2].sum(1)[[0, 1, 2, 3, 5, 6, 7, 8]], 0.0)  # all leave z4
     assert extra[2, 4, 4] == 0.0 and (extra[2, 4, [1, 3, 5, 7]] > extra[2, 4, [0, 2, 6, 8]]).all()  # nearer first
-
-
-@pytest.mark.parametrize("event, field", [
-    ('zone = "z99"\nperiods = [1]\ntrips = 5', "demand.events[0].zone"),
-    ('zone = "z1"\nperiods = [6]\ntrips = 5', "demand.events[0].periods"),
-    ('zone = "z1"\nperiods = []\ntrips = 5', "demand.events[0].periods"),
-    ('zone = "z1"\nperiods = [1]\ntrips = -5', "demand.events[0].trips"),
-    ('zone = "z1"\nperiods = [1]', "demand.events[0].trips"),
-])
-def test_broken_event_names_its_field(event, field, write_scenario, capsys):
-    text = scenario_toml() + "\n[[demand.events]]\n" + event + "\n"
-    path = write_scenario(text)
-    assert main(["simulate", str(path), "--episodes", "1", "--out", str(path.parent / "o")]) == 2
-    err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1 and field in err and str(path) in err
 
 
 def test_the_readme_scenario_example_loads(tmp_path):
