@@ -15,3 +15,6 @@ class InputError(Exception):
         self.reason = reason
         where = self.source if field is None else f"{self.source}: {field}"
         super().__init__(f"{where}: {reason}".replace("\n", " "))
+
+    def __reduce__(self):  # pickles with its three parts (a SUMO worker process sends it back)
+        return (InputError, (self.source, self.field, self.reason))

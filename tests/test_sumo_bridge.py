@@ -199,3 +199,17 @@ def test_counts_of_finished_periods_only(greedy):
     res = greedy[0].result
     c = res.counts
     assert isinstance(c, CountTable) and c.horizon == res.periods_done and c.n_s.shape[1] == res.periods_done + 1
+
+
+def test_a_passenger_gives_up_only_before_a_taxi_is_assigned(setup, tmp_path):
+    # Removing a passenger whose taxi is on its way is what crashed SUMO on real networks
+    # (see Fleet.give_up): with a short patience many give up, none of them had a taxi.
+    scen = load_scenario(GRID3)
+    scen.sumo = {**scen.sumo, "patience_s": 60.0}
+    impatient = prepare(scen, seed=0)
+    trips = run_in_sumo(impatient, "stay", tmp_path, write=False).result.trips
+    lost, served = trips[trips["status"] == "lost"], trips[trips["status"] == "served"]
+    assert len(lost) > 0.1 * len(trips)
+    assert lost["assigned_s"].isna().all()
+    assert (served["assigned_s"] - served["request_s"] <= 60.0 + impatient.settings.dispatch_interval_s).all()
+    assert (served["assigned_s"] <= served["pickup_s"]).all()

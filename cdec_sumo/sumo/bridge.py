@@ -149,7 +149,7 @@ class Bridge:
         self._odo = (np.zeros(self.N), np.zeros(self.N))
         self._next = {"dispatch": 0.0, "observe": 0.0, "check": 60.0}  # simulated times of the next ticks
         self.status, self.message = "ok", ""
-        self._wall0 = 0.0
+        self._wall0 = time.perf_counter()
 
     # ------------------------------------------------------------------ the loop
     def run(self, on_period_end: Callable[["Bridge"], None] | None = None) -> BridgeResult:
@@ -330,11 +330,12 @@ class Bridge:
         assign = self.fleet.stats.assignment
         persons = self.pax["person"].to_numpy()
         taxi = [assign.get(p, ("", math.nan))[0] if s == SERVED else "" for p, s in zip(persons, self.pax_status)]
+        assigned = np.array([assign.get(p, ("", math.nan))[1] for p in persons], float)
         return pd.DataFrame({
             "person": persons, "period": self.pax_period, "origin": zid[self.pax_o],
             "destination": zid[self.pax_d], "from_edge": self.pax["from_edge"].to_numpy(),
             "to_edge": self.pax["to_edge"].to_numpy(), "request_s": self.pax_request,
-            "pickup_s": np.full(len(persons), np.nan), "dropoff_s": self.pax_dropoff,
+            "assigned_s": assigned, "pickup_s": np.full(len(persons), np.nan), "dropoff_s": self.pax_dropoff,
             "taxi": taxi, "fare": self.pax_fare, "route_length_m": np.full(len(persons), np.nan),
             "status": np.asarray(STATUS_NAMES, dtype=object)[self.pax_status],
         })

@@ -32,6 +32,9 @@ from ..errors import InputError
 from .network import load_net, read_taz
 
 TAXI_VTYPE = "taxi"
+# Shortest edge a taxi is inserted on, parks on, or a passenger rides from or to: a taxi
+# (5 m) plus its gap (2.5 m) and room to stop. Shorter zone edges still count for the zone.
+MIN_EDGE_M = 10.0
 PERSON_PREFIX = "p"
 TAXI_PREFIX = "taxi"
 
@@ -47,6 +50,11 @@ class ZoneMap:
     shape: dict[str, list[tuple[float, float]]]  # lane-0 centre line
     net_path: Path
     taz_path: Path
+    usable: list[list[str]] = None  # [Z] zone edges of at least MIN_EDGE_M (all of them if none is)
+
+    def __post_init__(self):
+        if self.usable is None:
+            self.usable = [[e for e in es if self.length_m[e] >= MIN_EDGE_M] or list(es) for es in self.edges]
 
     @property
     def n_zones(self) -> int:
@@ -125,8 +133,8 @@ def make_passengers(zmap: ZoneMap, d: np.ndarray, period_s: float, rng: np.rando
     from_edge = np.empty(n, object)
     to_edge = np.empty(n, object)
     for k in range(n):
-        src = zmap.edges[o[k]]
-        dst = zmap.edges[dd[k]]
+        src = zmap.usable[o[k]]
+        dst = zmap.usable[dd[k]]
         a = src[rng.integers(len(src))]
         b = dst[rng.integers(len(dst))]
         while b == a and len(dst) > 1:  # a ride needs somewhere to go
@@ -149,13 +157,13 @@ def make_passengers(zmap: ZoneMap, d: np.ndarray, period_s: float, rng: np.rando
 def place_taxis(zmap: ZoneMap, n_zone: np.ndarray, rng: np.random.Generator) -> pd.DataFrame:
     """``n_zone[z]`` taxis on edges of zone z: columns ``taxi``, ``zone``, ``edge``, ``pos``.
 
-    Taxis of a zone go to distinct edges while there are edges left, then share edges at
-    distinct positions, so every insertion at t = 0 finds room.
+    Taxis of a zone go to distinct edges (of at least ``MIN_EDGE_M``) while there are edges
+    left, then share edges at distinct positions, so every insertion at t = 0 finds room.
     """
     n_zone = np.asarray(n_zone, int)
     rows = []
     for z, count in enumerate(n_zone):
-        edges = list(zmap.edges[z])
+        edges = list(zmap.usable[z])
         order = rng.permutation(len(edges))
         per_edge = -(-count // len(edges)) if count else 0  # ceil
         for k in range(count):

@@ -3,7 +3,7 @@
 :class:`Fleet` reads every taxi's zone (its edge's TAZ) and taxi-device state, sends a free
 taxi to an edge of another zone, dispatches free taxis to the waiting passengers of their own
 zone (oldest request first, nearest taxi; optionally a neighbour zone's taxi when the zone has
-none), and removes passengers whose patience ran out. It keeps only what SUMO cannot tell
+none), and removes passengers whose patience ran out before a taxi was assigned. It keeps only what SUMO cannot tell
 cheaply: which taxis are repositioning and where to, and which passenger went to which taxi.
 
 Repositioning uses what works in SUMO's microscopic model (SUMO 1.28): an idle taxi is
@@ -37,7 +37,6 @@ class DispatchStats:
     failed: int = 0
     moves: int = 0
     move_failed: int = 0
-    reparked: int = 0
     assignment: dict[str, tuple[str, float]] = field(default_factory=dict)  # person -> (taxi, time_s)
 
 
@@ -146,7 +145,7 @@ class Fleet:
         api, v = self.api, self.ids[k]
         veh = api.vehicle
         here = veh.getRoadID(v)
-        edges = [e for e in self.zmap.edges[zone] if e != here] or self.zmap.edges[zone]
+        edges = [e for e in self.zmap.usable[zone] if e != here] or self.zmap.usable[zone]
         if near:
             x, y = veh.getPosition(v)
             start = np.array([self.zmap.shape[e][0] for e in edges])
@@ -175,47 +174,31 @@ class Fleet:
             self.send(k, int(self.zone[k]))
 
     def give_up(self, persons) -> list[str]:
-        """Remove passengers who are not in a taxi yet (patience ran out); returns those removed.
+        """Remove those of ``persons`` (patience ran out) that no taxi is assigned to; returns them.
+
+        Patience is the time a passenger waits for a taxi to be *assigned*: once one is on its
+        way the passenger waits for it, and is never removed. Removing an assigned passenger is
+        what crashed SUMO 1.28 on real networks: ``person.remove`` segfaults when the taxi of
+        the passenger's reservation has left the simulation (a stale pointer in the taxi
+        device), and a removal that cancels a pickup under way cuts the taxi's route to its
+        current edge, where SUMO may fail to place the idle stop (a junction lane) and the
+        taxi drives off the network. A reservation SUMO still lists as new or retrieved
+        (``getTaxiReservations(3)``) has no taxi, and removing its passenger is safe.
 
         Patience is applied here, between steps, rather than by SUMO's
-        ``--time-to-teleport.ride``: a give-up cancels a pickup a taxi may be driving to and
-        cuts that taxi's route to its current edge; inside a SUMO step the taxi can then
-        reach the end of the edge before its idle stop is set and leave the simulation (seen
-        with SUMO 1.28). Here such taxis are parked again (:meth:`repark`) before SUMO moves on.
+        ``--time-to-teleport.ride``, which cancels pickups under way as well.
         """
         if not persons:
             return []
-        person, veh = self.api.person, self.api.vehicle
-        fetching = set(veh.getTaxiFleet(1))  # on the way to a pickup, no one on board
+        person = self.api.person
+        unassigned = {p for r in person.getTaxiReservations(3) for p in r.persons}
         gone: list[str] = []
         for p in persons:
-            try:
-                if person.getVehicle(p):  # on board: it will arrive
-                    continue
-                person.remove(p)
-            except Exception:  # already gone
+            if p not in unassigned:  # assigned, on board, or already gone
                 continue
+            person.remove(p)
             gone.append(p)
-        if gone and fetching:
-            self.repark(fetching.intersection(veh.getTaxiFleet(0)))
         return gone
-
-    def repark(self, taxis) -> int:
-        """Give each of these empty taxis that neither stands still nor has a stop a parking stop nearby."""
-        veh = self.api.vehicle
-        n = 0
-        for v in taxis:
-            k = self.index.get(v)
-            if k is None or veh.isStopped(v) or veh.getStops(v):
-                continue
-            z = self._edge_zone(v)
-            if z >= 0:
-                self.zone[k] = z
-            if self.send(k, int(self.zone[k]), near=True):
-                self.stats.moves -= 1  # not a policy move
-                self.stats.reparked += 1
-                n += 1
-        return n
 
     def dispatch(self, now_s: float) -> int:
         """Assign waiting passengers to free taxis of their zone, oldest request first, nearest taxi.

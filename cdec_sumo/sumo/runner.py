@@ -49,8 +49,9 @@ class SumoSettings:
     step_length_s: float = 1.0
     """Simulation step."""
     patience_s: float = 300.0
-    """A passenger not in a taxi this long after the request gives up (applied between steps by
-    the bridge, see ``Fleet.give_up``, not by ``--time-to-teleport.ride``)."""
+    """A passenger with no taxi assigned this long after the request gives up; one whose taxi is
+    on its way waits for it (applied between steps by the bridge, see ``Fleet.give_up``, not by
+    ``--time-to-teleport.ride``)."""
     dispatch_interval_s: float = 10.0
     """Seconds between dispatch rounds, the bridge's and SUMO's own (``--device.taxi.dispatch-period``)."""
     dispatch_scope: str = "zone"

@@ -38,6 +38,7 @@ from ..sampler import Rollout, sample_episodes
 from .bridge import Bridge, BridgeResult, Observer, finalise
 from .demand import ZoneMap, load_zone_map, make_passengers, place_taxis, write_routes
 from .runner import SumoRunner, SumoSettings
+from .worker import run_in_child
 
 NATIVE = "sumo-native"
 
@@ -101,8 +102,13 @@ class SumoOutcome:
 
 def run_in_sumo(setup: Setup, policy_spec: str | None, out_dir: str | Path, *, native: bool = False,
                 use_traci: bool = False, observer: Observer | None = None, policy=None,
-                write: bool = True) -> SumoOutcome:
-    """Run ``policy_spec`` (a registry name or checkpoint) or SUMO's own dispatch in SUMO."""
+                write: bool = True, isolate: bool = True) -> SumoOutcome:
+    """Run ``policy_spec`` (a registry name or checkpoint) or SUMO's own dispatch in SUMO.
+
+    With ``isolate`` (default) SUMO runs in a forked worker process (:mod:`.worker`): if SUMO
+    dies there (a segmentation fault in libsumo), the outcome says so (status ``crashed``,
+    the signal and the period) and keeps every finished period.
+    """
     from ..registry import make_policy
 
     out = Path(out_dir)
@@ -118,15 +124,28 @@ def run_in_sumo(setup: Setup, policy_spec: str | None, out_dir: str | Path, *, n
     runner = SumoRunner(setup.zmap.net_path, [routes], out, "sumo", seed=setup.seed, settings=setup.settings,
                         native=native, use_traci=use_traci)
 
-    def save(bridge: Bridge) -> None:
-        if write:
-            _write_outputs(out, dom, bridge.counts(), bridge.kpis(), bridge.trips())
+    def work(watch: Observer | None, report) -> BridgeResult:
+        def period_end(bridge: Bridge) -> None:
+            if write:
+                _write_outputs(out, dom, bridge.counts(), bridge.kpis(), bridge.trips())
+            report(bridge.result())
 
-    with runner:
-        bridge = Bridge(runner, dom, policy, setup.zmap, setup.taxis, setup.passengers, setup.demand,
-                        policy_rng, native=native, observer=observer)
-        result = bridge.run(on_period_end=save)
-    result = finalise(bridge, result, runner.output("tripinfo"))
+        with runner:
+            bridge = Bridge(runner, dom, policy, setup.zmap, setup.taxis, setup.passengers, setup.demand,
+                            policy_rng, native=native, observer=watch)
+            report(bridge.result())
+            result = bridge.run(on_period_end=period_end)
+        return finalise(bridge, result, runner.output("tripinfo"))
+
+    if isolate:
+        child = run_in_child(work, observer)
+        result = child.final
+        if child.died:  # SUMO took the worker with it: keep what the worker reported last
+            result = child.last
+            result.status = "crashed"
+            result.message = f"SUMO crashed ({child.death()}) in period {result.periods_done}"
+    else:
+        result = work(observer, lambda _snap: None)
     outcome = SumoOutcome(name, result, out, time.perf_counter() - t0)
     if write:
         _write_outputs(out, dom, result.counts, result.kpis, result.trips)

@@ -1,0 +1,107 @@
+"""SUMO in a worker process (cdec_sumo.sumo.worker): the SUMO side killed mid-run.
+
+A policy runs inside the worker, next to libsumo; at the start of period 2 of a grid3 run it
+sends the worker SIGSEGV, what a segmentation fault inside libsumo does (SUMO 1.28's
+``person.remove`` of a passenger whose taxi has left did that on real networks, see
+``Fleet.give_up``; it is undefined behaviour, not a reliable way to crash a test).
+"""
+
+from __future__ import annotations
+
+import faulthandler
+import json
+import os
+import signal
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from cdec_sumo.cli import main
+from cdec_sumo.errors import InputError
+from cdec_sumo.policies import Policy
+from cdec_sumo.scenario import load_scenario
+from cdec_sumo.sumo.validate import EXIT_CRASHED, prepare, run_in_sumo
+from cdec_sumo.sumo.worker import run_in_child
+
+ROOT = Path(__file__).resolve().parents[1]
+GRID3 = ROOT / "scenarios" / "grid3"
+CRASH_PERIOD = 2
+
+
+class CrashesSumo(Policy):
+    """Stays put; at the start of period 2 the SUMO worker it runs in dies of a segmentation
+    fault (in the process that made it, e.g. for the count model's rollout, it only stays)."""
+
+    def __init__(self):
+        self.parent = os.getpid()
+
+    def probs(self, domain, obs, n_s, d_t, t):
+        if t == CRASH_PERIOD and os.getpid() != self.parent:
+            os.kill(os.getpid(), signal.SIGSEGV)
+        pi = np.zeros((n_s.shape[0], domain.n_states, domain.n_actions))
+        pi[..., 0] = 1.0
+        return pi
+
+
+@pytest.fixture(autouse=True)
+def no_fault_dump():
+    """The worker inherits pytest's faulthandler, whose dump of the killed worker is only noise here."""
+    was = faulthandler.is_enabled()
+    faulthandler.disable()
+    yield
+    if was:
+        faulthandler.enable()
+
+
+@pytest.fixture(scope="module")
+def setup():
+    return prepare(load_scenario(GRID3), seed=0)
+
+
+def test_a_segfault_in_sumo_keeps_the_finished_periods(setup, tmp_path):
+    out = run_in_sumo(setup, "crashes", tmp_path, policy=CrashesSumo())
+    res = out.result
+    assert res.status == "crashed"
+    assert "signal 11" in res.message and f"in period {CRASH_PERIOD}" in res.message
+    assert res.periods_done == CRASH_PERIOD
+    assert out.exit_code == EXIT_CRASHED
+    kpis = pd.read_parquet(tmp_path / "kpis.parquet")
+    assert list(kpis["period"]) == list(range(CRASH_PERIOD))
+    s = pd.read_parquet(tmp_path / "counts_s.parquet")
+    assert sorted(s["period"].unique()) == list(range(CRASH_PERIOD + 1))
+    assert (s.groupby("period")["count"].sum() == setup.domain.fleet_size).all()
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["status"] == "crashed" and summary["periods_done"] == CRASH_PERIOD
+    trips = pd.read_parquet(tmp_path / "trips.parquet")
+    assert len(trips) == len(setup.passengers)
+
+
+def test_validate_reports_a_sumo_segfault_with_exit_3(tmp_path, capsys, monkeypatch):
+    import cdec_sumo.registry as registry
+
+    monkeypatch.setattr(registry, "make_policy", lambda *a, **k: CrashesSumo())
+    out = tmp_path / "crash"
+    code = main(["validate", str(GRID3), "--policy", "stay", "--out", str(out), "--episodes", "2"])
+    err = capsys.readouterr().err
+    assert code == EXIT_CRASHED == 3
+    assert f"SUMO crashed (signal 11, SIGSEGV) in period {CRASH_PERIOD}" in err
+    assert f"the {CRASH_PERIOD} finished periods are saved" in err
+    assert len(pd.read_parquet(out / "compare.parquet")) == CRASH_PERIOD
+    assert json.loads((out / "summary.json").read_text())["status"] == "crashed"
+
+
+def test_input_errors_and_results_come_back_from_the_worker():
+    def bad(_observer, _report):
+        raise InputError("net.xml", "edges", "broken")
+
+    with pytest.raises(InputError, match="net.xml: edges: broken"):
+        run_in_child(bad)
+
+    def good(_observer, report):
+        report("half")
+        return "all"
+
+    out = run_in_child(good)
+    assert (out.final, out.last, out.died) == ("all", "half", False)
