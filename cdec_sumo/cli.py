@@ -107,6 +107,7 @@ def build_parser() -> argparse.ArgumentParser:
         ("evaluate", "learn.commands", "add_evaluate_args", "run_evaluate", "evaluate a policy with confidence intervals"),
         ("validate", "sumo.commands", "add_validate_args", "run_validate", "run a policy in SUMO and compare with the model"),
         ("view", "viz.commands", "add_view_args", "run_view", "open a Rerun recording"),
+        ("check", "sumo.check", "add_check_args", "run_check", "check a scenario's network and zones before a SUMO run"),
     ):
         p = sub.add_parser(name, help=help_text)
         try:

@@ -13,7 +13,9 @@ zones sidecar JSON that ``networks/build.py`` or ``cdec_sumo.sumo.partition`` wr
 
 from __future__ import annotations
 
+import importlib.util
 import json
+import os
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -230,6 +232,22 @@ def _build(r: _Reader, base: Path) -> Scenario:
     )
 
 
+SUMO_PREFIX = "sumo:"
+
+
+def _network_path(base: Path, value: str) -> Path:
+    """A ``[network]`` path: relative to the scenario, or ``sumo:PATH`` inside SUMO's own
+    installation (SUMO_HOME, e.g. ``sumo:tools/game/DRT/osm.net.xml``: its example networks are
+    used from there, never copied)."""
+    if not value.startswith(SUMO_PREFIX):
+        return base / value
+    home = os.environ.get("SUMO_HOME")
+    if not home:
+        spec = importlib.util.find_spec("sumo")  # the eclipse-sumo wheel, located without loading SUMO
+        home = str(Path(spec.origin).parent) if spec and spec.origin else ""
+    return Path(home) / value[len(SUMO_PREFIX):]
+
+
 def _zones(r: _Reader, base: Path, network: dict[str, str]):
     zones = r.sub("zones", required=True)
     net = r.sub("network")
@@ -238,7 +256,7 @@ def _zones(r: _Reader, base: Path, network: dict[str, str]):
         zpath = base / key_reader.get(key, str)
         for k in ("net", "taz"):
             if net.has(k):
-                network[k] = str(base / net.get(k, str))
+                network[k] = str(_network_path(base, net.get(k, str)))
         network["zones_file"] = str(zpath)
         return _zones_from_json(zpath)
     if zones.has("grid"):

@@ -9,15 +9,31 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
+import scipy.sparse
+import scipy.sparse.csgraph
 import sumo
+from PIL import Image
 
 from cdec_sumo.errors import InputError
 from cdec_sumo.sumo.network import build_grid_city, load_net, read_taz, read_zones_json, sumo_binary
-from cdec_sumo.sumo.partition import main, partition_network, partition_network_report, write_taz
+from cdec_sumo.sumo.partition import (
+    main,
+    partition_network,
+    partition_network_report,
+    write_taz,
+    write_zone_map,
+)
 
 REPO = Path(__file__).resolve().parent.parent
 OSM_NET = Path(sumo.SUMO_HOME) / "tools" / "game" / "DRT" / "osm.net.xml"
+INGOLSTADT_NET = Path(sumo.SUMO_HOME) / "tools" / "game" / "fkk_in" / "ingolstadt.net.xml.gz"
+# Largest/smallest km of road: grids cut almost evenly; the DRT town (one-way streets, a
+# river) reaches ~1.6 at 12 zones, so 2.5 leaves room for seeds without hiding a zone that
+# is a fraction of the others (the old partitioner gave one zone 80% of the road).
+GRID_RATIO = 1.5
+OSM_RATIO = 2.5
 CLASSES = ("passenger", "taxi")
 
 
@@ -64,6 +80,38 @@ def check_partition(net, zones: dict[str, list[str]]) -> None:
         assert _reach(net, es[0], s, False) == s, f"{zid}: not every edge can reach the first inside the zone"
 
 
+def check_zones_scc_scipy(net, zones: dict[str, list[str]]) -> None:
+    """Each zone is one strongly connected component of its induced edge graph (scipy)."""
+    for zid, es in zones.items():
+        idx = {e: i for i, e in enumerate(es)}
+        rows, cols = [], []
+        for e in es:
+            for v in _next(net.getEdge(e), True):
+                if v in idx:
+                    rows.append(idx[e])
+                    cols.append(idx[v])
+        adj = scipy.sparse.csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(len(es), len(es)))
+        n_comp, _ = scipy.sparse.csgraph.connected_components(adj, directed=True, connection="strong")
+        assert n_comp == 1, f"{zid}: {n_comp} strongly connected components"
+
+
+def dead_end_only(net, edges: list[str]) -> bool:
+    """True if every edge touches a junction with a single neighbouring junction (a dead end)."""
+    nbrs: dict[str, set[str]] = {}
+    for e in net.getEdges():
+        if _drivable(e):
+            a, b = e.getFromNode().getID(), e.getToNode().getID()
+            nbrs.setdefault(a, set()).add(b)
+            nbrs.setdefault(b, set()).add(a)
+    return all(min(len(nbrs[net.getEdge(e).getFromNode().getID()]),
+                   len(nbrs[net.getEdge(e).getToNode().getID()])) <= 1 for e in edges)
+
+
+def km_ratio(net, zones: dict[str, list[str]]) -> float:
+    km = [sum(net.getEdge(e).getLength() for e in es) for es in zones.values()]
+    return max(km) / min(km)
+
+
 @pytest.fixture(scope="module")
 def grid_net(tmp_path_factory):
     out = tmp_path_factory.mktemp("pgrid")
@@ -95,21 +143,68 @@ def test_grid_partition_is_strongly_connected_and_covers(grid_net, k):
     assert list(zones) == [f"z{i}" for i in range(k)]
     check_partition(grid_net, zones)
     assert len({e for es in zones.values() for e in es}) == sum(_drivable(e) for e in grid_net.getEdges())
+    if k > 1:
+        assert km_ratio(grid_net, zones) <= GRID_RATIO
+
+
+@pytest.mark.parametrize("name,k", [("grid3", 9), ("grid9", 16), ("grid9", 25)])
+def test_generated_grids_give_exact_k_balanced_zones(name, k):
+    net = load_net(REPO / "networks" / f"{name}.net.xml")
+    report = partition_network_report(net, k)
+    assert len(report.zones) == k
+    check_zones_scc_scipy(net, report.zones)
+    assert report.largest_km / report.smallest_km <= GRID_RATIO
 
 
 @pytest.mark.parametrize("k", [8, 10, 12])
-def test_osm_partition_is_strongly_connected_and_covers(osm_net, k):
+def test_osm_partition_is_exact_strongly_connected_and_balanced(osm_net, k):
     report = partition_network_report(osm_net, k)
-    assert abs(len(report.zones) - k) <= 2
+    assert len(report.zones) == k
     assert report.n_dropped_edges > 0  # the OSM net has dead-end / one-way fragments
     check_partition(osm_net, report.zones)
+    check_zones_scc_scipy(osm_net, report.zones)
     assert report.n_drivable_edges - report.n_dropped_edges == sum(len(v) for v in report.zones.values())
+    assert km_ratio(osm_net, report.zones) <= OSM_RATIO
+    assert report.largest_km / report.smallest_km == pytest.approx(km_ratio(osm_net, report.zones), rel=1e-9)
+    assert not any(dead_end_only(osm_net, es) for es in report.zones.values())
 
 
 def test_random_oneway_network_partition(random_net):
     zones = partition_network(random_net, 6)
-    assert 1 <= len(zones) <= 8
+    assert len(zones) == 6
     check_partition(random_net, zones)
+    check_zones_scc_scipy(random_net, zones)
+
+
+def test_more_zones_than_the_strongly_connected_part_allows_is_an_input_error():
+    net = load_net(INGOLSTADT_NET)  # 41 drivable edges, of which only 4 form a cycle
+    with pytest.raises(InputError, match="12 zones"):
+        partition_network(net, 12)
+    zones = partition_network(net, 2)
+    assert len(zones) == 2
+    check_zones_scc_scipy(net, zones)
+
+
+def test_report_table_lists_every_zone_with_neighbours(osm_net):
+    report = partition_network_report(osm_net, 8)
+    lines = report.table().splitlines()
+    assert len(lines) == 1 + len(report.zones)
+    assert [ln.split()[0] for ln in lines[1:]] == list(report.zones)
+    for row in report.per_zone:
+        assert row.neighbours and row.zone_id not in row.neighbours
+        assert row.n_edges == len(report.zones[row.zone_id])
+    assert sum(r.length_km for r in report.per_zone) == pytest.approx(
+        sum(osm_net.getEdge(e).getLength() for es in report.zones.values() for e in es) / 1000)
+    assert "8 zones (asked 8)" in report.summary() and "ratio" in report.summary()
+
+
+def test_zone_map_is_a_png(osm_net, tmp_path):
+    zones = partition_network(osm_net, 8)
+    path = write_zone_map(osm_net, zones, tmp_path / "osm.zones.png")
+    with Image.open(path) as img:
+        assert img.format == "PNG"
+        assert img.size[0] > 100 and img.size[1] > 100
+        assert len(img.convert("RGB").getcolors(1 << 20) or []) > 8  # zone colours, not a blank page
 
 
 def test_partition_is_deterministic_and_seed_matters(osm_net):
@@ -132,14 +227,47 @@ def test_write_taz_round_trips_through_read_taz(osm_net, tmp_path):
     assert 'shape="' in path.read_text()
 
 
-def test_cli_writes_taz_and_zones(tmp_path, capsys):
-    prefix = tmp_path / "city"
-    assert main([str(REPO / "networks" / "grid3.net.xml"), "--zones", "4", "--out", str(prefix)]) == 0
+def test_cli_writes_taz_zones_and_map_into_a_folder(tmp_path, capsys):
+    out = tmp_path / "new" / "folder"
+    assert main([str(REPO / "networks" / "grid3.net.xml"), "--zones", "4", "--out", str(out)]) == 0
     net = load_net(REPO / "networks" / "grid3.net.xml")
-    zones = read_taz(f"{prefix}.taz.xml", net)
-    geo = read_zones_json(f"{prefix}.zones.json")
+    zones = read_taz(out / "grid3.taz.xml", net)
+    geo = read_zones_json(out / "grid3.zones.json")
     assert len(zones) == 4 and geo.edges == zones
-    assert "4 zones" in capsys.readouterr().out
+    with Image.open(out / "grid3.zones.png") as img:
+        assert img.size[0] > 0
+    text = capsys.readouterr().out
+    assert "4 zones (asked 4)" in text
+    assert all(f"\n{z} " in text for z in zones)  # the per-zone table
+    assert str(out / "grid3.zones.png") in text
+
+
+def test_cli_name_overrides_the_stem_and_gz_suffix_is_stripped(tmp_path):
+    assert main([str(INGOLSTADT_NET), "--zones", "2", "--out", str(tmp_path)]) == 0
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ingolstadt.taz.xml", "ingolstadt.zones.json",
+                                                          "ingolstadt.zones.png"]
+    assert main([str(INGOLSTADT_NET), "--zones", "2", "--out", str(tmp_path), "--name", "ing"]) == 0
+    assert (tmp_path / "ing.zones.png").is_file()
+
+
+def test_cli_out_that_is_a_file_is_one_line_exit_2(tmp_path, capsys):
+    existing = tmp_path / "city"
+    existing.write_text("not a folder")
+    assert main([str(REPO / "networks" / "grid3.net.xml"), "--zones", "4", "--out", str(existing)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and err.count("\n") == 1 and "--out" in err and "city" in err
+    assert existing.read_text() == "not a folder"
+    assert main([str(REPO / "networks" / "grid3.net.xml"), "--zones", "4", "--out", str(existing / "sub")]) == 2
+    assert capsys.readouterr().err.count("\n") == 1
+
+
+def test_cli_too_many_zones_and_bad_flags_are_one_line_exit_2(tmp_path, capsys):
+    assert main([str(INGOLSTADT_NET), "--zones", "12", "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and err.count("\n") == 1 and "12 zones" in err
+    assert main([str(INGOLSTADT_NET), "--zones", "many", "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and err.count("\n") == 1
 
 
 def test_cli_bad_input_is_one_line_exit_2(tmp_path, capsys):

@@ -186,7 +186,7 @@ class Bridge:
         api = self.api
         for _ in range(max(1, int(60 / self.settings.step_length_s))):
             self._on_arrivals(self.runner.step())
-            if api.vehicle.getIDCount() >= self.N:
+            if len(api.vehicle.getTaxiFleet(-1)) >= self.N:  # background cars do not count
                 return
 
     def _simulate_until(self, end_s: float) -> None:
@@ -230,7 +230,7 @@ class Bridge:
         busy = np.where(empty, 0, min(1, domain.max_busy))
         state = domain.state_index(zone, busy)
         self.table.n_s[0, t] = np.bincount(state, minlength=self.S)
-        self.present[t] = self.api.vehicle.getIDCount()
+        self.present[t] = len(self.api.vehicle.getTaxiFleet(-1))
         total, occ = fleet.odometers()
         if t > 0:
             np.add.at(self.table.n_sas[0, t - 1], (self._state, self._action, state), 1)

@@ -6,7 +6,9 @@ the same policy, demand realisation and initial counts (``--episodes`` times), w
 ``compare.parquet`` and prints the per-period comparison. ``--sumo-native`` runs SUMO's own
 dispatch instead of a policy (its model counterpart is ``stay``).
 
-Exit status: 0 fine; 1 the run finished but SUMO teleported vehicles; 3 SUMO crashed;
+Before SUMO starts, the network check of ``cdec-sumo check`` runs; a finding that would
+break the run (a traffic light that never gives a link green, a zone of dead ends, ...) stops
+it as bad input. Exit status: 0 fine; 1 the run finished but SUMO teleported vehicles; 3 SUMO crashed;
 4 gridlock; 2 bad input (one line on stderr, raised as InputError).
 """
 
@@ -42,6 +44,7 @@ def run_validate(args) -> int:
     if args.episodes <= 0:
         raise InputError("--episodes", None, f"must be positive (got {args.episodes})")
     scen = load_scenario(args.scenario)
+    _preflight(scen, args.scenario)
     seed = scen.seed if args.seed is None else args.seed
     setup = prepare(scen, seed)
     name = NATIVE if args.sumo_native else args.policy
@@ -84,6 +87,16 @@ def run_validate(args) -> int:
     elif res.teleports:
         print(f"cdec-sumo validate: SUMO teleported {res.teleports} vehicles (see kpis.parquet)", file=sys.stderr)
     return outcome.exit_code
+
+
+def _preflight(scen, path) -> None:
+    """The network check of ``cdec-sumo check``; its first error stops the run as bad input."""
+    from .check import ERROR, preflight
+
+    errors = [f for f in preflight(scen) if f.level == ERROR]
+    if errors:
+        more = f" ({len(errors) - 1} more: cdec-sumo check {path})" if len(errors) > 1 else ""
+        raise InputError("network check", None, f"{errors[0]}{more}")
 
 
 __all__ = ["add_validate_args", "run_validate"]

@@ -35,6 +35,7 @@ from ..errors import InputError
 NATIVE_DISPATCH = ("greedy", "greedyClosest", "greedyShared", "routeExtension")
 IDLE_ALGORITHMS = ("stop", "randomCircling")
 DISPATCH_SCOPES = ("zone", "neighbours")
+ROUTING_ALGORITHMS = ("astar", "dijkstra", "CH", "CHWrapper")
 
 _active_libsumo: list["SumoRunner"] = []  # libsumo holds one simulation per process
 _labels = itertools.count()
@@ -73,6 +74,11 @@ class SumoSettings:
     """Time a taxi stands to let a passenger board (taxi ``device.taxi.pickUpDuration``)."""
     dropoff_s: float = 30.0
     """Time a taxi stands at the destination (``device.taxi.dropOffDuration``; SUMO's default 60)."""
+    routing_algorithm: str = "astar"
+    """SUMO's router (``--routing-algorithm``) for taxi dispatch and repositioning: A* is twice
+    as fast as Dijkstra on Luxembourg (same routes); contraction hierarchies (CH) were 4x slower."""
+    background: Any = None
+    """Ordinary cars from ``[sumo.background]`` (:class:`~.background.BackgroundSettings`), or None."""
 
     @classmethod
     def from_scenario(cls, scenario) -> "SumoSettings":
@@ -84,12 +90,18 @@ class SumoSettings:
         for key, val in raw.items():
             if key not in known:
                 raise InputError(src, f"sumo.{key}", f"unknown setting (known: {', '.join(known)})")
+            if key == "background":
+                from .background import BackgroundSettings
+
+                val = BackgroundSettings.from_table(val, src)
+                out.background = val if val.enabled else None
+                continue
             if key == "seed":
                 if not isinstance(val, int) or isinstance(val, bool):
                     raise InputError(src, "sumo.seed", f"must be an integer (got {val!r})")
-            elif key in ("native_dispatch", "native_idle", "dispatch_scope"):
+            elif key in ("native_dispatch", "native_idle", "dispatch_scope", "routing_algorithm"):
                 allowed = {"native_dispatch": NATIVE_DISPATCH, "native_idle": IDLE_ALGORITHMS,
-                           "dispatch_scope": DISPATCH_SCOPES}[key]
+                           "dispatch_scope": DISPATCH_SCOPES, "routing_algorithm": ROUTING_ALGORITHMS}[key]
                 if val not in allowed:
                     raise InputError(src, f"sumo.{key}", f"must be one of {', '.join(allowed)} (got {val!r})")
             else:
@@ -181,6 +193,7 @@ class SumoRunner:
             "--device.taxi.dispatch-algorithm", s.native_dispatch if self.native else "traci",
             "--device.taxi.dispatch-period", f"{s.dispatch_interval_s:g}",
             "--device.taxi.idle-algorithm", s.native_idle,
+            "--routing-algorithm", s.routing_algorithm,
             # Patience is the bridge's (Fleet.give_up): SUMO's ride teleport also cancels pickups
             # under way, and a taxi cut short that way can drive off the network.
             "--time-to-teleport.ride", "-1",

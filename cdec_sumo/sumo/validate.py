@@ -38,6 +38,7 @@ from ..sampler import Rollout, sample_episodes
 from .bridge import Bridge, BridgeResult, Observer, finalise
 from .demand import ZoneMap, load_zone_map, make_passengers, place_taxis, write_routes
 from .runner import SumoRunner, SumoSettings
+from .background import cache_dir, make_background_routes
 from .worker import run_in_child
 
 NATIVE = "sumo-native"
@@ -120,8 +121,15 @@ def run_in_sumo(setup: Setup, policy_spec: str | None, out_dir: str | Path, *, n
     policy_rng = np.random.default_rng(np.random.SeedSequence(setup.seed).spawn(3)[2])
     routes = write_routes(out / "routes.xml", setup.taxis, setup.passengers, setup.settings.taxi_speed_factor,
                           setup.settings.pickup_s, setup.settings.dropoff_s)
+    route_files = [routes]
+    bg = setup.settings.background
+    if bg is not None:  # the same cars for every policy of this seed
+        end_s = setup.domain.horizon * setup.scenario.period_s + setup.settings.drain_s
+        route_files.append(make_background_routes(bg, setup.zmap.net_path, out, begin_s=0.0, end_s=end_s,
+                                                  seed=setup.seed, period_s=setup.scenario.period_s,
+                                                  cache_dir=cache_dir()))
     t0 = time.perf_counter()
-    runner = SumoRunner(setup.zmap.net_path, [routes], out, "sumo", seed=setup.seed, settings=setup.settings,
+    runner = SumoRunner(setup.zmap.net_path, route_files, out, "sumo", seed=setup.seed, settings=setup.settings,
                         native=native, use_traci=use_traci)
 
     def work(watch: Observer | None, report) -> BridgeResult:
