@@ -10,6 +10,8 @@
 
 Each gives ``NAME.net.xml``, ``NAME.taz.xml`` and ``NAME.zones.json`` next to this script.
 
+* ``drt``: 10 zones (``drt.taz.xml``, ``drt.zones.json``) of SUMO's own example city of its
+  DRT game (``sumo.SUMO_HOME/tools/game/DRT/osm.net.xml``, ~700 edges), used from the wheel.
 * ``lux``: Luxembourg City from the LuST scenario's OpenStreetMap extract (``lux.osm.gz``,
   MIT, see ``lux.NOTICE.md``), converted with SUMO's ``netconvert`` (passenger roads, guessed
   roundabouts, ramps and signals, joined junctions) into ``lux.net.xml.gz`` and cut into
@@ -45,7 +47,14 @@ HERE = Path(__file__).resolve().parent
 # may use, no islands, guessed roundabouts, ramps and signals, joined junction clusters.
 OSM_OPTIONS = ["--keep-edges.by-vclass", "passenger", "--remove-edges.isolated", "--geometry.remove",
                "--roundabouts.guess", "--ramps.guess", "--junctions.join", "--tls.guess-signals",
-               "--tls.discard-simple", "--tls.join"]
+               "--tls.discard-simple", "--tls.join",
+               # Vehicles cross junctions without junction-internal lanes: SUMO runs Luxembourg with
+               # 1000 taxis and background traffic about twice as fast, and no taxi can be left
+               # on (or be given a stop on) a lane inside a junction.
+               "--no-internal-links"]
+# SUMO's example city of the DRT game (eclipse-sumo wheel): zones only, the network stays there.
+DRT_NET = "tools/game/DRT/osm.net.xml"
+DRT_ZONES = 10
 LUX_ZONES = 16  # 16 zones of 25-65 km of road each (20 and 24 left one zone 6 and 26 times the smallest)
 LUX_SEED = 0
 # Places (lon, lat) whose zones the scenario names: business zones (the old town, the station
@@ -69,10 +78,15 @@ NETWORKS: dict[str, dict] = {
 }
 
 
+def sumo_home() -> Path:
+    import sumo
+
+    return Path(sumo.SUMO_HOME)
+
+
 def build_osm_city(out: Path, name: str, osm: Path, zones: int, seed: int, docs: Path | None) -> list[Path]:
     """``NAME.net.xml.gz`` from an OSM extract, then its zones (TAZ, sidecar, PNG map)."""
     from cdec_sumo.sumo.check import check_traffic_lights
-    from cdec_sumo.sumo.partition import partition_network_report, write_zone_map
 
     net_path = out / f"{name}.net.xml.gz"
     plain = out / f".{name}.net.xml"  # netconvert writes plain XML, gzipped below without a timestamp
@@ -89,17 +103,27 @@ def build_osm_city(out: Path, name: str, osm: Path, zones: int, seed: int, docs:
     with gzip.GzipFile(net_path, "wb", mtime=0) as dst:
         dst.write(text.encode())
     plain.unlink()
+    zones_of, paths = cut_zones(out, name, net_path, zones, seed, docs)
+    return [net_path, paths[0], _write_places(out / f"{name}.places.json", osm, load_net(net_path), zones_of),
+            *paths[1:]]
+
+
+def cut_zones(out: Path, name: str, net_path: Path, zones: int, seed: int,
+              docs: Path | None) -> tuple[dict[str, list[str]], list[Path]]:
+    """Zones of a network: ``NAME.taz.xml``, ``NAME.zones.json`` and the map ``DOCS/NAME-zones.png``."""
+    from cdec_sumo.sumo.partition import partition_network_report, write_zone_map
+
     net = load_net(net_path)
     report = partition_network_report(net, zones, seed)
     print(report.summary())
     print(report.table())
     taz = write_taz(report.zones, net, out / f"{name}.taz.xml")
     side = write_zones_json(zone_geometry(net, report.zones), out / f"{name}.zones.json")
-    paths = [net_path, taz, side, _write_places(out / f"{name}.places.json", osm, net, report.zones)]
+    paths = [taz, side]
     if docs is not None:
         docs.mkdir(parents=True, exist_ok=True)
         paths.append(write_zone_map(net, report.zones, docs / f"{name}-zones.png"))
-    return paths
+    return report.zones, paths
 
 
 def _write_places(path: Path, osm: Path, net, zones: dict[str, list[str]]) -> Path:
@@ -142,7 +166,7 @@ def _netconvert(args: list[str], cwd: Path) -> None:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", default=str(HERE), help="output folder (default: networks/)")
-    ap.add_argument("names", nargs="*", default=[*NETWORKS, "lux"], help="networks to build (default: all)")
+    ap.add_argument("names", nargs="*", default=[*NETWORKS, "lux", "drt"], help="networks to build (default: all)")
     args = ap.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -151,10 +175,12 @@ def main(argv: list[str] | None = None) -> int:
             if name == "lux":
                 docs = HERE.parent / "docs" if out.resolve() == HERE else out
                 paths = build_osm_city(out, "lux", HERE / "lux.osm.gz", LUX_ZONES, LUX_SEED, docs)
+            elif name == "drt":  # SUMO's own example city, used from the installed wheel
+                _, paths = cut_zones(out, "drt", sumo_home() / DRT_NET, DRT_ZONES, 0, None)
             elif name in NETWORKS:
                 paths = build_grid_city(args.out, name, **NETWORKS[name])
             else:
-                raise InputError("command line", "names", f"unknown network {name!r}; known: {', '.join(NETWORKS)}, lux")
+                raise InputError("command line", "names", f"unknown network {name!r}; known: {', '.join(NETWORKS)}, lux, drt")
             sizes = ", ".join(f"{p.name} {p.stat().st_size / 1e6:.2f} MB" for p in paths)
             print(f"{name}: {sizes}")
     except InputError as err:

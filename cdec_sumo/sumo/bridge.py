@@ -81,7 +81,8 @@ class BridgeResult:
     teleports: int
     sim_s: float
     wall_s: float
-    wall_sumo_s: float
+    wall_sumo_s: float  # inside SUMO's simulation steps
+    wall_routing_s: float = 0.0  # inside the commands SUMO answers by routing a taxi (dispatch, moves)
 
 
 def move_cost_per_km(scenario) -> float:
@@ -364,7 +365,8 @@ class Bridge:
             counts=self.counts(), periods_done=self.periods_done, kpis=period_kpis(self, trips), trips=trips,
             status=self.status, message=self.message, teleports=self.runner.stats.teleports,
             sim_s=self._sim_time(),
-            wall_s=time.perf_counter() - self._wall0, wall_sumo_s=self.runner.stats.wall_step_s)
+            wall_s=time.perf_counter() - self._wall0, wall_sumo_s=self.runner.stats.wall_step_s,
+            wall_routing_s=self.fleet.stats.routing_s)
 
 
 def period_kpis(bridge: Bridge, trips: pd.DataFrame) -> pd.DataFrame:

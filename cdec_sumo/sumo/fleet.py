@@ -17,6 +17,7 @@ numpy only; the count model is the bridge's business.
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 from itertools import chain
 
@@ -37,6 +38,7 @@ class DispatchStats:
     failed: int = 0
     moves: int = 0
     move_failed: int = 0
+    routing_s: float = 0.0  # wall time of the commands SUMO answers by routing a taxi (dispatch, new stop)
     assignment: dict[str, tuple[str, float]] = field(default_factory=dict)  # person -> (taxi, time_s)
 
 
@@ -153,6 +155,7 @@ class Fleet:
         else:
             edge = edges[self.rng.integers(len(edges))]
         pos = self.zmap.stop_pos(edge)
+        t0 = time.perf_counter()
         try:
             if veh.isStopped(v):
                 veh.resume(v)
@@ -164,6 +167,8 @@ class Fleet:
         except Exception:  # e.g. no route to the edge: the taxi stays where it is
             self.stats.move_failed += 1
             return False
+        finally:
+            self.stats.routing_s += time.perf_counter() - t0
         self.target[k] = zone
         self.stats.moves += 1
         return True
@@ -249,11 +254,14 @@ class Fleet:
             px, py = xy
             best = min(range(len(pool)), key=lambda i: (pool[i][1] - px) ** 2 + (pool[i][2] - py) ** 2)
             k = pool[best][0]
+            t0 = time.perf_counter()
             try:
                 veh.dispatchTaxi(self.ids[k], [res.id])
             except Exception:  # SUMO refused (e.g. unreachable): leave it to the next round
                 self.stats.failed += 1
                 continue
+            finally:
+                self.stats.routing_s += time.perf_counter() - t0
             pool.pop(best)
             self.target[k] = -1
             for p in res.persons:

@@ -65,6 +65,8 @@ __all__ = ["PartitionReport", "partition_network", "partition_network_report", "
 _SEED_TRIES = 4
 # Rebalancing stops once the largest zone has at most this many times the road of the smallest.
 _GOOD_RATIO = 1.5
+# Seed draws tried at most (each a whole partition; the most even one is kept).
+_DRAWS = 6
 
 
 # OpenStreetMap road types that only pass through (netconvert's ``highway.*`` edge types).
@@ -138,10 +140,20 @@ def partition_network_report(net: sumolib.net.Net, k: int, seed: int = 0) -> Par
     roads = _Roads.build(g.src, g.dst, g.length_m, g.mid_xy,
                          [(net.getEdge(e).getFromNode().getID(), net.getEdge(e).getToNode().getID())
                           for e in keep_ids])
-    parts = _Partitioner(roads, np.random.default_rng(np.random.SeedSequence([seed, k])))
-    labels = parts.grow(k)
-    labels = parts.reach_count(labels, k, label)
-    labels = parts.rebalance(labels)
+    # The cut depends on the seed points; a few draws are tried and the most even kept (first
+    # draw of the seed's stream first, so the result is deterministic in the seed). On
+    # Luxembourg (16 zones) single draws gave largest/smallest road ratios from 1.35 to 30.
+    best = None
+    for attempt in range(_DRAWS):
+        parts = _Partitioner(roads, np.random.default_rng(np.random.SeedSequence([seed, k, attempt])))
+        labels = parts.rebalance(parts.reach_count(parts.grow(k), k, label))
+        km = np.bincount(labels, weights=roads.length_m)
+        ratio = float(km.max() / km.min())
+        if best is None or ratio < best[0]:
+            best = (ratio, labels)
+        if ratio <= _GOOD_RATIO:
+            break
+    labels = best[1]
 
     # order zones by centroid, south-west first, for ids that read roughly like a map
     n_zones = int(labels.max()) + 1

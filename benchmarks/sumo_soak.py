@@ -1,0 +1,172 @@
+"""Soak test of the SUMO side: every policy x seeds x cities; crashes, exit codes, teleports, speed.
+
+For each scenario (default: grid4-event, grid9, lux with its background traffic, and drt, a
+town from SUMO's own wheel) and each of ``--seeds``, one SUMO run of every policy: stay,
+greedy, plus-one, min-cost-flow, a learned MCAC checkpoint (trained ``--train-minutes`` CPU
+minutes on the scenario's count model, or ``--checkpoints DIR/<scenario>.pt``) and SUMO's own
+dispatch (``sumo-native``, the scenario's ``native_dispatch``). Every run goes through
+``run_in_sumo`` as ``validate`` does (SUMO in a worker process), so a SUMO crash shows up as
+exit 3, not as a dead benchmark. Each finished run is kept in ``--cache`` (one JSON per run),
+so an interrupted soak resumes; ``--jobs N`` runs N at once (each SUMO in its own process).
+
+Per run: exit code (0 ok, 1 teleports, 3 crashed, 4 gridlock), teleports, real-time factor
+(simulated / wall seconds of the bridged run) and bridge overhead
+
+    y = wall time of the bridged run / (time inside SUMO's simulation steps
+                                         + time inside the SUMO commands that route a taxi),
+
+i.e. the run against the same SUMO run with the bridge's own work (reading the fleet,
+observations, policy draws, dispatch choices, bookkeeping) taken out: the routes SUMO computes
+for a dispatched or repositioned taxi are simulation work every dispatcher pays, SUMO's own
+included. The raw ratio against the steps alone is printed beside it.
+
+    python benchmarks/sumo_soak.py [--scenarios grid4-event grid9 lux drt] [--seeds 0 1 2 3 4]
+                                   [--policies ...] [--train-minutes 2] [--jobs 2] [--cache DIR]
+
+Last line: ``runs=<n> crashes=<c> teleport_runs=<t> lux_rtf=<r> lux_bridge_overhead=<y>``
+(r: median real-time factor of lux's bridged runs; y: their mean overhead).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import io
+import json
+import math
+import os
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from multiprocessing import get_context
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+from cdec_sumo.registry import make_policy  # noqa: E402
+from cdec_sumo.scenario import load_scenario  # noqa: E402
+from cdec_sumo.sumo.validate import NATIVE, prepare, run_in_sumo  # noqa: E402
+from sumo_validate import learned_policy  # noqa: E402
+
+SCENARIOS = ("grid4-event", "grid9", "lux", "drt")
+POLICIES = ("stay", "greedy", "plus-one", "min-cost-flow", "mcac", NATIVE)
+LEARNED = "mcac"
+
+_policies: dict[tuple[str, str], object] = {}  # (scenario, policy) -> policy, inherited by forked workers
+
+
+def one_run(scenario: str, policy: str, seed: int, out_dir: str) -> dict:
+    """One SUMO run; a row of what it did (works in a forked worker)."""
+    scen = load_scenario(ROOT / "scenarios" / scenario)
+    setup = prepare(scen, seed)
+    native = policy == NATIVE
+    outcome = run_in_sumo(setup, policy, Path(out_dir), native=native,
+                          policy=None if native else _policies[(scenario, policy)], write=False)
+    res = outcome.result
+    tot = outcome.totals()
+    inside = res.wall_sumo_s + res.wall_routing_s
+    return dict(scenario=scenario, policy=policy, seed=seed, exit_code=outcome.exit_code, status=res.status,
+                message=res.message, periods_done=res.periods_done, teleports=res.teleports,
+                served=tot["served"], requests=tot["requests"], sim_s=res.sim_s, wall_s=res.wall_s,
+                sumo_step_s=res.wall_sumo_s, routing_s=res.wall_routing_s, rtf=outcome.real_time_factor,
+                overhead=res.wall_s / inside if inside > 0 else math.nan,
+                overhead_vs_steps=res.wall_s / res.wall_sumo_s if res.wall_sumo_s > 0 else math.nan,
+                native_dispatch=setup.settings.native_dispatch if native else "")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--scenarios", nargs="+", default=list(SCENARIOS), help="scenario folders under scenarios/")
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
+    ap.add_argument("--policies", nargs="+", default=list(POLICIES))
+    ap.add_argument("--train-minutes", type=float, default=2.0, help="CPU minutes of MCAC training per scenario")
+    ap.add_argument("--checkpoints", default=None, help="folder of <scenario>.pt learned checkpoints to use")
+    ap.add_argument("--jobs", type=int, default=2, help="runs at once (default 2)")
+    ap.add_argument("--cache", default=str(ROOT / "benchmarks" / "_cache" / "soak"),
+                    help="finished runs (JSON) and trained checkpoints; delete it after changing the code")
+    args = ap.parse_args(argv)
+    cache = Path(args.cache)
+    cache.mkdir(parents=True, exist_ok=True)
+
+    todo = []
+    for name in args.scenarios:
+        scen = load_scenario(ROOT / "scenarios" / name)
+        domain = prepare(scen, args.seeds[0]).domain
+        for policy in args.policies:
+            if policy == NATIVE:
+                continue
+            if policy == LEARNED:
+                ckpt = Path(args.checkpoints) / f"{name}.pt" if args.checkpoints else cache / f"{name}-{LEARNED}.pt"
+                have = ckpt.exists()
+                t0 = time.process_time()
+                _policies[(name, policy)], how = learned_policy(LEARNED, scen, domain, str(ckpt) if have else None,
+                                                                args.train_minutes, 0, None if have else ckpt)
+                print(f"{name}: {LEARNED} {how} ({time.process_time() - t0:.0f} CPU s)", flush=True)
+            else:
+                _policies[(name, policy)] = make_policy(policy, scen, domain)
+        for seed in args.seeds:
+            for policy in args.policies:
+                todo.append((name, policy, seed))
+
+    rows = []
+    pending = []
+    for job in todo:
+        path = cache / f"{job[0]}-{job[1]}-{job[2]}.json"
+        if path.exists():
+            rows.append(json.loads(path.read_text()))
+        else:
+            pending.append((job, path))
+    print(f"{len(todo)} runs, {len(rows)} from {cache}, {len(pending)} to do with {args.jobs} at once", flush=True)
+    t0 = time.perf_counter()
+    with ProcessPoolExecutor(max_workers=args.jobs, mp_context=get_context("fork")) as pool:
+        futures = {pool.submit(one_run, *job, str(cache / "runs" / "-".join(map(str, job)))): (job, path)
+                   for job, path in pending}
+        for k, fut in enumerate(as_completed(futures), 1):
+            job, path = futures[fut]
+            row = fut.result()
+            tmp = path.with_suffix(".tmp")
+            tmp.write_text(json.dumps(row))
+            os.replace(tmp, path)
+            rows.append(row)
+            print(f"[{k}/{len(pending)} {time.perf_counter() - t0:.0f} s] {job[0]} {job[1]} seed {job[2]}: "
+                  f"exit {row['exit_code']}, teleports {row['teleports']}, RTF {row['rtf']:.0f}, "
+                  f"overhead {row['overhead']:.3f}{' ' + row['message'] if row['message'] else ''}", flush=True)
+
+    print()
+    print(f"{'scenario':<12}{'policy':<15}{'runs':>5}{'crash':>6}{'exit codes':>12}{'telep.':>7}{'served':>8}"
+          f"{'RTF':>6}{'y':>7}{'y (steps)':>10}")
+    for name in args.scenarios:
+        for policy in args.policies:
+            rs = [r for r in rows if r["scenario"] == name and r["policy"] == policy and r["seed"] in args.seeds]
+            if not rs:
+                continue
+            codes = "/".join(str(c) for c in sorted({r["exit_code"] for r in rs}))
+            extra = f"  ({rs[0]['native_dispatch']} dispatch)" if policy == NATIVE else ""
+            print(f"{name:<12}{policy:<15}{len(rs):>5}{sum(r['status'] == 'crashed' for r in rs):>6}{codes:>12}"
+                  f"{sum(r['teleports'] for r in rs):>7}{np.mean([r['served'] for r in rs]):>8.0f}"
+                  f"{np.median([r['rtf'] for r in rs]):>6.0f}{np.mean([r['overhead'] for r in rs]):>7.3f}"
+                  f"{np.mean([r['overhead_vs_steps'] for r in rs]):>10.3f}{extra}")
+    for r in rows:
+        if r["status"] != "ok" or r["teleports"]:
+            print(f"  {r['scenario']} {r['policy']} seed {r['seed']}: exit {r['exit_code']} {r['message']}"
+                  f"{' teleports ' + str(r['teleports']) if r['teleports'] else ''}")
+    chosen = [r for r in rows if r["scenario"] in args.scenarios and r["policy"] in args.policies
+              and r["seed"] in args.seeds]
+    lux = [r for r in chosen if r["scenario"] == "lux" and r["policy"] != NATIVE]
+    crashes = sum(r["status"] == "crashed" for r in chosen)
+    teleport_runs = sum(r["teleports"] > 0 for r in chosen)
+    rtf = float(np.median([r["rtf"] for r in lux])) if lux else math.nan
+    y = float(np.mean([r["overhead"] for r in lux])) if lux else math.nan
+    print(f"runs={len(chosen)} crashes={crashes} teleport_runs={teleport_runs} lux_rtf={rtf:.1f} "
+          f"lux_bridge_overhead={y:.3f}")
+    return 0
+
+
+if __name__ == "__main__":
+    with contextlib.redirect_stdout(io.StringIO()):
+        import libsumo  # noqa: F401  (its import prints a pyarrow version note)
+    sys.exit(main())
