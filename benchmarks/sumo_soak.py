@@ -9,7 +9,8 @@ dispatch (``sumo-native``, the scenario's ``native_dispatch``). Every run goes t
 exit 3, not as a dead benchmark. Each finished run is kept in ``--cache`` (one JSON per run),
 so an interrupted soak resumes; ``--jobs N`` runs N at once (each SUMO in its own process).
 
-Per run: exit code (0 ok, 1 teleports, 3 crashed, 4 gridlock), teleports, real-time factor
+Per run: exit code (0 ok, 1 teleports, 3 crashed, 4 gridlock), teleports, taxis moved off a
+lane that does not lead on (``unstuck``, see ``Fleet.unstick``), real-time factor
 (simulated / wall seconds of the bridged run) and bridge overhead
 
     y = wall time of the bridged run / (time inside SUMO's simulation steps
@@ -32,13 +33,9 @@ from __future__ import annotations
 import argparse
 import contextlib
 import io
-import json
 import math
-import os
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
-from multiprocessing import get_context
 from pathlib import Path
 
 import numpy as np
@@ -50,6 +47,7 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 from cdec_sumo.registry import make_policy  # noqa: E402
 from cdec_sumo.scenario import load_scenario  # noqa: E402
 from cdec_sumo.sumo.validate import NATIVE, prepare, run_in_sumo  # noqa: E402
+from _runs import run_jobs  # noqa: E402
 from sumo_validate import learned_policy  # noqa: E402
 
 SCENARIOS = ("grid4-event", "grid9", "lux", "drt")
@@ -59,18 +57,22 @@ LEARNED = "mcac"
 _policies: dict[tuple[str, str], object] = {}  # (scenario, policy) -> policy, inherited by forked workers
 
 
-def one_run(scenario: str, policy: str, seed: int, out_dir: str) -> dict:
+def one_run(scenario: str, policy: str, seed: int) -> dict:
     """One SUMO run; a row of what it did (works in a forked worker)."""
+    import tempfile
+
     scen = load_scenario(ROOT / "scenarios" / scenario)
     setup = prepare(scen, seed)
     native = policy == NATIVE
-    outcome = run_in_sumo(setup, policy, Path(out_dir), native=native,
-                          policy=None if native else _policies[(scenario, policy)], write=False)
+    with tempfile.TemporaryDirectory() as out_dir:
+        outcome = run_in_sumo(setup, policy, Path(out_dir), native=native,
+                              policy=None if native else _policies[(scenario, policy)], write=False)
     res = outcome.result
     tot = outcome.totals()
     inside = res.wall_sumo_s + res.wall_routing_s
     return dict(scenario=scenario, policy=policy, seed=seed, exit_code=outcome.exit_code, status=res.status,
                 message=res.message, periods_done=res.periods_done, teleports=res.teleports,
+                unstuck=int(res.kpis["unstuck"].sum()) if len(res.kpis) else 0,
                 served=tot["served"], requests=tot["requests"], sim_s=res.sim_s, wall_s=res.wall_s,
                 sumo_step_s=res.wall_sumo_s, routing_s=res.wall_routing_s, rtf=outcome.real_time_factor,
                 overhead=res.wall_s / inside if inside > 0 else math.nan,
@@ -112,33 +114,15 @@ def main(argv=None) -> int:
             for policy in args.policies:
                 todo.append((name, policy, seed))
 
-    rows = []
-    pending = []
-    for job in todo:
-        path = cache / f"{job[0]}-{job[1]}-{job[2]}.json"
-        if path.exists():
-            rows.append(json.loads(path.read_text()))
-        else:
-            pending.append((job, path))
-    print(f"{len(todo)} runs, {len(rows)} from {cache}, {len(pending)} to do with {args.jobs} at once", flush=True)
-    t0 = time.perf_counter()
-    with ProcessPoolExecutor(max_workers=args.jobs, mp_context=get_context("fork")) as pool:
-        futures = {pool.submit(one_run, *job, str(cache / "runs" / "-".join(map(str, job)))): (job, path)
-                   for job, path in pending}
-        for k, fut in enumerate(as_completed(futures), 1):
-            job, path = futures[fut]
-            row = fut.result()
-            tmp = path.with_suffix(".tmp")
-            tmp.write_text(json.dumps(row))
-            os.replace(tmp, path)
-            rows.append(row)
-            print(f"[{k}/{len(pending)} {time.perf_counter() - t0:.0f} s] {job[0]} {job[1]} seed {job[2]}: "
-                  f"exit {row['exit_code']}, teleports {row['teleports']}, RTF {row['rtf']:.0f}, "
-                  f"overhead {row['overhead']:.3f}{' ' + row['message'] if row['message'] else ''}", flush=True)
+    def describe(row: dict) -> str:
+        return (f"exit {row['exit_code']}, teleports {row['teleports']}, RTF {row['rtf']:.0f}, "
+                f"overhead {row['overhead']:.3f}{' ' + row['message'] if row['message'] else ''}")
+
+    rows = run_jobs(one_run, todo, cache, args.jobs, describe)
 
     print()
-    print(f"{'scenario':<12}{'policy':<15}{'runs':>5}{'crash':>6}{'exit codes':>12}{'telep.':>7}{'served':>8}"
-          f"{'RTF':>6}{'y':>7}{'y (steps)':>10}")
+    print(f"{'scenario':<12}{'policy':<15}{'runs':>5}{'crash':>6}{'exit codes':>12}{'telep.':>7}{'unstuck':>8}"
+          f"{'served':>8}{'RTF':>6}{'y':>7}{'y (steps)':>10}")
     for name in args.scenarios:
         for policy in args.policies:
             rs = [r for r in rows if r["scenario"] == name and r["policy"] == policy and r["seed"] in args.seeds]
@@ -147,7 +131,8 @@ def main(argv=None) -> int:
             codes = "/".join(str(c) for c in sorted({r["exit_code"] for r in rs}))
             extra = f"  ({rs[0]['native_dispatch']} dispatch)" if policy == NATIVE else ""
             print(f"{name:<12}{policy:<15}{len(rs):>5}{sum(r['status'] == 'crashed' for r in rs):>6}{codes:>12}"
-                  f"{sum(r['teleports'] for r in rs):>7}{np.mean([r['served'] for r in rs]):>8.0f}"
+                  f"{sum(r['teleports'] for r in rs):>7}{sum(r.get('unstuck', 0) for r in rs):>8}"
+                  f"{np.mean([r['served'] for r in rs]):>8.0f}"
                   f"{np.median([r['rtf'] for r in rs]):>6.0f}{np.mean([r['overhead'] for r in rs]):>7.3f}"
                   f"{np.mean([r['overhead_vs_steps'] for r in rs]):>10.3f}{extra}")
     for r in rows:

@@ -20,11 +20,15 @@ each other, min-cost-flow ahead of the learned ones by 0.3 passengers of ~2140).
 
 Bridge overhead = wall time of the bridged stay run / wall time of the sumo-native run (same
 fleet, passengers and outputs); also shown: the bridged run's wall time over the time SUMO
-spent in its own simulation steps (the Python share).
+spent in its own simulation steps and in routing the taxis it was told to serve or move (the
+Python share; ``benchmarks/sumo_soak.py`` reports it for every run).
+
+``--jobs N`` runs N SUMO runs at once; ``--cache DIR`` keeps every finished run, so that an
+interrupted benchmark resumes (delete it after changing the code or the scenario).
 
     python benchmarks/sumo_validate.py [--scenario scenarios/grid4-event] [--seeds 0 1 2] [--train-minutes 3]
                                        [--train-seed 0] [--learned fafc mcac ccac] [--checkpoints DIR]
-                                       [--episodes 16] [--no-oaa] [--traci]
+                                       [--episodes 16] [--no-oaa] [--traci] [--jobs N] [--cache DIR]
 
 Last line: ``served_gain_vs_sumo_native=<x> bridge_overhead=<y> abs_vs_sumo_served_err=<z>``:
 x = mean served by the best learned policy / mean served by sumo-native (nan without learned policies),
@@ -50,6 +54,9 @@ sys.path.insert(0, str(ROOT))
 from cdec_sumo.registry import make_policy  # noqa: E402
 from cdec_sumo.scenario import load_scenario  # noqa: E402
 from cdec_sumo.sumo.validate import NATIVE, compare, model_rollout, prepare, run_in_sumo, total_errors  # noqa: E402
+
+sys.path.insert(0, str(ROOT / "benchmarks"))
+from _runs import run_jobs  # noqa: E402
 
 HEURISTIC = ("stay", "greedy", "plus-one", "min-cost-flow")
 LEARNED = ("fafc", "mcac", "ccac")
@@ -81,30 +88,30 @@ def learned_policy(algo: str, scenario, domain, checkpoint: str | None, minutes:
     return learner.as_policy(), f"trained {learner.iteration} iterations ({minutes:g} CPU min)"
 
 
-def run_seed(scen, seed: int, policies: dict, episodes: int, traci: bool) -> dict[str, dict]:
-    """Every policy and sumo-native in SUMO on the passengers and fleet of ``seed``."""
+_policies: dict[str, object] = {}  # name -> policy, inherited by forked workers
+
+
+def run_one(scenario_path: str, seed: int, name: str, episodes: int, traci: bool) -> dict:
+    """One policy (or sumo-native) in SUMO on the passengers and fleet of ``seed``, and the
+    count model's prediction of the same run (works in a forked worker)."""
+    scen = load_scenario(scenario_path)
     setup = prepare(scen, seed)
-    rows = {}
-    # stay and sumo-native run last, one after the other, so the overhead compares two warm runs
-    order = [n for n in policies if n != "stay"] + ["stay", NATIVE]
+    native = name == NATIVE
     with tempfile.TemporaryDirectory() as tmp:
-        for name in order:
-            native = name == NATIVE
-            outcome = run_in_sumo(setup, name, Path(tmp) / name, native=native, use_traci=traci,
-                                  policy=None if native else policies[name], write=False)
-            res = outcome.result
-            tot = outcome.totals()
-            served = res.trips[res.trips["status"] == "served"]
-            row = dict(policy=name, status=res.status, served=tot["served"], rate=tot["served_rate"],
-                       revenue=tot["revenue"], empty_km=tot["empty_km"],
-                       wait_s=float((served["pickup_s"] - served["request_s"]).mean()),
-                       teleports=res.teleports, wall_s=outcome.wall_s, sumo_s=res.wall_sumo_s,
-                       rtf=outcome.real_time_factor, served_err=math.nan, revenue_err=math.nan)
-            if not native:
-                err = total_errors(compare(setup, outcome, model_rollout(setup, policies[name], episodes)))
-                row["served_err"], row["revenue_err"] = err["served_err"], err["revenue_err"]
-            rows[name] = row
-    return rows
+        outcome = run_in_sumo(setup, name, Path(tmp) / "run", native=native, use_traci=traci,
+                              policy=None if native else _policies[name], write=False)
+    res = outcome.result
+    tot = outcome.totals()
+    served = res.trips[res.trips["status"] == "served"]
+    row = dict(policy=name, seed=seed, status=res.status, served=tot["served"], rate=tot["served_rate"],
+               revenue=tot["revenue"], empty_km=tot["empty_km"],
+               wait_s=float((served["pickup_s"] - served["request_s"]).mean()),
+               teleports=res.teleports, wall_s=outcome.wall_s, sumo_s=res.wall_sumo_s + res.wall_routing_s,
+               rtf=outcome.real_time_factor, served_err=math.nan, revenue_err=math.nan)
+    if not native:
+        err = total_errors(compare(setup, outcome, model_rollout(setup, _policies[name], episodes)))
+        row["served_err"], row["revenue_err"] = err["served_err"], err["revenue_err"]
+    return row
 
 
 def main(argv=None) -> int:
@@ -121,6 +128,9 @@ def main(argv=None) -> int:
     ap.add_argument("--checkpoints", default=None,
                     help="directory of ALGO.pt checkpoints: used where present, written where trained")
     ap.add_argument("--traci", action="store_true", help="run SUMO through traci instead of libsumo")
+    ap.add_argument("--jobs", type=int, default=1, help="SUMO runs at once (each in its own process; default 1)")
+    ap.add_argument("--cache", default=None,
+                    help="folder keeping each finished run (JSON), so that a rerun resumes; default: none")
     ap.add_argument("--no-oaa", action="store_true", help="skip the OAA reference planner")
     args = ap.parse_args(argv)
 
@@ -151,13 +161,16 @@ def main(argv=None) -> int:
             continue
         print(f"{algo}: {how} in {time.perf_counter() - t0:.0f} s", flush=True)
 
-    per_seed = []
-    for seed in args.seeds:
-        per_seed.append(run_seed(scen, seed, policies, args.episodes, args.traci))
-        r = per_seed[-1]
-        print(f"seed {seed}: served " + ", ".join(f"{n} {r[n]['served']:.0f}" for n in (*policies, NATIVE)),
-              flush=True)
+    _policies.update(policies)
     names = (*policies, NATIVE)
+    cache = Path(args.cache) if args.cache else Path(tempfile.mkdtemp(prefix="sumo-validate-"))
+    jobs = [(str(Path(args.scenario).resolve()), seed, name, args.episodes, args.traci)
+            for seed in args.seeds for name in names]
+    rows_all = run_jobs(run_one, jobs, cache, args.jobs,
+                        lambda r: f"served {r['served']:.0f}, RTF {r['rtf']:.0f}, status {r['status']}")
+    per_seed = [{r["policy"]: r for r in rows_all if r["seed"] == seed} for seed in args.seeds]
+    for seed, r in zip(args.seeds, per_seed):
+        print(f"seed {seed}: served " + ", ".join(f"{n} {r[n]['served']:.0f}" for n in names), flush=True)
     numeric = ("served", "rate", "revenue", "empty_km", "wait_s", "teleports", "wall_s", "sumo_s", "rtf",
                "served_err", "revenue_err")
     rows = []
@@ -202,7 +215,7 @@ def main(argv=None) -> int:
                 print(f"reference {n} (samples future demand from the scenario's model, plans the horizon): "
                       f"served {by[n]['served']:.1f}; {best['policy']} / {n} = {best['served'] / by[n]['served']:.3f}")
     print(f"bridge: stay run {by['stay']['wall_s']:.2f} s vs sumo-native {native['wall_s']:.2f} s; "
-          f"stay run / its SUMO steps = {py_share:.2f}; SUMO real-time factor {by['stay']['rtf']:.0f} (stay), "
+          f"stay run / its SUMO steps and routing = {py_share:.2f}; SUMO real-time factor {by['stay']['rtf']:.0f} (stay), "
           f"{native['rtf']:.0f} (native)")
     print(f"served_gain_vs_sumo_native={gain:.3f} bridge_overhead={overhead:.3f} abs_vs_sumo_served_err={abs_err:.3f}")
     return 0

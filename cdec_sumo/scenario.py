@@ -232,6 +232,58 @@ def _build(r: _Reader, base: Path) -> Scenario:
     )
 
 
+def scenario_template(name: str, net: str, taz: str, zones_file: str, business: list[str],
+                      residential: list[str], fleet_size: int, trips_per_period: int) -> str:
+    """A starter ``scenario.toml`` for a network's zones (paths relative to the scenario file):
+    the morning peak in 12 ten-minute periods, generated demand between the given zones, the
+    SUMO settings of the benchmark cities. Every value is meant to be edited."""
+    q = lambda ids: ", ".join(f'"{z}"' for z in ids)  # noqa: E731
+    return f"""# Starter scenario for {name}, written by `python -m cdec_sumo.sumo.partition`: edit it.
+# Check it with `cdec-sumo check`, then `cdec-sumo train` / `validate` (README, "Your own city").
+name = "{name}"
+seed = 0
+fleet_size = {fleet_size}           # M taxis
+horizon = 12               # 12 periods of 10 minutes from 7:00: the morning peak
+period_s = 600
+start_hour = 7.0
+
+[zones]
+
+[network]
+net = "{net}"
+taz = "{taz}"
+zones_file = "{zones_file}"
+
+[initial]
+distribution = "uniform"
+
+[demand]
+# Generated morning/evening peaks from residential to business zones (guessed here from the
+# zones' distance to the network's centre: put your own), or a table: file = "demand.csv".
+generator = "daily_profile"
+trips_per_period = {trips_per_period}    # mean over the horizon
+business_zones = [{q(business)}]
+residential_zones = [{q(residential)}]
+max_var = 0.5
+sampling = "poisson"
+distance_decay_km = 3.0
+
+[fares]
+base = 3.0
+per_km = 1.5
+
+[costs]
+move_per_km = 0.3
+
+[sumo]
+dispatch_scope = "neighbours"   # a passenger with no free taxi in the zone gets one from next door
+patience_s = 180
+drain_s = 600
+# [sumo.background]             # ordinary cars on the roads (README, "Background traffic")
+# vehicles_per_hour = 1000
+"""
+
+
 SUMO_PREFIX = "sumo:"
 
 

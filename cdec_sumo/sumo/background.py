@@ -33,6 +33,7 @@ import hashlib
 import json
 import math
 import os
+import re
 import subprocess
 import sys
 import tempfile
@@ -168,7 +169,10 @@ def make_background_routes(settings: BackgroundSettings, net_path: str | Path, o
     if any(r > 0 for r in rates):
         with tempfile.TemporaryDirectory(dir=out_dir, prefix=".background-") as tmp:
             routed = _random_trips(settings, net_path, Path(tmp), begin_s, span_end_s, rates, seed)
-            vehicles = [v for v in ET.parse(routed).getroot().iter("vehicle") if float(v.get("depart")) < end_s]
+            # duarouter's header comment repeats the paths, and a path with "--" in it is not a
+            # valid XML comment: the comments go before parsing.
+            text = re.sub(r"<!--.*?-->", "", routed.read_text(), flags=re.S)
+            vehicles = [v for v in ET.fromstring(text).iter("vehicle") if float(v.get("depart")) < end_s]
     data = _route_xml(vehicles, settings, seed)
     if cached is not None:
         cached.parent.mkdir(parents=True, exist_ok=True)
@@ -236,7 +240,7 @@ def _route_xml(vehicles: list[ET.Element], settings: BackgroundSettings, seed: i
     root = ET.Element("routes")
     root.append(ET.Comment(f" background traffic (cdec_sumo): {settings.vehicles_per_hour:g} veh/h,"
                            f" profile {settings.profile}, seed {seed} "))
-    ET.SubElement(root, "vType", id=VTYPE_ID, vClass="passenger")
+    ET.SubElement(root, "vType", id=VTYPE_ID, vClass="passenger", lcImpatience="1")
     for veh in sorted(vehicles, key=lambda v: float(v.get("depart"))):  # stable: ids stay in order
         veh.set("type", VTYPE_ID)
         root.append(veh)

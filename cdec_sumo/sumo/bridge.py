@@ -139,6 +139,7 @@ class Bridge:
         self.empty_m = np.zeros(self.H)
         self.moves = np.zeros(self.H, int)
         self.move_failed = np.zeros(self.H, int)
+        self.unstuck = np.zeros(self.H, int)  # taxis moved off a lane that does not lead on (Fleet.unstick)
         self.free_start = np.zeros(self.H, int)
         self.present = np.zeros(self.H + 1, int)
         self.wall = np.zeros(self.H)
@@ -201,6 +202,7 @@ class Bridge:
                 self._expire(now)
                 if not self.native:
                     self.fleet.dispatch(now)
+                self.unstuck[min(int(now // self.period_s), self.H - 1)] += self.fleet.unstick()
                 nxt["dispatch"] = now + s.dispatch_interval_s
             if now >= nxt["observe"]:
                 self._observe(now)
@@ -398,7 +400,7 @@ def period_kpis(bridge: Bridge, trips: pd.DataFrame) -> pd.DataFrame:
         "lost": lost, "pending": requests - served - lost, "empty_km": empty_km,
         "mean_wait_s": mean_wait, "moves": bridge.moves[:h], "move_failures": bridge.move_failed[:h],
         "free_at_start": bridge.free_start[:h], "taxis_in_network": bridge.present[:h],
-        "teleports": teleports.astype(int),
+        "teleports": teleports.astype(int), "unstuck": bridge.unstuck[:h],
         "model_served": np.array([m["served"][0] for m in model]) if h else np.zeros(0),
         "model_move_cost": np.array([m["move_cost"][0] for m in model]) if h else np.zeros(0),
         "sim_start_s": bridge.sim_start[:h], "wall_s": bridge.wall[:h],

@@ -35,6 +35,11 @@ TAXI_VTYPE = "taxi"
 # Shortest edge a taxi is inserted on, parks on, or a passenger rides from or to: a taxi
 # (5 m) plus its gap (2.5 m) and room to stop. Shorter zone edges still count for the zone.
 MIN_EDGE_M = 10.0
+# Lane changing of taxis and background cars: a taxi given a new route mid-edge must reach its
+# turning lane in dense traffic; with SUMO's defaults it could wait there until SUMO teleported
+# it ("waited too long (wrong lane)", lux). lcImpatience makes a waiting driver accept ever
+# smaller gaps (lcAssertive = 3 for all drivers instead caused collisions).
+LANE_CHANGE = 'lcImpatience="1"'
 PERSON_PREFIX = "p"
 TAXI_PREFIX = "taxi"
 
@@ -187,7 +192,8 @@ def write_routes(path: str | Path, taxis: pd.DataFrame, passengers: pd.DataFrame
     path.parent.mkdir(parents=True, exist_ok=True)
     q = quoteattr
     lines = ['<?xml version="1.0" encoding="UTF-8"?>', "<routes>",
-             f'    <vType id="{TAXI_VTYPE}" vClass="taxi" speedFactor="{speed_factor:g}" speedDev="0.1">',
+             f'    <vType id="{TAXI_VTYPE}" vClass="taxi" speedFactor="{speed_factor:g}" speedDev="0.1" '
+             f'{LANE_CHANGE}>',
              '        <param key="has.taxi.device" value="true"/>',
              f'        <param key="device.taxi.pickUpDuration" value="{pickup_s:g}"/>',
              f'        <param key="device.taxi.dropOffDuration" value="{dropoff_s:g}"/>', "    </vType>"]

@@ -38,6 +38,7 @@ class DispatchStats:
     failed: int = 0
     moves: int = 0
     move_failed: int = 0
+    unstuck: int = 0  # taxis moved onto the lane their route needs after waiting in a wrong one
     routing_s: float = 0.0  # wall time of the commands SUMO answers by routing a taxi (dispatch, new stop)
     assignment: dict[str, tuple[str, float]] = field(default_factory=dict)  # person -> (taxi, time_s)
 
@@ -205,6 +206,50 @@ class Fleet:
             gone.append(p)
         return gone
 
+    def unstick(self, wait_s: float = 120.0) -> int:
+        """Move each taxi that has waited ``wait_s`` on a lane with no link to its next route edge
+        onto a lane of the same edge that has one, at the same position; returns how many.
+
+        A taxi given a new route mid-edge (a dispatch, a move) may have to reach a turning lane
+        in a queue; SUMO's lane-change model can leave it waiting there until SUMO teleports it
+        ("waited too long (wrong lane)", seen on Luxembourg's three-lane arterials). This is the
+        lane change a driver would force. Counted in ``kpis.parquet`` (``unstuck``).
+        """
+        api = self.api
+        veh, lane_api = api.vehicle, api.lane
+        present = set(veh.getIDList())
+        n = 0
+        for v in self.ids:
+            if v not in present or veh.getWaitingTime(v) < wait_s or veh.isStopped(v):
+                continue
+            lane = veh.getLaneID(v)
+            if not lane or lane.startswith(":"):
+                continue
+            route, k = veh.getRoute(v), veh.getRouteIndex(v)
+            if k < 0 or k + 1 >= len(route):
+                continue
+            nxt = route[k + 1]
+            if any(link[0].rsplit("_", 1)[0] == nxt for link in lane_api.getLinks(lane)):
+                continue  # its lane leads on: waiting for a gap or a light, not stuck
+            edge = route[k]
+            for i in range(api.edge.getLaneNumber(edge)):
+                target = f"{edge}_{i}"
+                if target != lane and any(link[0].rsplit("_", 1)[0] == nxt for link in lane_api.getLinks(target)):
+                    room = veh.getLength(v) + 2 * veh.getMinGap(v)
+                    others = [veh.getLanePosition(o) for o in lane_api.getLastStepVehicleIDs(target)]
+                    pos = _gap_at_or_behind(min(veh.getLanePosition(v), lane_api.getLength(target) - 0.1),
+                                            others, room)
+                    if pos is None:
+                        continue  # a queue all the way back: a later round may find a gap
+                    try:
+                        veh.moveTo(v, target, pos)
+                    except Exception:
+                        break
+                    n += 1
+                    break
+        self.stats.unstuck += n
+        return n
+
     def dispatch(self, now_s: float) -> int:
         """Assign waiting passengers to free taxis of their zone, oldest request first, nearest taxi.
 
@@ -270,6 +315,15 @@ class Fleet:
             done += 1
         self.stats.assigned += done
         return done
+
+
+def _gap_at_or_behind(pos: float, others: list[float], room: float) -> float | None:
+    """The position nearest ``pos`` and not ahead of it that is ``room`` clear of every vehicle
+    in ``others`` (positions on the lane), or None."""
+    for p in sorted([pos] + [o - room for o in others if o - room < pos], reverse=True):
+        if p >= 0 and all(abs(o - p) >= room for o in others):
+            return p
+    return None
 
 
 __all__ = ["Fleet", "DispatchStats", "FREE", "TO_PICKUP", "OCCUPIED", "REPOSITIONING", "STATE_NAMES"]

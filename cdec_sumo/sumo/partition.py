@@ -38,6 +38,7 @@ from __future__ import annotations
 import argparse
 import heapq
 import math
+import os
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -50,7 +51,9 @@ import sumolib
 from cdec_sumo.errors import InputError
 from cdec_sumo.sumo.network import (
     _net_label,
+    convert_osm,
     drivable_graph,
+    is_osm,
     load_net,
     write_taz,
     write_zones_json,
@@ -514,10 +517,33 @@ class _Parser(argparse.ArgumentParser):
 
 def _net_stem(path: Path) -> str:
     name = path.name
-    for suffix in (".net.xml.gz", ".net.xml", ".xml.gz", ".xml", ".gz"):
+    for suffix in (".net.xml.gz", ".net.xml", ".osm.xml.gz", ".osm.xml", ".osm.gz", ".osm", ".xml.gz", ".xml", ".gz"):
         if name.endswith(suffix) and len(name) > len(suffix):
             return name[: -len(suffix)]
     return path.stem
+
+
+def _starter_scenario(path: Path, name: str, net_path: Path, report: PartitionReport) -> Path:
+    """``scenario.toml`` next to the zones: the two zones nearest the centre as business zones,
+    the farthest third as residential, 40 taxis and 28 trips per period per zone."""
+    from cdec_sumo.scenario import scenario_template
+
+    ids = list(report.zones)
+    xy = np.array([[r.centroid_x_m, r.centroid_y_m] for r in report.per_zone])
+    km = np.array([r.length_km for r in report.per_zone])
+    centre = (xy * km[:, None]).sum(0) / km.sum()
+    order = [ids[i] for i in np.argsort(((xy - centre) ** 2).sum(1), kind="stable")]
+    n_res = max(1, len(ids) // 3)
+    business, residential = order[: min(2, len(ids))], order[::-1][:n_res]
+    residential = [z for z in residential if z not in business]
+    try:
+        net_ref = os.path.relpath(net_path.resolve(), path.parent.resolve())
+    except ValueError:  # another drive (Windows)
+        net_ref = str(net_path.resolve())
+    text = scenario_template(name, net_ref, f"{name}.taz.xml", f"{name}.zones.json", business, residential,
+                             40 * len(ids), 28 * len(ids))
+    path.write_text(text)
+    return path
 
 
 def _out_dir(out: str) -> Path:
@@ -534,10 +560,11 @@ def _out_dir(out: str) -> Path:
 def main(argv: list[str] | None = None) -> int:
     ap = _Parser(prog="python -m cdec_sumo.sumo.partition",
                  description="Partition a SUMO network into strongly connected zones.")
-    ap.add_argument("net", help="SUMO .net.xml or .net.xml.gz file")
+    ap.add_argument("net", help="SUMO .net.xml(.gz) file, or an OpenStreetMap extract (.osm, .osm.gz) to convert first")
     ap.add_argument("--zones", type=int, required=True, help="number of zones wanted")
     ap.add_argument("--out", required=True,
-                    help="output folder (created if missing): NAME.taz.xml, NAME.zones.json, NAME.zones.png")
+                    help="output folder (created if missing): NAME.taz.xml, NAME.zones.json, NAME.zones.png, a starter "
+                         "scenario.toml (if none is there) and, from OSM, NAME.net.xml.gz")
     ap.add_argument("--name", help="file name stem of the outputs (default: the network file's, e.g. osm)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the k-means seeding (default 0)")
     try:
@@ -547,12 +574,20 @@ def main(argv: list[str] | None = None) -> int:
         name = args.name if args.name is not None else _net_stem(Path(args.net))
         if not name or Path(name).name != name or name in (".", ".."):
             raise InputError("command line", "--name", f"must be a plain file name, got {name!r}")
-        net = load_net(args.net)
         out = _out_dir(args.out)
+        written = []
+        net_path = Path(args.net)
+        if is_osm(net_path):  # an OpenStreetMap extract: make the SUMO network first
+            net_path = convert_osm(net_path, out / f"{name}.net.xml.gz")
+            written.append(net_path)
+        net = load_net(net_path)
         report = partition_network_report(net, args.zones, args.seed)
-        written = [write_taz(report.zones, net, out / f"{name}.taz.xml"),
-                   write_zones_json(zone_geometry(net, report.zones), out / f"{name}.zones.json"),
-                   write_zone_map(net, report.zones, out / f"{name}.zones.png")]
+        written += [write_taz(report.zones, net, out / f"{name}.taz.xml"),
+                    write_zones_json(zone_geometry(net, report.zones), out / f"{name}.zones.json"),
+                    write_zone_map(net, report.zones, out / f"{name}.zones.png")]
+        scenario = out / "scenario.toml"
+        if not scenario.exists():  # a starter scenario; never written over
+            written.append(_starter_scenario(scenario, name, net_path, report))
     except InputError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

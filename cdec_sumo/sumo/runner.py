@@ -62,6 +62,10 @@ class SumoSettings:
     """SUMO's dispatch algorithm for the SUMO-native peer."""
     native_idle: str = "stop"
     """SUMO's idle behaviour of empty taxis (both runs; the bridge's movers leave it)."""
+    impatience_s: float = 30.0
+    """A driver waiting this long to enter a junction accepts ever smaller gaps (SUMO's
+    ``--time-to-impatience``; its default 180 s left cars from side roads of Luxembourg's busy
+    arterials waiting until SUMO teleported them)."""
     time_to_teleport_s: float = 300.0
     """A vehicle stuck this long is teleported by SUMO (counted as trouble); <= 0 disables."""
     gridlock_s: float = 900.0
@@ -198,6 +202,7 @@ class SumoRunner:
             # under way, and a taxi cut short that way can drive off the network.
             "--time-to-teleport.ride", "-1",
             "--time-to-teleport", f"{s.time_to_teleport_s:g}",
+            "--time-to-impatience", f"{s.impatience_s:g}",
             "--tripinfo-output", str(self.output("tripinfo")),
             "--tripinfo-output.write-unfinished", "true",
             "--statistic-output", str(self.output("stats")),
