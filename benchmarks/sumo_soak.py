@@ -72,7 +72,7 @@ def one_run(scenario: str, policy: str, seed: int) -> dict:
     inside = res.wall_sumo_s + res.wall_routing_s
     return dict(scenario=scenario, policy=policy, seed=seed, exit_code=outcome.exit_code, status=res.status,
                 message=res.message, periods_done=res.periods_done, teleports=res.teleports,
-                unstuck=int(res.kpis["unstuck"].sum()) if len(res.kpis) else 0,
+                unstuck=int(res.kpis["unstuck"].sum()) if len(res.kpis) else 0, collisions=res.collisions,
                 served=tot["served"], requests=tot["requests"], sim_s=res.sim_s, wall_s=res.wall_s,
                 sumo_step_s=res.wall_sumo_s, routing_s=res.wall_routing_s, rtf=outcome.real_time_factor,
                 overhead=res.wall_s / inside if inside > 0 else math.nan,

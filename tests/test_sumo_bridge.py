@@ -213,3 +213,14 @@ def test_a_passenger_gives_up_only_before_a_taxi_is_assigned(setup, tmp_path):
     assert lost["assigned_s"].isna().all()
     assert (served["assigned_s"] - served["request_s"] <= 60.0 + impatient.settings.dispatch_interval_s).all()
     assert (served["assigned_s"] <= served["pickup_s"]).all()
+
+
+def test_a_stuck_taxi_moves_to_the_nearest_gap_behind_it_on_the_lane_that_leads_on():
+    from cdec_sumo.sumo.fleet import _gap_at_or_behind
+
+    queue = [100.0, 92.5, 85.0, 77.5, 60.0]  # vehicles standing at a red light
+    assert _gap_at_or_behind(100.0, queue, 10.0) == 50.0
+    assert _gap_at_or_behind(100.0, [50.0], 10.0) == 100.0
+    assert _gap_at_or_behind(5.0, [5.0], 10.0) is None  # no room before the lane's start
+    for pos in (_gap_at_or_behind(p, queue, 10.0) for p in (100.0, 70.0, 30.0)):
+        assert pos is not None and all(abs(o - pos) >= 10.0 for o in queue)

@@ -286,3 +286,19 @@ def test_module_entry_point(tmp_path):
                            "--zones", "3", "--out", str(tmp_path / "o")], capture_output=True, text=True, cwd=REPO)
     assert proc.returncode == 2
     assert proc.stderr.strip().count("\n") == 0 and "missing.net.xml" in proc.stderr
+
+
+def test_cli_from_openstreetmap_writes_network_zones_and_a_starter_scenario_it_never_overwrites(tmp_path, capsys):
+    from cdec_sumo.scenario import load_scenario
+    from cdec_sumo.sumo.check import ERROR, check_network
+
+    osm = Path(__file__).resolve().parents[1] / "networks" / "lux.osm.gz"
+    out = tmp_path / "city"
+    assert main([str(osm), "--zones", "4", "--out", str(out)]) == 0
+    assert (out / "lux.net.xml.gz").is_file() and (out / "lux.zones.png").is_file()
+    scen = load_scenario(out / "scenario.toml")
+    assert scen.n_zones == 4 and scen.fleet_size > 0
+    assert [f for f in check_network(scen) if f.level == ERROR] == []
+    (out / "scenario.toml").write_text((out / "scenario.toml").read_text().replace("fleet_size = 160", "fleet_size = 7"))
+    assert main([str(out / "lux.net.xml.gz"), "--zones", "4", "--out", str(out)]) == 0
+    assert load_scenario(out / "scenario.toml").fleet_size == 7  # the user's edit stays

@@ -83,6 +83,7 @@ class BridgeResult:
     wall_s: float
     wall_sumo_s: float  # inside SUMO's simulation steps
     wall_routing_s: float = 0.0  # inside the commands SUMO answers by routing a taxi (dispatch, moves)
+    collisions: int = 0  # vehicles SUMO reported colliding (counted, not teleported: --collision.action warn)
 
 
 def move_cost_per_km(scenario) -> float:
@@ -368,7 +369,7 @@ class Bridge:
             status=self.status, message=self.message, teleports=self.runner.stats.teleports,
             sim_s=self._sim_time(),
             wall_s=time.perf_counter() - self._wall0, wall_sumo_s=self.runner.stats.wall_step_s,
-            wall_routing_s=self.fleet.stats.routing_s)
+            wall_routing_s=self.fleet.stats.routing_s, collisions=self.runner.stats.collisions)
 
 
 def period_kpis(bridge: Bridge, trips: pd.DataFrame) -> pd.DataFrame:

@@ -133,6 +133,7 @@ class RunnerStats:
     steps: int = 0
     teleports: int = 0
     teleported: list[tuple[float, str]] = field(default_factory=list)  # (time_s, vehicle id)
+    collisions: int = 0
     wall_step_s: float = 0.0  # wall time inside SUMO's simulation steps
 
 
@@ -203,6 +204,10 @@ class SumoRunner:
             "--time-to-teleport.ride", "-1",
             "--time-to-teleport", f"{s.time_to_teleport_s:g}",
             "--time-to-impatience", f"{s.impatience_s:g}",
+            # A collision (a lane-change or braking glitch of the car-following model, a few per
+            # city-hour on Luxembourg) is counted (RunnerStats.collisions), not "solved" by
+            # teleporting one of the two cars.
+            "--collision.action", "warn",
             "--tripinfo-output", str(self.output("tripinfo")),
             "--tripinfo-output.write-unfinished", "true",
             "--statistic-output", str(self.output("stats")),
@@ -278,6 +283,8 @@ class SumoRunner:
         self.stats.wall_step_s += time.perf_counter() - t0
         self.stats.steps += 1
         sim = api.simulation
+        if sim.getCollidingVehiclesNumber():
+            self.stats.collisions += sim.getCollidingVehiclesNumber()
         if sim.getStartingTeleportNumber():
             now = sim.getTime()
             for v in sim.getStartingTeleportIDList():

@@ -160,6 +160,7 @@ def run_in_sumo(setup: Setup, policy_spec: str | None, out_dir: str | Path, *, n
         write_json(out / "summary.json", {
             "scenario": setup.scenario.name, "policy": name, "seed": setup.seed, "status": result.status,
             "message": result.message, "periods_done": result.periods_done, "teleports": result.teleports,
+            "collisions": result.collisions,
             "totals": outcome.totals(), "sim_s": result.sim_s, "wall_s": outcome.wall_s,
             "real_time_factor": outcome.real_time_factor, "sumo_command": runner.command(),
         })
