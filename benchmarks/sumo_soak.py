@@ -4,7 +4,9 @@ For each scenario (default: grid4-event, grid9, lux with its background traffic,
 town from SUMO's own wheel) and each of ``--seeds``, one SUMO run of every policy: stay,
 greedy, plus-one, min-cost-flow, a learned MCAC checkpoint (trained ``--train-minutes`` CPU
 minutes on the scenario's count model, or ``--checkpoints DIR/<scenario>.pt``) and SUMO's own
-dispatch (``sumo-native``, the scenario's ``native_dispatch``). Every run goes through
+dispatch (``sumo-native``, the scenario's ``native_dispatch``; only where the fleet has at most
+``--native-max-taxis``, since SUMO's dispatchers compare every idle taxi with every waiting
+passenger and with 1000 taxis run slower than real time). Every run goes through
 ``run_in_sumo`` as ``validate`` does (SUMO in a worker process), so a SUMO crash shows up as
 exit 3, not as a dead benchmark. Each finished run is kept in ``--cache`` (one JSON per run),
 so an interrupted soak resumes; ``--jobs N`` runs N at once (each SUMO in its own process).
@@ -88,6 +90,9 @@ def main(argv=None) -> int:
     ap.add_argument("--train-minutes", type=float, default=2.0, help="CPU minutes of MCAC training per scenario")
     ap.add_argument("--checkpoints", default=None, help="folder of <scenario>.pt learned checkpoints to use")
     ap.add_argument("--jobs", type=int, default=2, help="runs at once (default 2)")
+    ap.add_argument("--native-max-taxis", type=int, default=500,
+                    help="run sumo-native only on scenarios with at most this many taxis (default 500: "
+                         "SUMO's dispatchers compare every taxi with every waiting passenger)")
     ap.add_argument("--cache", default=str(ROOT / "benchmarks" / "_cache" / "soak"),
                     help="finished runs (JSON) and trained checkpoints; delete it after changing the code")
     args = ap.parse_args(argv)
@@ -110,9 +115,14 @@ def main(argv=None) -> int:
                 print(f"{name}: {LEARNED} {how} ({time.process_time() - t0:.0f} CPU s)", flush=True)
             else:
                 _policies[(name, policy)] = make_policy(policy, scen, domain)
+        skip_native = NATIVE in args.policies and scen.fleet_size > args.native_max_taxis
+        if skip_native:
+            print(f"{name}: {NATIVE} skipped: SUMO's own dispatch runs slower than real time with "
+                  f"{scen.fleet_size} taxis (--native-max-taxis {args.native_max_taxis}; README)", flush=True)
         for seed in args.seeds:
             for policy in args.policies:
-                todo.append((name, policy, seed))
+                if not (policy == NATIVE and skip_native):
+                    todo.append((name, policy, seed))
 
     def describe(row: dict) -> str:
         return (f"exit {row['exit_code']}, teleports {row['teleports']}, RTF {row['rtf']:.0f}, "

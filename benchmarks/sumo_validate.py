@@ -132,6 +132,8 @@ def main(argv=None) -> int:
     ap.add_argument("--cache", default=None,
                     help="folder keeping each finished run (JSON), so that a rerun resumes; default: none")
     ap.add_argument("--no-oaa", action="store_true", help="skip the OAA reference planner")
+    ap.add_argument("--no-native", action="store_true",
+                    help="skip SUMO's own dispatch (at 1000 taxis it runs slower than real time)")
     args = ap.parse_args(argv)
 
     scen = load_scenario(args.scenario)
@@ -162,7 +164,7 @@ def main(argv=None) -> int:
         print(f"{algo}: {how} in {time.perf_counter() - t0:.0f} s", flush=True)
 
     _policies.update(policies)
-    names = (*policies, NATIVE)
+    names = (*policies,) if args.no_native else (*policies, NATIVE)
     cache = Path(args.cache) if args.cache else Path(tempfile.mkdtemp(prefix="sumo-validate-"))
     jobs = [(str(Path(args.scenario).resolve()), seed, name, args.episodes, args.traci)
             for seed in args.seeds for name in names]
@@ -192,7 +194,8 @@ def main(argv=None) -> int:
               f"{errs[0]:>19}{errs[1]:>9}")
 
     by = {r["policy"]: r for r in rows}
-    native = by[NATIVE]
+    nan_row = {k: math.nan for k in ("served", "wall_s", "rtf")}
+    native = by.get(NATIVE, nan_row)  # absent with --no-native
     learned = [by[a] for a in LEARNED if a in by]
     best = max(learned, key=lambda r: r["served"]) if learned else None
     gain = best["served"] / native["served"] if best and native["served"] else math.nan
@@ -208,7 +211,8 @@ def main(argv=None) -> int:
         wins = sum(r[best["policy"]]["served"] > max(r[n]["served"] for n in peers)
                    for r in per_seed)
         print(f"best learned policy {best['policy']}: served {best['served']:.1f} vs best non-learned "
-              f"{top['policy']} {top['served']:.1f} and sumo-native {native['served']:.1f} (mean); "
+              f"{top['policy']} {top['served']:.1f} and sumo-native {native['served']:.1f}"
+              f"{' (not run)' if args.no_native else ''} (mean); "
               f"it beats every non-learned policy ({', '.join(peers)}) in {wins}/{len(per_seed)} seeds")
         for n in REFERENCE:
             if n in by:

@@ -125,10 +125,31 @@ def _missing(name: str, err: Exception) -> int:
     return 2
 
 
+def check_recording_path(path: str) -> None:
+    """``--rerun PATH``: a new ``.rrd`` file, or an existing Rerun recording (replaced); never
+    any other existing file, checked before the command starts (a scenario, a checkpoint or a
+    network given there by mistake would otherwise be written over)."""
+    p = Path(path)
+    if p.suffix != ".rrd":
+        raise InputError("--rerun", None, f"{path}: a recording is a .rrd file")
+    if p.exists():
+        if not p.is_file():
+            raise InputError("--rerun", None, f"{path} exists and is not a file")
+        with open(p, "rb") as f:
+            magic = f.read(3)
+        if magic != b"RRF":
+            raise InputError("--rerun", None, f"{path} exists and is not a Rerun recording; it is left as it is")
+    parent = p.parent
+    if parent.exists() and not parent.is_dir():
+        raise InputError("--rerun", None, f"{parent} is a file, not a folder")
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
+        if getattr(args, "rerun", None):
+            check_recording_path(args.rerun)
         return int(args.run(args) or 0)
     except InputError as err:
         print(f"cdec-sumo {args.command}: error: {err}", file=sys.stderr)

@@ -1,6 +1,7 @@
 """`cdec-sumo simulate` end to end on the built-in tiny scenario."""
 
 import numpy as np
+import pytest
 import pandas as pd
 
 from cdec_sumo.cli import main
@@ -45,3 +46,22 @@ def test_same_seed_same_outputs(tmp_path, capsys):
 def test_unknown_policy_is_a_one_line_error(tmp_path, capsys):
     assert main(["simulate", "--policy", "nonsense", "--out", str(tmp_path)]) == 2
     assert "--policy" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("victim", ["scenario.toml", "checkpoint.pt", "net.xml.rrd"])
+def test_rerun_never_writes_over_a_file_that_is_not_a_recording(tmp_path, capsys, victim):
+    target = tmp_path / victim
+    target.write_text("precious")
+    code = main(["simulate", "--episodes", "1", "--out", str(tmp_path / "o"), "--rerun", str(target)])
+    err = capsys.readouterr().err
+    assert code == 2 and "--rerun" in err and len(err.strip().splitlines()) == 1
+    assert target.read_text() == "precious"
+    assert not (tmp_path / "o").exists()  # refused before the run
+
+
+def test_rerun_replaces_an_existing_recording(tmp_path):
+    rec = tmp_path / "run.rrd"
+    assert main(["simulate", "--episodes", "1", "--out", str(tmp_path / "a"), "--rerun", str(rec)]) == 0
+    first = rec.stat().st_size
+    assert main(["simulate", "--episodes", "1", "--out", str(tmp_path / "b"), "--rerun", str(rec)]) == 0
+    assert rec.read_bytes()[:3] == b"RRF" and rec.stat().st_size > 0 and first > 0
