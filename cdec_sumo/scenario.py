@@ -293,10 +293,10 @@ def _network_path(base: Path, value: str) -> Path:
     used from there, never copied)."""
     if not value.startswith(SUMO_PREFIX):
         return base / value
-    home = os.environ.get("SUMO_HOME")
-    if not home:
-        spec = importlib.util.find_spec("sumo")  # the eclipse-sumo wheel, located without loading SUMO
-        home = str(Path(spec.origin).parent) if spec and spec.origin else ""
+    # The eclipse-sumo wheel, located without loading SUMO; SUMO_HOME only without the wheel
+    # (importing libsumo sets SUMO_HOME to its own data folder, which has no tools/).
+    spec = importlib.util.find_spec("sumo")
+    home = str(Path(spec.origin).parent) if spec and spec.origin else os.environ.get("SUMO_HOME", "")
     return Path(home) / value[len(SUMO_PREFIX):]
 
 

@@ -163,3 +163,11 @@ def test_the_readme_scenario_example_loads(tmp_path):
     base = load_scenario(ROOT / "scenarios/tiny")
     extra = (scen.demand_mean - base.demand_mean).sum((1, 2))
     assert np.allclose(extra[[4, 5]], 40.0) and np.allclose(np.delete(extra, [4, 5]), 0.0, atol=1e-9)
+
+
+def test_a_sumo_prefixed_network_path_resolves_inside_the_installed_sumo(monkeypatch):
+    # importing libsumo points SUMO_HOME at a data folder without SUMO's tools: not used
+    monkeypatch.setenv("SUMO_HOME", "/nonexistent")
+    scen = load_scenario(ROOT / "scenarios" / "drt")
+    net = ROOT.__class__(scen.network["net"])
+    assert net.is_file() and net.parts[-4:] == ("tools", "game", "DRT", "osm.net.xml")

@@ -224,3 +224,16 @@ def test_a_stuck_taxi_moves_to_the_nearest_gap_behind_it_on_the_lane_that_leads_
     assert _gap_at_or_behind(5.0, [5.0], 10.0) is None  # no room before the lane's start
     for pos in (_gap_at_or_behind(p, queue, 10.0) for p in (100.0, 70.0, 30.0)):
         assert pos is not None and all(abs(o - pos) >= 10.0 for o in queue)
+
+
+def test_taxis_and_passengers_only_use_edges_long_enough_for_a_taxi():
+    # SUMO's DRT town has many junction stubs shorter than a taxi ("Invalid departPos" before)
+    from cdec_sumo.sumo.demand import MIN_EDGE_M
+
+    drt = prepare(load_scenario(ROOT / "scenarios" / "drt"), seed=0)
+    length = drt.zmap.length_m
+    assert min(length.values()) < MIN_EDGE_M  # the town has such edges in its zones
+    assert all(length[e] >= MIN_EDGE_M for e in drt.taxis["edge"])
+    assert all(length[e] >= MIN_EDGE_M for e in drt.passengers["from_edge"])
+    assert all(length[e] >= MIN_EDGE_M for e in drt.passengers["to_edge"])
+    assert ((drt.taxis["pos"] > 0) & (drt.taxis["pos"] < drt.taxis["edge"].map(length))).all()

@@ -314,6 +314,7 @@ def add_check_args(p: argparse.ArgumentParser) -> None:
     p.description = ("Check a scenario's network and zones before a SUMO run. Exit status: 0 no "
                      "problems (notes may be printed), 1 problems found, 2 bad input.")
     p.add_argument("scenario", help="scenario .toml or directory with a [network] (net, taz, zones_file)")
+    p.add_argument("--notes", action="store_true", help="also print the notes (facts that need no fix)")
 
 
 def run_check(args) -> int:
@@ -322,11 +323,12 @@ def run_check(args) -> int:
     scenario = load_scenario(args.scenario)
     net = load_net(scenario.network["net"]) if "net" in (scenario.network or {}) else None
     findings = check_network(scenario, net)
-    for f in findings:
-        print(f"check: {f}")
     errors = [f for f in findings if f.level == ERROR]
+    for f in findings:
+        if f.level == ERROR or args.notes:
+            print(f"check: {f}")
     notes = len(findings) - len(errors)
-    tail = f", {notes} notes" if notes else ""
+    tail = f", {notes} notes{'' if args.notes else ' (--notes shows them)'}" if notes else ""
     if errors:
         print(f"{len(errors)} findings{tail}")
         return 1
