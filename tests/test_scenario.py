@@ -3,6 +3,7 @@
 import subprocess
 import sys
 import textwrap
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -169,5 +170,5 @@ def test_a_sumo_prefixed_network_path_resolves_inside_the_installed_sumo(monkeyp
     # importing libsumo points SUMO_HOME at a data folder without SUMO's tools: not used
     monkeypatch.setenv("SUMO_HOME", "/nonexistent")
     scen = load_scenario(ROOT / "scenarios" / "drt")
-    net = ROOT.__class__(scen.network["net"])
+    net = Path(scen.network["net"])
     assert net.is_file() and net.parts[-4:] == ("tools", "game", "DRT", "osm.net.xml")

@@ -66,6 +66,10 @@ class SumoSettings:
     """A driver waiting this long to enter a junction accepts ever smaller gaps (SUMO's
     ``--time-to-impatience``; its default 180 s left cars from side roads of Luxembourg's busy
     arterials waiting until SUMO teleported them)."""
+    junction_blocker_s: float = 20.0
+    """A vehicle standing this long inside a junction no longer blocks the others (SUMO's
+    ``--ignore-junction-blocker``): it cut the jams in the junction clusters of SUMO's DRT town
+    (teleports in 6 test runs: 34 -> 4); <= 0: SUMO's default (never)."""
     time_to_teleport_s: float = 300.0
     """A vehicle stuck this long is teleported by SUMO (counted as trouble); <= 0 disables."""
     gridlock_s: float = 900.0
@@ -112,7 +116,7 @@ class SumoSettings:
                 if isinstance(val, bool) or not isinstance(val, (int, float)) or not math.isfinite(val):
                     raise InputError(src, f"sumo.{key}", f"must be a number (got {val!r})")
                 val = float(val)
-                if key != "time_to_teleport_s" and val <= 0:
+                if key not in ("time_to_teleport_s", "junction_blocker_s") and val <= 0:
                     raise InputError(src, f"sumo.{key}", f"must be positive (got {val!r})")
             setattr(out, key, val)
         return out
@@ -204,6 +208,7 @@ class SumoRunner:
             "--time-to-teleport.ride", "-1",
             "--time-to-teleport", f"{s.time_to_teleport_s:g}",
             "--time-to-impatience", f"{s.impatience_s:g}",
+            "--ignore-junction-blocker", f"{s.junction_blocker_s:g}" if s.junction_blocker_s > 0 else "-1",
             # A collision (a lane-change or braking glitch of the car-following model, a few per
             # city-hour on Luxembourg) is counted (RunnerStats.collisions), not "solved" by
             # teleporting one of the two cars.
