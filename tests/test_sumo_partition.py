@@ -245,7 +245,7 @@ def test_cli_writes_taz_zones_and_map_into_a_folder(tmp_path, capsys):
 def test_cli_name_overrides_the_stem_and_gz_suffix_is_stripped(tmp_path):
     assert main([str(INGOLSTADT_NET), "--zones", "2", "--out", str(tmp_path)]) == 0
     assert sorted(p.name for p in tmp_path.iterdir()) == ["ingolstadt.taz.xml", "ingolstadt.zones.json",
-                                                          "ingolstadt.zones.png"]
+                                                          "ingolstadt.zones.png", "scenario.toml"]
     assert main([str(INGOLSTADT_NET), "--zones", "2", "--out", str(tmp_path), "--name", "ing"]) == 0
     assert (tmp_path / "ing.zones.png").is_file()
 

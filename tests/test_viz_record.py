@@ -114,10 +114,14 @@ def test_same_seed_records_the_same_data(tmp_path):
         assert a[key] == b[key], key
 
 
-def test_recording_to_an_unwritable_path_is_one_line_input_error(tmp_path, capsys):
-    assert main(["simulate", "--episodes", "1", "--out", str(tmp_path / "o"), "--rerun", str(tmp_path)]) == 2
+@pytest.mark.parametrize("name", [None, "folder.rrd"])
+def test_recording_to_an_unwritable_path_is_one_line_input_error(tmp_path, capsys, name):
+    target = tmp_path if name is None else tmp_path / name
+    target.mkdir(exist_ok=True)
+    assert main(["simulate", "--episodes", "1", "--out", str(tmp_path / "o"), "--rerun", str(target)]) == 2
     err = capsys.readouterr().err.strip()
-    assert err.count("\n") == 0 and "cannot write the recording" in err
+    assert err.count("\n") == 0 and "--rerun" in err and str(target) in err
+    assert not (tmp_path / "o").exists()  # refused before the run
 
 
 # --------------------------------------------------------------------------- SUMO side
