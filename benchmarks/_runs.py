@@ -21,9 +21,9 @@ from typing import Callable
 
 def run_jobs(fn: Callable[..., dict], jobs: list[tuple], cache: Path, jobs_at_once: int = 1,
              describe: Callable[[dict], str] = lambda row: "") -> list[dict]:
-    """``fn(*job)`` for every job, cached as ``cache/<job joined by ->.json``."""
+    """``fn(*job)`` for every job, cached as ``cache/<job's parts joined by ->.json``."""
     cache.mkdir(parents=True, exist_ok=True)
-    path_of = {job: cache / ("-".join(map(str, job)) + ".json") for job in jobs}
+    path_of = {job: cache / (_name(job) + ".json") for job in jobs}
     done = {job: json.loads(p.read_text()) for job, p in path_of.items() if p.exists()}
     pending = [job for job in jobs if job not in done]
     print(f"{len(jobs)} runs: {len(done)} from {cache}, {len(pending)} to do, {jobs_at_once} at once", flush=True)
@@ -40,6 +40,11 @@ def run_jobs(fn: Callable[..., dict], jobs: list[tuple], cache: Path, jobs_at_on
             print(f"[{k}/{len(pending)} {time.perf_counter() - t0:.0f} s] {' '.join(map(str, job))}: {describe(row)}",
                   flush=True)
     return [done[job] for job in jobs]
+
+
+def _name(job: tuple) -> str:
+    """A file name for a job: its parts joined by '-', a path by its last part."""
+    return "-".join(Path(str(x)).name if "/" in str(x) else str(x) for x in job)
 
 
 __all__ = ["run_jobs"]

@@ -100,6 +100,7 @@ def cut_zones(out: Path, name: str, net_path: Path, zones: int, seed: int,
 def _write_places(path: Path, osm: Path, net, zones: dict[str, list[str]]) -> Path:
     """Each of ``LUX_PLACES`` with its network position and zone: the OSM junction nearest to
     it (netconvert keeps OSM node ids as junction ids), then the nearest zone edge."""
+    import gzip
     import json
     import xml.etree.ElementTree as ET
 
