@@ -38,7 +38,7 @@ class DispatchStats:
     failed: int = 0
     moves: int = 0
     move_failed: int = 0
-    unstuck: int = 0  # taxis moved onto the lane their route needs after waiting in a wrong one
+    unstuck: int = 0  # stuck taxis moved to a lane that leads on, or rerouted around a turn they could not make
     routing_s: float = 0.0  # wall time of the commands SUMO answers by routing a taxi (dispatch, new stop)
     assignment: dict[str, tuple[str, float]] = field(default_factory=dict)  # person -> (taxi, time_s)
 
@@ -208,7 +208,8 @@ class Fleet:
 
     def unstick(self, wait_s: float = 120.0) -> int:
         """Move each taxi that has waited ``wait_s`` on a lane with no link to its next route edge
-        onto a lane of the same edge that has one, at the same position; returns how many.
+        onto a lane of the same edge that has one, at the nearest gap; reroute one that has
+        waited ``2 * wait_s`` at a turn it cannot make; returns how many.
 
         A taxi given a new route mid-edge (a dispatch, a move) may have to reach a turning lane
         in a queue; SUMO's lane-change model can leave it waiting there until SUMO teleports it
@@ -230,7 +231,12 @@ class Fleet:
                 continue
             nxt = route[k + 1]
             if any(link[0].rsplit("_", 1)[0] == nxt for link in lane_api.getLinks(lane)):
-                continue  # its lane leads on: waiting for a gap or a light, not stuck
+                # Its lane leads on: waiting for a gap or a light. After ``2 * wait_s`` with no
+                # gap in the traffic it must cross (SUMO's "waited too long (yield)"), it takes
+                # another way: a route that avoids that turn.
+                if veh.getWaitingTime(v) >= 2 * wait_s and self._avoid(v, nxt):
+                    n += 1
+                continue
             edge = route[k]
             for i in range(api.edge.getLaneNumber(edge)):
                 target = f"{edge}_{i}"
@@ -249,6 +255,22 @@ class Fleet:
                     break
         self.stats.unstuck += n
         return n
+
+    def _avoid(self, v: str, edge: str) -> bool:
+        """Reroute taxi ``v`` (through its stops) around ``edge``; True if its next edge changed."""
+        veh = self.api.vehicle
+        k = veh.getRouteIndex(v)
+        t0 = time.perf_counter()
+        try:
+            veh.setAdaptedTraveltime(v, edge, 1e7)
+            veh.rerouteTraveltime(v, False)
+            veh.setAdaptedTraveltime(v, edge)  # forget the penalty: only this turn, now
+        except Exception:
+            return False
+        finally:
+            self.stats.routing_s += time.perf_counter() - t0
+        route = veh.getRoute(v)
+        return k + 1 < len(route) and route[k + 1] != edge
 
     def dispatch(self, now_s: float) -> int:
         """Assign waiting passengers to free taxis of their zone, oldest request first, nearest taxi.
