@@ -68,18 +68,21 @@ REFERENCE = ("oaa",)
 
 def learned_policy(algo: str, scenario, domain, checkpoint: str | None, minutes: float, seed: int,
                    save: Path | None = None):
-    """A checkpoint's policy, or one trained here on the count model for ``minutes`` (saved to ``save``)."""
+    """A checkpoint's policy, or one trained here on the count model for ``minutes`` (saved to ``save``).
+
+    Torch runs on one thread: the policy is used in forked worker processes, and a fork taken
+    after torch started its thread pool can hang the child (it did, loading a checkpoint)."""
+    import torch
+
+    torch.set_num_threads(1)
     if checkpoint:
         return make_policy(checkpoint, scenario, domain), f"checkpoint {checkpoint}"
     # Trained in this process on the count model; needs cdec_sumo.learn (torch).
-    import torch
-
     from cdec_sumo.learn.algorithms import make_learner
     from cdec_sumo.learn.checkpoint import save_checkpoint
     from cdec_sumo.learn.hparams import from_scenario
     from cdec_sumo.learn.loop import run
 
-    torch.set_num_threads(1)
     learner = make_learner(algo, domain, from_scenario(scenario), seed)
     for _ in run(learner, minutes=minutes, clock="cpu"):  # CPU minutes: the same on a busy machine
         pass

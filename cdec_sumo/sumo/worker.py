@@ -82,6 +82,10 @@ def run_in_child(work: Callable[[Any, Callable[[Any], None]], Any], observer=Non
         last: list = [None]
         final = work(observer, lambda snap: last.__setitem__(0, snap))
         return ChildOutcome(final=final, last=last[0], exitcode=0)
+    if "torch" in sys.modules:
+        # A torch policy runs in the worker: a fork taken while torch's thread pool is up can
+        # hang the child in its first parallel op; one thread is plenty for a zone policy.
+        sys.modules["torch"].set_num_threads(1)
     ctx = mp.get_context("fork")
     recv, send = ctx.Pipe(duplex=False)
     proc = ctx.Process(target=_child, args=(work, send, None if observer is None else observer.step_stride_s),
