@@ -38,7 +38,6 @@ Imports numpy, scipy and sumolib (through :mod:`.network`); never libsumo / trac
 from __future__ import annotations
 
 import argparse
-import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -50,7 +49,7 @@ import sumolib.xml
 
 from ..errors import InputError
 from .demand import MIN_EDGE_M, load_zone_map
-from .network import DrivableGraph, drivable_graph, is_drivable, load_net
+from .network import DrivableGraph, drivable_graph, is_drivable, load_net, parse_taz_xml
 
 __all__ = ["Finding", "MIN_EDGE_M", "min_insert_length_m", "check_network", "check_traffic_lights",
            "preflight", "add_check_args", "run_check"]
@@ -121,12 +120,7 @@ def check_traffic_lights(net_path: str | Path) -> list[Finding]:
 
 def _read_taz_lenient(taz_path: Path) -> dict[str, list[str]]:
     """``{zone: [edge ids]}`` as written, unchecked (``read_taz`` stops at the first bad edge)."""
-    if not taz_path.is_file():
-        raise InputError(taz_path, None, "TAZ file not found")
-    try:
-        root = ET.parse(taz_path).getroot()
-    except (ET.ParseError, OSError, UnicodeDecodeError) as exc:
-        raise InputError(taz_path, None, f"cannot parse TAZ XML: {str(exc).splitlines()[0]}") from None
+    root = parse_taz_xml(taz_path)
     zones: dict[str, list[str]] = {}
     for taz in root.iter("taz"):
         names = (taz.get("edges") or "").split()

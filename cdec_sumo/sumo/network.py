@@ -314,17 +314,22 @@ def read_taz(taz_path: str | os.PathLike, net: sumolib.net.Net) -> dict[str, lis
     return zones
 
 
+def parse_taz_xml(path: Path) -> ET.Element:
+    """The root element of a TAZ file; a missing or unparsable file is one-line :class:`InputError`."""
+    if not path.is_file():
+        raise InputError(path, None, "TAZ file not found")
+    try:
+        return ET.parse(path).getroot()
+    except (ET.ParseError, OSError, UnicodeDecodeError) as exc:
+        raise InputError(path, None, f"cannot parse TAZ XML: {str(exc).splitlines()[0]}") from None
+
+
 def read_taz_with_shapes(
     taz_path: str | os.PathLike, net: sumolib.net.Net
 ) -> tuple[dict[str, list[str]], dict[str, list[list[float]]]]:
     """Like :func:`read_taz`, also returning each TAZ's ``shape`` polygon (absent -> not in dict)."""
     path = Path(taz_path)
-    if not path.is_file():
-        raise InputError(path, None, "TAZ file not found")
-    try:
-        root = ET.parse(path).getroot()
-    except (ET.ParseError, OSError, UnicodeDecodeError) as exc:
-        raise InputError(path, None, f"cannot parse TAZ XML: {str(exc).splitlines()[0]}") from None
+    root = parse_taz_xml(path)
     zones: dict[str, list[str]] = {}
     shapes: dict[str, list[list[float]]] = {}
     owner: dict[str, str] = {}
