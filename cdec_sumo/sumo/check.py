@@ -85,6 +85,15 @@ class Finding:
 # ---------------------------------------------------------------------------------------------
 
 
+def _fixed_name(net_path: Path) -> Path:
+    """Where a repaired copy of a network goes: beside it, never over it (it may be SUMO's own)."""
+    name = net_path.name
+    for suffix in (".net.xml.gz", ".net.xml"):
+        if name.endswith(suffix):
+            return net_path.with_name(name[: -len(suffix)] + ".fixed" + suffix)
+    return net_path.with_name(name + ".fixed.net.xml")
+
+
 def check_traffic_lights(net_path: str | Path) -> list[Finding]:
     """One finding per tlLogic program that leaves some link index red (or yellow) in every phase."""
     net_path = Path(net_path)
@@ -109,7 +118,8 @@ def check_traffic_lights(net_path: str | Path) -> list[Finding]:
             findings.append(Finding(
                 "tls-no-green", f"{net_path.name}: tlLogic {tl_id!r} program {program!r}",
                 f"tl-index {shown} ({len(never)} of {n_links} links) never green in its {len(states)} phases",
-                f"netconvert -s {net_path} --tls.rebuild -o {net_path}"))
+                f"netconvert -s {net_path} --tls.rebuild -o {_fixed_name(net_path)} "
+                f"and name that file in [network] net"))
     return findings
 
 

@@ -536,9 +536,11 @@ def _starter_scenario(path: Path, name: str, net_path: Path, report: PartitionRe
     n_res = max(1, len(ids) // 3)
     business, residential = order[: min(2, len(ids))], order[::-1][:n_res]
     residential = [z for z in residential if z not in business]
-    try:
+    try:  # relative when the network sits in the scenario's folder, else where it is
         net_ref = os.path.relpath(net_path.resolve(), path.parent.resolve())
     except ValueError:  # another drive (Windows)
+        net_ref = str(net_path.resolve())
+    if net_ref.startswith(".."):
         net_ref = str(net_path.resolve())
     text = scenario_template(name, net_ref, f"{name}.taz.xml", f"{name}.zones.json", business, residential,
                              40 * len(ids), 28 * len(ids))
