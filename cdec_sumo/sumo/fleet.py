@@ -221,7 +221,10 @@ class Fleet:
         present = set(veh.getIDList())
         n = 0
         for v in self.ids:
-            if v not in present or veh.getWaitingTime(v) < wait_s or veh.isStopped(v):
+            if v not in present:
+                continue
+            waited = veh.getWaitingTime(v)
+            if waited < wait_s or veh.isStopped(v):
                 continue
             lane = veh.getLaneID(v)
             if not lane or lane.startswith(":"):
@@ -230,17 +233,17 @@ class Fleet:
             if k < 0 or k + 1 >= len(route):
                 continue
             nxt = route[k + 1]
-            if any(link[0].rsplit("_", 1)[0] == nxt for link in lane_api.getLinks(lane)):
+            if self._leads_to(lane, nxt):
                 # Its lane leads on: waiting for a gap or a light. After ``2 * wait_s`` with no
                 # gap in the traffic it must cross (SUMO's "waited too long (yield)"), it takes
                 # another way: a route that avoids that turn.
-                if veh.getWaitingTime(v) >= 2 * wait_s and self._avoid(v, nxt):
+                if waited >= 2 * wait_s and self._avoid(v, nxt):
                     n += 1
                 continue
             edge = route[k]
             for i in range(api.edge.getLaneNumber(edge)):
                 target = f"{edge}_{i}"
-                if target != lane and any(link[0].rsplit("_", 1)[0] == nxt for link in lane_api.getLinks(target)):
+                if target != lane and self._leads_to(target, nxt):
                     room = veh.getLength(v) + 2 * veh.getMinGap(v)
                     others = [veh.getLanePosition(o) for o in lane_api.getLastStepVehicleIDs(target)]
                     pos = _gap_at_or_behind(min(veh.getLanePosition(v), lane_api.getLength(target) - 0.1),
@@ -255,6 +258,10 @@ class Fleet:
                     break
         self.stats.unstuck += n
         return n
+
+    def _leads_to(self, lane: str, edge: str) -> bool:
+        """Whether ``lane`` has a link onto ``edge``."""
+        return any(link[0].rsplit("_", 1)[0] == edge for link in self.api.lane.getLinks(lane))
 
     def _avoid(self, v: str, edge: str) -> bool:
         """Reroute taxi ``v`` (through its stops) around ``edge``; True if its next edge changed."""

@@ -134,9 +134,10 @@ def run_in_sumo(setup: Setup, policy_spec: str | None, out_dir: str | Path, *, n
 
     def work(watch: Observer | None, report) -> BridgeResult:
         def period_end(bridge: Bridge) -> None:
+            snap = bridge.result()  # the finished periods: written here, and the parent's if SUMO dies
             if write:
-                _write_outputs(out, dom, bridge.counts(), bridge.kpis(), bridge.trips())
-            report(bridge.result())
+                _write_outputs(out, dom, snap.counts, snap.kpis, snap.trips)
+            report(snap)
 
         with runner:
             bridge = Bridge(runner, dom, policy, setup.zmap, setup.taxis, setup.passengers, setup.demand,
