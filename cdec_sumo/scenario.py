@@ -3,18 +3,23 @@
 A scenario gives the zones and their adjacency (an explicit list, a generated grid, or a SUMO
 network with a TAZ file via its zones sidecar JSON), the fleet, the horizon and period length,
 the initial distribution, the demand (OD tables by period from CSV/Parquet, or a generator with
-a daily profile), fares, move costs, the QoS reward and the optional busy-state extension.
-The format is documented in README.md ("Scenario format"). Every problem is raised as an
-:class:`~cdec_sumo.errors.InputError` naming the file and the field.
+a daily profile), fares, move costs, the QoS reward, the optional busy-state extension and an
+optional calibration file. The format is documented in README.md ("Scenario format").
+
+Every table is read strictly through :class:`cdec_sumo.config.Table`: unknown keys (with the
+nearest known one suggested), wrong types, non-finite numbers and values out of range are an
+:class:`~cdec_sumo.errors.InputError` naming the file and the field, and so are zone graphs
+that are not connected, and sizes whose count tables would not fit in memory (checked before
+anything of that size is allocated; :func:`check_memory`).
 
 Imports numpy, pandas and tomllib only; it never imports SUMO (a network scenario reads the
-zones sidecar JSON that ``networks/build.py`` or ``cdec_sumo.sumo.partition`` writes).
+zones sidecar JSON that ``networks/build.py`` or ``cdec_sumo.sumo.partition`` writes, through
+:mod:`cdec_sumo.zones_file`).
 """
 
 from __future__ import annotations
 
 import importlib.util
-import json
 import os
 import tomllib
 from dataclasses import dataclass, field
@@ -24,9 +29,24 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from .errors import InputError
+from .config import Table
+from .errors import InputError, did_you_mean
+from .zones_file import read_zones_file
 
 BUILTIN_DIR = Path(__file__).parent / "data"
+MAX_SEED = 2**31 - 1  # SUMO's --seed is a 32-bit int
+MAX_FLEET = 2**31 - 1  # counts are int32 (cdec_sumo.counts.COUNT_DTYPE)
+MAX_MONEY = 1e9  # a fare, cost or QoS weight beyond this is a typo (and revenue sums would overflow)
+MAX_TRIPS = 1e9  # passengers per period or table row (the Poisson sampler's limit is far above)
+MEMORY_ENV = "CDEC_SUMO_MEMORY_GB"
+
+TOP_KEYS = ("name", "seed", "fleet_size", "horizon", "period_s", "start_hour", "zones", "network",
+            "initial", "demand", "fares", "costs", "qos", "busy", "learning", "sumo", "calibration")
+GENERATOR_KEYS = ("generator", "trips_per_period", "business_zones", "residential_zones", "peak_factor",
+                  "night_factor")
+DEMAND_KEYS = ("file", "max_var", "sampling", "distance_decay_km", "events") + GENERATOR_KEYS
+DEMAND_COLUMNS = ("period", "origin", "destination", "count")
+CALIBRATION_SUFFIXES = (".parquet", ".toml")
 
 
 @dataclass
@@ -59,6 +79,7 @@ class Scenario:
     network: dict[str, str] = field(default_factory=dict)  # net/taz paths for SUMO, if any
     sumo: dict[str, Any] = field(default_factory=dict)  # SUMO-side settings, passed through
     learning: dict[str, Any] = field(default_factory=dict)  # learning hyper-parameters
+    calibration: Path | None = None  # [calibration] file (Parquet or TOML), resolved; None: none
 
     @property
     def n_zones(self) -> int:
@@ -75,13 +96,22 @@ class Scenario:
         return new
 
     def fingerprint(self) -> dict[str, Any]:
-        """What a trained policy depends on: zones, adjacency, horizon, busy states."""
-        return {
+        """What a trained policy depends on: zones, adjacency, horizon, busy states (and the
+        calibration file, as the scenario names it, where there is one)."""
+        out: dict[str, Any] = {
             "zone_ids": list(self.zone_ids),
             "neighbors": [list(map(int, n)) for n in self.neighbors],
             "horizon": int(self.horizon),
             "max_busy_periods": int(self.max_busy_periods),
         }
+        if self.calibration is not None:
+            out["calibration"] = Path(os.path.relpath(self.calibration, Path(self.source).parent)).as_posix()
+        return out
+
+    def check_memory(self, batch: int, flag: str = "--batch") -> None:
+        """Refuse a batch of episodes whose count tables would not fit (see :func:`check_memory`)."""
+        n_actions = 1 + max((len(n) for n in self.neighbors), default=0)
+        check_memory(flag, None, self.horizon, self.n_zones, self.max_busy_periods, n_actions, batch)
 
 
 def _sigma(seed: int, n_zones: int, max_var: float) -> np.ndarray:
@@ -89,47 +119,49 @@ def _sigma(seed: int, n_zones: int, max_var: float) -> np.ndarray:
     return np.random.default_rng([seed, 7]).uniform(0.0, max_var, n_zones)
 
 
-class _Reader:
-    """Typed access to a TOML table that names the file and the dotted field in errors."""
+# --------------------------------------------------------------------------- memory
 
-    def __init__(self, source: str, table: dict, prefix: str = ""):
-        self.source, self.table, self.prefix = source, table, prefix
+def memory_limit_bytes() -> int:
+    """Half of this machine's memory, or ``CDEC_SUMO_MEMORY_GB``."""
+    env = os.environ.get(MEMORY_ENV)
+    if env:
+        try:
+            gb = float(env)
+        except ValueError:
+            gb = float("nan")
+        if not gb > 0 or gb == float("inf"):
+            raise InputError(MEMORY_ENV, None, f"must be a positive number of GiB (got {env!r})")
+        return int(gb * 2**30)
+    return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") // 2
 
-    def _name(self, key: str) -> str:
-        return f"{self.prefix}{key}"
 
-    def error(self, key: str, reason: str) -> InputError:
-        return InputError(self.source, self._name(key), reason)
+def _gib(n: float) -> str:
+    for unit, scale in (("TiB", 2**40), ("GiB", 2**30), ("MiB", 2**20)):
+        if n >= scale:
+            return f"{n / scale:.3g} {unit}"
+    return f"{n / 2**10:.3g} KiB"
 
-    def has(self, key: str) -> bool:
-        return key in self.table
 
-    def sub(self, key: str, required: bool = False) -> "_Reader":
-        if key not in self.table:
-            if required:
-                raise self.error(key, "missing table")
-            return _Reader(self.source, {}, f"{self._name(key)}.")
-        val = self.table[key]
-        if not isinstance(val, dict):
-            raise self.error(key, "must be a table")
-        return _Reader(self.source, val, f"{self._name(key)}.")
+def check_memory(source: object, field: str | None, horizon: int, n_zones: int, max_busy: int,
+                 n_actions: int, batch: int = 1) -> None:
+    """Refuse sizes whose count tables would not fit, before anything of that size is allocated.
 
-    def get(self, key: str, kind: type | tuple, default: Any = ..., check=None, why: str = "") -> Any:
-        if key not in self.table:
-            if default is ...:
-                raise self.error(key, "missing field")
-            return default
-        val = self.table[key]
-        kinds = kind if isinstance(kind, tuple) else (kind,)
-        if float in kinds and isinstance(val, int) and not isinstance(val, bool):
-            val = float(val)
-        if isinstance(val, bool) and bool not in kinds or not isinstance(val, kinds):
-            names = " or ".join(k.__name__ for k in kinds)
-            raise self.error(key, f"must be {names}, got {type(val).__name__} {val!r}")
-        if check is not None and not check(val):
-            raise self.error(key, f"{why} (got {val!r})")
-        return val
+    A batch of B episodes holds ``n_sas`` [B, H, S, A, S] (int32, S = Z (C + 1) states) and its
+    sampled demand [B, H, Z, Z] (int64), besides the scenario's expected demand [H, Z, Z].
+    """
+    S = n_zones * (max_busy + 1)
+    per_episode = 4 * (horizon * S * n_actions * (S + 1) + (horizon + 1) * S) + 8 * horizon * n_zones**2
+    need = batch * per_episode + 8 * horizon * n_zones**2
+    limit = memory_limit_bytes()
+    if need > limit:
+        why = "" if os.environ.get(MEMORY_ENV) else f"half of this machine's memory; {MEMORY_ENV} sets it"
+        raise InputError(source, field,
+                         f"{batch} episode(s) x {horizon} periods x {S} states x {n_actions} actions x {S} states "
+                         f"would need {_gib(need)} of count tables; the limit is {_gib(limit)}"
+                         + (f" ({why})" if why else ""))
 
+
+# --------------------------------------------------------------------------- loading
 
 def resolve_path(spec: str | Path) -> Path:
     """A scenario argument: a .toml file, a directory with ``scenario.toml``, or ``builtin:NAME``."""
@@ -143,7 +175,7 @@ def resolve_path(spec: str | Path) -> Path:
     path = Path(spec)
     if path.is_dir():
         path = path / "scenario.toml"
-    if not path.exists():
+    if not path.is_file():
         raise InputError(path, None, "scenario file not found")
     return path
 
@@ -158,69 +190,64 @@ def load_scenario(spec: str | Path, **overrides: Any) -> Scenario:
         raise InputError(src, None, f"not valid TOML: {err}") from None
     except (OSError, UnicodeDecodeError) as err:
         raise InputError(src, None, f"cannot read: {err}") from None
-    scen = _build(_Reader(src, raw), path.parent)
+    scen = _build(Table(src, raw).keys(TOP_KEYS), path.parent)
     return scen.with_overrides(**overrides) if overrides else scen
 
 
-def _positive(x) -> bool:
-    return x > 0
-
-
-def _nonneg(x) -> bool:
-    return x >= 0
-
-
-def _build(r: _Reader, base: Path) -> Scenario:
-    name = r.get("name", str, default=Path(r.source).parent.name)
-    seed = r.get("seed", int, default=0)
-    fleet = r.get("fleet_size", int, check=_positive, why="must be a positive number of taxis")
-    horizon = r.get("horizon", int, check=_positive, why="must be a positive number of periods")
-    period_s = r.get("period_s", float, default=1800.0, check=_positive, why="must be positive")
-    start_hour = r.get("start_hour", float, default=0.0, check=lambda h: 0 <= h < 24, why="must be in [0, 24)")
+def _build(r: Table, base: Path) -> Scenario:
+    name = r.text("name", Path(r.source).parent.name)
+    seed = r.integer("seed", 0, lo=0, hi=MAX_SEED)
+    fleet = r.integer("fleet_size", lo=1, hi=MAX_FLEET)
+    horizon = r.integer("horizon", lo=1)
+    period_s = r.number("period_s", 1800.0, lo=0.0, lo_open=True)
+    start_hour = r.number("start_hour", 0.0, lo=0.0, hi=24.0)
+    if start_hour == 24.0:
+        raise r.error("start_hour", "must be in [0, 24) (got 24.0)")
+    busy = r.sub("busy", ("max_periods", "speed_kmh"))
+    max_busy = busy.integer("max_periods", 0, lo=0)
+    speed_kmh = busy.number("speed_kmh", 25.0, lo=0.0, lo_open=True)
 
     network: dict[str, str] = {}
-    zone_ids, xy_km, neighbors, dist_km, time_s = _zones(r, base, network)
+    zone_ids, xy_km, neighbors, dist_km, time_s = _zones(r, base, network, horizon, max_busy)
     n_z = len(zone_ids)
     index = {z: k for k, z in enumerate(zone_ids)}
-
-    busy = r.sub("busy")
-    max_busy = busy.get("max_periods", int, default=0, check=_nonneg, why="must be >= 0")
-    speed_kmh = busy.get("speed_kmh", float, default=25.0, check=_positive, why="must be positive")
+    check_memory(r.source, None, horizon, n_z, max_busy, 1 + max(map(len, neighbors), default=0))
     if not network:
         # Without a network, free-flow time is distance over the nominal taxi speed.
         time_s = dist_km / speed_kmh * 3600.0
 
-    demand = r.sub("demand", required=True)
-    demand_mean = _demand(demand, base, zone_ids, index, horizon, period_s, start_hour, dist_km)
-    max_var = demand.get("max_var", float, default=0.0, check=_nonneg, why="must be >= 0")
-    sampling = demand.get("sampling", str, default="poisson", check=lambda s: s in ("poisson", "round"),
-                          why="must be 'poisson' or 'round'")
+    demand = r.sub("demand", DEMAND_KEYS, required=True)
+    demand_mean = _demand(demand, base, index, horizon, period_s, start_hour, dist_km)
+    max_var = demand.number("max_var", 0.0, lo=0.0)
+    sampling = demand.text("sampling", "poisson", choices=("poisson", "round"))
 
-    initial = _initial(r.sub("initial"), zone_ids, index, demand_mean)
+    initial = _initial(r.sub("initial", ("distribution",)), index, demand_mean)
 
-    fares = r.sub("fares")
-    base_fare = fares.get("base", float, default=3.0, check=_nonneg, why="must be >= 0")
-    per_km = fares.get("per_km", float, default=1.5, check=_nonneg, why="must be >= 0")
-    fare = base_fare + per_km * dist_km
-    costs = r.sub("costs")
-    move_per_km = costs.get("move_per_km", float, default=0.3, check=_nonneg, why="must be >= 0")
-    move_cost = move_per_km * dist_km * (1.0 - np.eye(n_z))
+    fares = r.sub("fares", ("base", "per_km"))
+    fare = (fares.number("base", 3.0, lo=0.0, hi=MAX_MONEY)
+            + fares.number("per_km", 1.5, lo=0.0, hi=MAX_MONEY) * dist_km)
+    costs = r.sub("costs", ("move_per_km",))
+    move_cost = costs.number("move_per_km", 0.3, lo=0.0, hi=MAX_MONEY) * dist_km * (1.0 - np.eye(n_z))
+    for arr, table, key in ((fare, fares, "per_km"), (move_cost, costs, "move_per_km")):
+        if not np.isfinite(arr).all():  # a large rate times a large distance
+            raise table.error(key, "gives non-finite amounts with these distances")
 
-    qos = r.sub("qos")
-    alpha = qos.get("alpha", float, default=0.95, check=lambda a: 0 <= a <= 1, why="must be in [0, 1]")
-    weight = qos.get("weight", float, default=0.0, check=_nonneg, why="must be >= 0")
-    sel = qos.get("zones", (int, list), default=15)
+    qos = r.sub("qos", ("alpha", "weight", "zones"))
+    alpha = qos.number("alpha", 0.95, lo=0.0, hi=1.0)
+    weight = qos.number("weight", 0.0, lo=0.0, hi=MAX_MONEY)
+    sel = qos.any("zones", 15)
     qos_zones = np.zeros(n_z, bool)
-    if isinstance(sel, int):
-        if sel < 0:
-            raise qos.error("zones", f"must be >= 0 (got {sel})")
-        busiest = np.argsort(-demand_mean.sum((0, 2)), kind="stable")[: min(sel, n_z)]
-        qos_zones[busiest] = True
-    else:
+    if isinstance(sel, list):
         for z in sel:
-            if z not in index:
-                raise qos.error("zones", f"unknown zone {z!r}")
-            qos_zones[index[z]] = True
+            qos_zones[_zone_index(qos, "zones", z, index)] = True
+    else:
+        n_busiest = qos.integer("zones", 15, lo=0)
+        busiest = np.argsort(-demand_mean.sum((0, 2)), kind="stable")[: min(n_busiest, n_z)]
+        qos_zones[busiest] = True
+
+    learning = r.sub("learning").table
+    sumo = r.sub("sumo").table
+    calibration = _calibration(r, base)
 
     return Scenario(
         name=name, source=r.source, seed=seed, fleet_size=fleet, horizon=horizon, period_s=period_s,
@@ -228,8 +255,27 @@ def _build(r: _Reader, base: Path) -> Scenario:
         time_s=time_s, initial=initial, demand_mean=demand_mean, max_var=max_var,
         demand_sampling=sampling, sigma=_sigma(seed, n_z, max_var), fare=fare, move_cost=move_cost,
         qos_alpha=alpha, qos_weight=weight, qos_zones=qos_zones, max_busy_periods=max_busy,
-        network=network, sumo=dict(r.table.get("sumo", {})), learning=dict(r.table.get("learning", {})),
+        network=network, sumo=dict(sumo), learning=dict(learning), calibration=calibration,
     )
+
+
+def _zone_index(t: Table, key: str, zone: Any, index: dict[str, int]) -> int:
+    if not isinstance(zone, str) or zone not in index:
+        hint = did_you_mean(zone, index) if isinstance(zone, str) else ""
+        raise t.error(key, f"unknown zone {zone!r}{hint}")
+    return index[zone]
+
+
+def _calibration(r: Table, base: Path) -> Path | None:
+    if not r.has("calibration"):
+        return None
+    cal = r.sub("calibration", ("file",))
+    path = base / cal.text("file")
+    if path.suffix not in CALIBRATION_SUFFIXES:
+        raise cal.error("file", f"must be a Parquet or TOML file (got {path.name!r})")
+    if not path.is_file():
+        raise cal.error("file", f"{path}: calibration file not found")
+    return path
 
 
 def scenario_template(name: str, net: str, taz: str, zones_file: str, business: list[str],
@@ -300,161 +346,175 @@ def _network_path(base: Path, value: str) -> Path:
     return Path(home) / value[len(SUMO_PREFIX):]
 
 
-def _zones(r: _Reader, base: Path, network: dict[str, str]):
-    zones = r.sub("zones", required=True)
-    net = r.sub("network")
-    if net.has("zones_file") or zones.has("file"):
-        key_reader, key = (net, "zones_file") if net.has("zones_file") else (zones, "file")
-        zpath = base / key_reader.get(key, str)
-        for k in ("net", "taz"):
-            if net.has(k):
-                network[k] = str(_network_path(base, net.get(k, str)))
+def _zones(r: Table, base: Path, network: dict[str, str], horizon: int, max_busy: int):
+    zones = r.sub("zones", ("grid", "ids", "xy_km", "adjacency", "intra_km", "file"), required=True)
+    net = r.sub("network", ("net", "taz", "zones_file"))
+    for k in ("net", "taz"):
+        if net.has(k):
+            network[k] = str(_network_path(base, net.text(k)))
+    kinds = [k for k in ("grid", "ids", "file") if zones.has(k)] + (["zones_file"] if net.has("zones_file") else [])
+    if len(kinds) > 1:
+        raise zones.error(kinds[1], f"give the zones one way: {' or '.join(kinds)}")
+    if not kinds:
+        raise zones.error("ids", "missing field (or [zones.grid], or [network] zones_file)")
+    if kinds[0] in ("file", "zones_file"):
+        for key in ("xy_km", "adjacency", "intra_km"):
+            if zones.has(key):
+                raise zones.error(key, "not used with a zones file (remove it)")
+        zpath = base / (net.text("zones_file") if net.has("zones_file") else zones.text("file"))
         network["zones_file"] = str(zpath)
-        return _zones_from_json(zpath)
-    if zones.has("grid"):
-        g = zones.sub("grid")
-        nx = g.get("nx", int, check=_positive, why="must be positive")
-        ny = g.get("ny", int, check=_positive, why="must be positive")
-        spacing = g.get("spacing_km", float, default=2.0, check=_positive, why="must be positive")
-        diag = g.get("diagonals", bool, default=False)
-        ids = [f"z{k}" for k in range(nx * ny)]
-        xy = np.array([[(k % nx) * spacing, (k // nx) * spacing] for k in range(nx * ny)], float)
-        neighbors = []
-        for k in range(nx * ny):
-            x, y = k % nx, k // nx
-            nb = []
-            for dy in (-1, 0, 1):
-                for dx in (-1, 0, 1):
-                    if (dx, dy) == (0, 0) or (dx and dy and not diag):
-                        continue
-                    if 0 <= x + dx < nx and 0 <= y + dy < ny:
-                        nb.append((y + dy) * nx + x + dx)
-            neighbors.append(sorted(nb))
-        dist = _centroid_dist(xy, spacing / 2)
-        return ids, xy, neighbors, dist, dist * 0.0
-    ids = zones.get("ids", list, check=lambda v: len(v) > 0, why="must list at least one zone")
-    if len(set(ids)) != len(ids) or not all(isinstance(z, str) for z in ids):
-        raise zones.error("ids", "must be distinct strings")
+        ids, xy, neighbors, dist, time_s = _zones_from_json(zpath)
+    elif kinds[0] == "grid":
+        for key in ("xy_km", "adjacency", "intra_km"):
+            if zones.has(key):
+                raise zones.error(key, "not used with [zones.grid] (remove it)")
+        ids, xy, neighbors, dist = _grid(zones.sub("grid", ("nx", "ny", "spacing_km", "diagonals"), required=True),
+                                         horizon, max_busy)
+        time_s = dist * 0.0
+    else:
+        ids, xy, neighbors, dist = _explicit_zones(zones)
+        time_s = None
+    _check_connected(network.get("zones_file", r.source), ids, neighbors)
+    return ids, xy, neighbors, dist, time_s
+
+
+def _grid(g: Table, horizon: int, max_busy: int):
+    nx, ny = g.integer("nx", lo=1), g.integer("ny", lo=1)
+    spacing = g.number("spacing_km", 2.0, lo=0.0, lo_open=True)
+    diag = g.flag("diagonals", False)
+    n = nx * ny
+    check_memory(g.source, None, horizon, n, max_busy, 1 + min(n - 1, 8 if diag else 4))
+    ids = [f"z{k}" for k in range(n)]
+    xy = np.array([[(k % nx) * spacing, (k // nx) * spacing] for k in range(n)], float)
+    neighbors = []
+    for k in range(n):
+        x, y = k % nx, k // nx
+        nb = []
+        for dy in (-1, 0, 1):
+            for dx in (-1, 0, 1):
+                if (dx, dy) == (0, 0) or (dx and dy and not diag):
+                    continue
+                if 0 <= x + dx < nx and 0 <= y + dy < ny:
+                    nb.append((y + dy) * nx + x + dx)
+        neighbors.append(sorted(nb))
+    return ids, xy, neighbors, _centroid_dist(xy, spacing / 2)
+
+
+def _explicit_zones(zones: Table):
+    ids = zones.items("ids")
+    if not ids or not all(isinstance(z, str) and z for z in ids):
+        raise zones.error("ids", "must be a non-empty list of zone names")
+    if len(set(ids)) != len(ids):
+        raise zones.error("ids", f"duplicate zone {next(z for z in ids if ids.count(z) > 1)!r}")
     index = {z: k for k, z in enumerate(ids)}
-    xy = np.asarray(zones.get("xy_km", list), float) if zones.has("xy_km") else None
+    points = zones.items("xy_km")
+    try:
+        xy = np.asarray(points, float)
+    except (TypeError, ValueError):
+        xy = None
     if xy is None or xy.shape != (len(ids), 2):
         raise zones.error("xy_km", f"must give one [x, y] per zone ({len(ids)} zones)")
-    adj = zones.get("adjacency", dict)
+    if not np.isfinite(xy).all():
+        raise zones.error("xy_km", "must be finite numbers")
+    adj = zones.sub("adjacency", ids)
     neighbors = [set() for _ in ids]
-    for z, nbs in adj.items():
-        if z not in index:
-            raise zones.error(f"adjacency.{z}", "unknown zone")
+    for z, nbs in adj.table.items():
         if not isinstance(nbs, list):
-            raise zones.error(f"adjacency.{z}", "must be a list of zone ids")
+            raise adj.error(z, "must be a list of zone ids")
         for n in nbs:
-            if n not in index:
-                raise zones.error(f"adjacency.{z}", f"unknown zone {n!r}")
-            if n != z:  # adjacency is symmetric: a road from z to n is a road back here
-                neighbors[index[z]].add(index[n])
-                neighbors[index[n]].add(index[z])
-    intra = zones.get("intra_km", float, default=1.0, check=_positive, why="must be positive")
-    return list(ids), xy, [sorted(n) for n in neighbors], _centroid_dist(xy, intra), None
+            j = _zone_index(adj, z, n, index)
+            if j != index[z]:  # adjacency is symmetric: a road from z to n is a road back here
+                neighbors[index[z]].add(j)
+                neighbors[j].add(index[z])
+    intra = zones.number("intra_km", 1.0, lo=0.0, lo_open=True)
+    dist = _centroid_dist(xy, intra)
+    if not np.isfinite(dist).all():
+        raise zones.error("xy_km", "coordinates too large: distances overflow")
+    return list(ids), xy, [sorted(n) for n in neighbors], dist
+
+
+def _check_connected(source: str, ids: list[str], neighbors: list[list[int]]) -> None:
+    """Every zone reachable from every other (taxis of one part could never serve the other)."""
+    seen, todo = {0}, [0]
+    while todo:
+        for j in neighbors[todo.pop()]:
+            if j not in seen:
+                seen.add(j)
+                todo.append(j)
+    if len(seen) < len(ids):
+        cut = next(z for k, z in enumerate(ids) if k not in seen)
+        raise InputError(source, "zones", f"the zone graph is not connected: {cut!r} cannot be reached "
+                                          f"from {ids[0]!r}")
 
 
 def _centroid_dist(xy: np.ndarray, intra_km: float) -> np.ndarray:
-    dist = np.sqrt(((xy[:, None, :] - xy[None, :, :]) ** 2).sum(-1))
+    with np.errstate(over="ignore", invalid="ignore"):
+        dist = np.sqrt(((xy[:, None, :] - xy[None, :, :]) ** 2).sum(-1))
     np.fill_diagonal(dist, intra_km)
     return dist
 
 
 def _zones_from_json(path: Path):
-    src = str(path)
-    try:
-        raw = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise InputError(src, None, "zones file not found") from None
-    except (OSError, ValueError) as err:
-        raise InputError(src, None, f"not a readable zones JSON: {err}") from None
-    for key in ("zone_ids", "centroid_xy", "adjacency", "dist_m", "time_s"):
-        if key not in raw:
-            raise InputError(src, key, "missing field")
-    ids = [str(z) for z in raw["zone_ids"]]
-    n = len(ids)
-    try:
-        xy = np.asarray(raw["centroid_xy"], float).reshape(n, 2) / 1000.0
-        dist = np.asarray(raw["dist_m"], float).reshape(n, n) / 1000.0
-        time_s = np.asarray(raw["time_s"], float).reshape(n, n)
-    except ValueError as err:
-        raise InputError(src, "centroid_xy/dist_m/time_s", f"wrong shape for {n} zones: {err}") from None
-    neighbors = []
-    for k, nb in enumerate(raw["adjacency"]):
-        if any(not (0 <= int(j) < n) for j in nb):
-            raise InputError(src, f"adjacency[{k}]", "names a zone index out of range")
-        neighbors.append(sorted({int(j) for j in nb} - {k}))
-    if len(neighbors) != n:
-        raise InputError(src, "adjacency", f"must have one entry per zone ({n})")
+    doc = read_zones_file(path)
     # Zones adjacent in either direction can be reached by a short drive.
-    sym = [set(nb) for nb in neighbors]
-    for k, nb in enumerate(neighbors):
+    sym = [set(nb) for nb in doc.adjacency]
+    for k, nb in enumerate(doc.adjacency):
         for j in nb:
             sym[j].add(k)
-    return ids, xy, [sorted(s) for s in sym], dist, time_s
+    return doc.zone_ids, doc.centroid_xy / 1000.0, [sorted(s) for s in sym], doc.dist_m / 1000.0, doc.time_s
 
 
 # --------------------------------------------------------------------------- demand
 
-def _demand(d: _Reader, base: Path, zone_ids, index, horizon, period_s, start_hour, dist_km) -> np.ndarray:
-    n_z = len(zone_ids)
-    decay_km = d.get("distance_decay_km", float, default=5.0, check=_positive, why="must be positive")
+def _demand(d: Table, base: Path, index, horizon, period_s, start_hour, dist_km) -> np.ndarray:
+    n_z = len(index)
+    decay_km = d.number("distance_decay_km", 5.0, lo=0.0, lo_open=True)
     if d.has("file"):
-        out = _demand_file(d, base / d.get("file", str), index, horizon)
+        for key in GENERATOR_KEYS:
+            if d.has(key):
+                raise d.error(key, "not used with demand.file (remove one of them)")
+        out = _demand_file(base / d.text("file"), index, horizon)
     else:
-        gen = d.get("generator", str, default="daily_profile",
-                    check=lambda s: s == "daily_profile", why="the only generator is 'daily_profile'")
-        assert gen == "daily_profile"
-        trips = d.get("trips_per_period", float, check=_nonneg, why="must be >= 0")
-        business = _zone_list(d, "business_zones", index)
-        residential = _zone_list(d, "residential_zones", index)
-        peak_factor = d.get("peak_factor", float, default=2.5, check=_positive, why="must be positive")
-        night_factor = d.get("night_factor", float, default=0.3, check=_positive, why="must be positive")
+        d.text("generator", "daily_profile", choices=("daily_profile",))
+        trips = d.number("trips_per_period", lo=0.0, hi=MAX_TRIPS)
+        business = [_zone_index(d, "business_zones", z, index) for z in d.items("business_zones", [])]
+        residential = [_zone_index(d, "residential_zones", z, index) for z in d.items("residential_zones", [])]
+        peak_factor = d.number("peak_factor", 2.5, lo=1.0)
+        night_factor = d.number("night_factor", 0.3, lo=0.0, hi=1.0, lo_open=True)
         hours = (start_hour + (np.arange(horizon) + 0.5) * period_s / 3600.0) % 24.0
-        out = daily_profile_demand(n_z, hours, trips, business, residential, dist_km,
-                                   peak_factor, night_factor, decay_km)
-    events = d.get("events", list, default=[])
-    for k, ev in enumerate(events):
+        with np.errstate(divide="ignore", invalid="ignore", under="ignore"):
+            out = daily_profile_demand(n_z, hours, trips, np.asarray(business, int),
+                                       np.asarray(residential, int), dist_km, peak_factor, night_factor, decay_km)
+        if not np.isfinite(out).all():  # every trip weight exp(-dist / decay) underflowed to 0
+            raise d.error("distance_decay_km", f"too small for distances of {dist_km.min():g} km and more")
+    for k, ev in enumerate(d.items("events", [])):
         if not isinstance(ev, dict):
             raise d.error(f"events[{k}]", "must be a table (zone, periods, trips)")
-        _add_event(out, _Reader(d.source, ev, f"{d.prefix}events[{k}]."), index, dist_km, decay_km)
+        _add_event(out, Table(d.source, ev, f"{d.prefix}events[{k}].").keys(("zone", "periods", "trips")),
+                   index, dist_km, decay_km)
     return out
 
 
-def _add_event(demand: np.ndarray, ev: _Reader, index, dist_km: np.ndarray, decay_km: float) -> None:
+def _add_event(demand: np.ndarray, ev: Table, index, dist_km: np.ndarray, decay_km: float) -> None:
     """Add an event's crowd to ``demand`` [H, Z, Z] in place: ``trips`` extra passengers per period
     leaving ``zone`` in each of ``periods``, to the other zones by ``exp(-dist / decay_km)``.
 
     A venue letting out (a stadium, a concert hall, a station at a train's arrival): demand
     that is known in advance, so a policy that sees the period can bring taxis in before it.
     """
-    zone = ev.get("zone", str)
-    if zone not in index:
-        raise ev.error("zone", f"unknown zone {zone!r}")
+    z = _zone_index(ev, "zone", ev.text("zone"), index)
     horizon = demand.shape[0]
-    periods = ev.get("periods", list)
+    periods = ev.items("periods")
     if not periods or not all(isinstance(t, int) and not isinstance(t, bool) and 0 <= t < horizon for t in periods):
         raise ev.error("periods", f"must be a non-empty list of periods in [0, {horizon}) (got {periods!r})")
-    trips = ev.get("trips", float, check=_nonneg, why="must be >= 0")
-    z = index[zone]
-    w = np.exp(-dist_km[z] / decay_km)
+    trips = ev.number("trips", lo=0.0, hi=MAX_TRIPS)
+    with np.errstate(under="ignore"):
+        w = np.exp(-dist_km[z] / decay_km)
     w[z] = 0.0
     if w.sum() <= 0:
-        raise ev.error("zone", f"{zone!r} has no other zone to send its crowd to")
+        raise ev.error("zone", f"{ev.table['zone']!r} has no other zone near enough to send its crowd to")
     for t in sorted(set(periods)):
         demand[t, z] += trips * w / w.sum()
-
-
-def _zone_list(d: _Reader, key: str, index) -> np.ndarray:
-    names = d.get(key, list, default=[])
-    out = []
-    for z in names:
-        if z not in index:
-            raise d.error(key, f"unknown zone {z!r}")
-        out.append(index[z])
-    return np.asarray(out, int)
 
 
 def daily_profile_demand(n_z, hours, trips, business, residential, dist_km,
@@ -486,7 +546,7 @@ def daily_profile_demand(n_z, hours, trips, business, residential, dist_km,
     return out
 
 
-def _demand_file(d: _Reader, path: Path, index, horizon) -> np.ndarray:
+def _demand_file(path: Path, index, horizon) -> np.ndarray:
     src = str(path)
     try:
         if path.suffix == ".parquet":
@@ -495,46 +555,55 @@ def _demand_file(d: _Reader, path: Path, index, horizon) -> np.ndarray:
             df = pd.read_csv(path)
     except FileNotFoundError:
         raise InputError(src, None, "demand file not found") from None
+    except pd.errors.EmptyDataError:
+        raise InputError(src, None, f"empty demand table (need the columns {', '.join(DEMAND_COLUMNS)})") from None
     except Exception as err:  # pandas/pyarrow raise many types for a broken file
         raise InputError(src, None, f"unreadable demand table: {str(err).splitlines()[0]}") from None
-    for col in ("period", "origin", "destination", "count"):
+    for col in df.columns:
+        if col not in DEMAND_COLUMNS:
+            raise InputError(src, str(col), f"unknown column{did_you_mean(str(col), DEMAND_COLUMNS)} "
+                                            f"(have: {', '.join(DEMAND_COLUMNS)})")
+    for col in DEMAND_COLUMNS:
         if col not in df.columns:
-            raise InputError(src, col, "missing column (need period, origin, destination, count)")
-    out = np.zeros((horizon, len(index), len(index)))
+            raise InputError(src, col, f"missing column (need {', '.join(DEMAND_COLUMNS)})")
+    if len(df) == 0:
+        raise InputError(src, None, "the table has a header and no rows")
+    row = lambda mask: int(np.argmax(np.asarray(mask))) + 2  # noqa: E731 (1-based, after the header)
+    zones = {}
     for col in ("origin", "destination"):
-        unknown = sorted(set(df[col].astype(str)) - set(index))
-        if unknown:
-            raise InputError(src, col, f"unknown zone {unknown[0]!r}")
-    count = pd.to_numeric(df["count"], errors="coerce")
-    if count.isna().any():
-        raise InputError(src, "count", f"not a number in row {int(count.isna().idxmax()) + 2}")
-    if (count < 0).any():
-        raise InputError(src, "count", f"negative count in row {int((count < 0).idxmax()) + 2}")
-    period = pd.to_numeric(df["period"], errors="coerce")
-    if period.isna().any() or (period != period.round()).any() or ((period < 0) | (period >= horizon)).any():
-        raise InputError(src, "period", f"must be integers in [0, {horizon})")
-    o = df["origin"].astype(str).map(index).to_numpy()
-    dd = df["destination"].astype(str).map(index).to_numpy()
-    np.add.at(out, (period.to_numpy(int), o, dd), count.to_numpy(float))
+        names = df[col].astype(str)
+        unknown = ~names.isin(list(index))
+        if unknown.any():
+            bad = names[unknown].iloc[0]
+            raise InputError(src, col, f"unknown zone {bad!r}{did_you_mean(bad, index)} in row {row(unknown)}")
+        zones[col] = names.map(index).to_numpy(int)
+    count = pd.to_numeric(df["count"], errors="coerce").astype(float)
+    if not np.isfinite(count).all():
+        raise InputError(src, "count", f"not a finite number in row {row(~np.isfinite(count))}")
+    if ((count < 0) | (count > MAX_TRIPS)).any():
+        raise InputError(src, "count", f"must be in [0, {MAX_TRIPS:g}] in row {row((count < 0) | (count > MAX_TRIPS))}")
+    period = pd.to_numeric(df["period"], errors="coerce").astype(float)
+    bad = ~np.isfinite(period) | (period != period.round()) | (period < 0) | (period >= horizon)
+    if bad.any():
+        raise InputError(src, "period", f"must be integers in [0, {horizon}) (row {row(bad)}: {df['period'].iloc[row(bad) - 2]!r})")
+    out = np.zeros((horizon, len(index), len(index)))
+    np.add.at(out, (period.to_numpy(int), zones["origin"], zones["destination"]), count.to_numpy(float))
     return out
 
 
-def _initial(init: _Reader, zone_ids, index, demand_mean) -> np.ndarray:
-    n_z = len(zone_ids)
-    kind = init.get("distribution", (str, dict), default="uniform")
+def _initial(init: Table, index, demand_mean) -> np.ndarray:
+    n_z = len(index)
+    kind = init.any("distribution", "uniform")
     if kind == "uniform":
         return np.full(n_z, 1.0 / n_z)
     if kind == "demand":
         w = demand_mean[0].sum(1) + 1e-9
         return w / w.sum()
     if isinstance(kind, dict):
+        weights = Table(init.source, kind, f"{init.prefix}distribution.").keys(index)
         w = np.zeros(n_z)
-        for z, v in kind.items():
-            if z not in index:
-                raise init.error("distribution", f"unknown zone {z!r}")
-            if not isinstance(v, (int, float)) or v < 0:
-                raise init.error(f"distribution.{z}", f"must be a number >= 0 (got {v!r})")
-            w[index[z]] = v
+        for z in kind:
+            w[index[z]] = weights.number(z, lo=0.0, hi=1e12)
         if w.sum() <= 0:
             raise init.error("distribution", "weights must not all be zero")
         return w / w.sum()

@@ -68,10 +68,10 @@ def _run(capsys, *argv):
 _EVENT = "\n[[demand.events]]\n{}\n"
 BROKEN = {
     "missing field": (scenario_toml().replace("fleet_size = 50\n", ""), "fleet_size: missing field"),
-    "negative fleet": (scenario_toml(fleet=-3), "fleet_size: must be a positive number of taxis"),
+    "negative fleet": (scenario_toml(fleet=-3), "fleet_size: must be an integer in [1, 2147483647] (got -3)"),
     "unknown adjacency": (EXPLICIT.replace('b = ["c"]', 'b = ["x"]'), "zones.adjacency.b: unknown zone 'x'"),
     "not toml": ("fleet_size = = 3", "not valid TOML"),
-    "wrong type": (scenario_toml().replace("horizon = 6", 'horizon = "six"'), "horizon: must be int"),
+    "wrong type": (scenario_toml().replace("horizon = 6", 'horizon = "six"'), "horizon: must be an integer, got str 'six'"),
     "event zone": (scenario_toml() + _EVENT.format('zone = "z99"\nperiods = [1]\ntrips = 5'),
                    "demand.events[0].zone: unknown zone 'z99'"),
     "event period": (scenario_toml() + _EVENT.format('zone = "z1"\nperiods = [6]\ntrips = 5'),
@@ -79,7 +79,7 @@ BROKEN = {
     "event no periods": (scenario_toml() + _EVENT.format('zone = "z1"\nperiods = []\ntrips = 5'),
                          "demand.events[0].periods: must be a non-empty list"),
     "event negative": (scenario_toml() + _EVENT.format('zone = "z1"\nperiods = [1]\ntrips = -5'),
-                       "demand.events[0].trips: must be >= 0"),
+                       "demand.events[0].trips: must be in [0, 1e+09] (got -5.0)"),
     "event no trips": (scenario_toml() + _EVENT.format('zone = "z1"\nperiods = [1]'),
                        "demand.events[0].trips: missing field"),
 }
@@ -97,7 +97,7 @@ def test_broken_scenario_gives_one_line_naming_file_and_field(case, write_scenar
 
 DEMANDS = {
     "unknown zone": ("period,origin,destination,count\n0,a,zz,1\n", "destination: unknown zone 'zz'"),
-    "negative count": ("period,origin,destination,count\n0,a,b,-1\n", "count: negative count in row 2"),
+    "negative count": ("period,origin,destination,count\n0,a,b,-1\n", "count: must be in [0, 1e+09] in row 2"),
     "bad period": ("period,origin,destination,count\n5,a,b,1\n", "period: must be integers in [0, 2)"),
     "missing column": ("period,origin,count\n0,a,1\n", "destination: missing column"),
     "unreadable": (b"\x00\xff\xfe garbage \x00", "unreadable demand table"),

@@ -14,10 +14,11 @@ They are overridden, in this order, by the scenario's ``[learning]`` table and b
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass
 from typing import Any, Mapping
 
-from ..errors import InputError
+from ..errors import InputError, did_you_mean
 
 
 @dataclass
@@ -70,6 +71,7 @@ class HyperParams:
 
 
 CRITIC_KINDS = ("per_state", "shared")
+MAX_LAYER = 65536  # units of one hidden layer; more is a typo that would allocate gigabytes
 
 
 def _coerce(name: str, kind: Any, value: Any, source: str, prefix: str) -> Any:
@@ -81,33 +83,36 @@ def _coerce(name: str, kind: Any, value: Any, source: str, prefix: str) -> Any:
             value = [v for v in value.replace("(", "").replace(")", "").split(",") if v.strip()]
         try:
             out = tuple(int(v) for v in value)
-        except (TypeError, ValueError):
+        except (TypeError, ValueError, OverflowError):
             raise bad(f"must be a list of layer sizes, got {value!r}") from None
-        if not out or min(out) <= 0:
-            raise bad(f"must be positive layer sizes, got {value!r}")
+        if not out or min(out) <= 0 or max(out) > MAX_LAYER:
+            raise bad(f"must be positive layer sizes of at most {MAX_LAYER}, got {value!r}")
         return out
     py = {"int": int, "float": float, "str": str}[kind]
     if isinstance(value, bool):
         raise bad(f"must be {kind}, got {value!r}")
     try:
         out = py(value)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):
         raise bad(f"must be {kind}, got {value!r}") from None
     if py is int and isinstance(value, float) and value != out:
         raise bad(f"must be an integer, got {value!r}")
+    if py is float and not math.isfinite(out):
+        raise bad(f"must be a finite number, got {value!r}")
     return out
 
 
 _CHECKS = {
     "batch": (lambda v: v > 0, "must be positive"),
-    "lr_actor": (lambda v: v > 0, "must be positive"),
-    "lr_critic": (lambda v: v > 0, "must be positive"),
+    "lr_actor": (lambda v: 0 < v <= 1, "must be in (0, 1]"),
+    "lr_critic": (lambda v: 0 < v <= 1, "must be in (0, 1]"),
     "critic_kind": (lambda v: v in CRITIC_KINDS, f"must be one of {', '.join(CRITIC_KINDS)}"),
-    "critic_steps": (lambda v: v >= 1, "must be >= 1"),
-    "actor_steps": (lambda v: v >= 1, "must be >= 1"),
+    "critic_steps": (lambda v: 1 <= v <= 10_000, "must be in [1, 10000]"),
+    "actor_steps": (lambda v: 1 <= v <= 10_000, "must be in [1, 10000]"),
+    "init_noop_logit": (lambda v: abs(v) <= 50, "must be in [-50, 50]"),
     "popart_beta": (lambda v: 0 < v <= 1, "must be in (0, 1]"),
     "max_grad_norm": (lambda v: v >= 0, "must be >= 0"),
-    "smfu_temperature": (lambda v: v > 0, "must be positive"),
+    "smfu_temperature": (lambda v: 1e-3 <= v <= 1e3, "must be in [0.001, 1000]"),
     "smfu_step": (lambda v: 0 < v <= 1, "must be in (0, 1]"),
 }
 
@@ -118,8 +123,8 @@ def resolve(base: HyperParams, values: Mapping[str, Any], source: str, prefix: s
     changes = {}
     for name, value in values.items():
         if name not in fields:
-            raise InputError(source, f"{prefix}{name}",
-                             f"unknown hyper-parameter (have: {', '.join(fields)})")
+            raise InputError(source, f"{prefix}{name}", f"unknown hyper-parameter{did_you_mean(name, fields)} "
+                                                        f"(have: {', '.join(fields)})")
         val = _coerce(name, str(fields[name].type), value, source, prefix)
         check = _CHECKS.get(name)
         if check and not check[0](val):

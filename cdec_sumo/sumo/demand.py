@@ -19,7 +19,6 @@ Imports numpy, pandas and sumolib (through :mod:`.network`); never libsumo / tra
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 from xml.sax.saxutils import quoteattr
@@ -29,6 +28,7 @@ import pandas as pd
 from sumolib.geomhelper import positionAtShapeOffset
 
 from ..errors import InputError
+from ..zones_file import read_zones_file
 from .network import load_net, read_taz
 
 TAXI_VTYPE = "taxi"
@@ -96,10 +96,7 @@ def load_zone_map(scenario) -> ZoneMap:
     sidecar = net_info.get("zones_file")
     if sidecar:
         # The count model's zones come from the sidecar JSON; the TAZ file must say the same.
-        try:
-            side_edges = json.loads(Path(sidecar).read_text()).get("edges", {})
-        except (OSError, ValueError) as err:
-            raise InputError(sidecar, None, f"not a readable zones JSON: {err}") from None
+        side_edges = read_zones_file(sidecar).edges or {}
         for z in want:
             if z in side_edges and set(side_edges[z]) != set(zones[z]):
                 raise InputError(taz_path, f"taz[{z}].edges",

@@ -517,8 +517,6 @@ def _zone_matrix(g: DrivableGraph, half_cost: np.ndarray, rep: np.ndarray, membe
 # Zone sidecar JSON
 # ---------------------------------------------------------------------------------------------
 
-_JSON_FIELDS = ("zone_ids", "centroid_xy", "adjacency", "boundary", "dist_m", "time_s", "edges", "rep_edge")
-
 
 def _r(x: float) -> float:
     # millimetre / millisecond precision: plenty for a zone model, and keeps the file small
@@ -545,95 +543,20 @@ def write_zones_json(geometry: ZoneGeometry, path: str | os.PathLike) -> Path:
 
 
 def read_zones_json(path: str | os.PathLike) -> ZoneGeometry:
-    """Read a zone sidecar JSON written by :func:`write_zones_json`, checking every field."""
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(path, None, "zones file not found")
-    try:
-        doc = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError, OSError) as exc:
-        raise InputError(path, None, f"not valid JSON: {str(exc).splitlines()[0]}") from None
-    if not isinstance(doc, dict):
-        raise InputError(path, None, "top level must be a JSON object")
-    if doc.get("format", ZONES_JSON_FORMAT) != ZONES_JSON_FORMAT:
-        raise InputError(path, "format", f"expected {ZONES_JSON_FORMAT!r}, got {doc.get('format')!r}")
-    if doc.get("version", ZONES_JSON_VERSION) != ZONES_JSON_VERSION:
-        raise InputError(path, "version", f"unsupported version {doc.get('version')!r}")
-    for name in _JSON_FIELDS:
-        if name not in doc:
-            raise InputError(path, name, "missing field")
+    """Read a zone sidecar JSON written by :func:`write_zones_json` (every field checked by the one
+    reader, :func:`cdec_sumo.zones_file.read_zones_file`)."""
+    from ..zones_file import read_zones_file
 
-    zone_ids = doc["zone_ids"]
-    if not isinstance(zone_ids, list) or not zone_ids or not all(isinstance(z, str) for z in zone_ids):
-        raise InputError(path, "zone_ids", "must be a non-empty list of strings")
-    if len(set(zone_ids)) != len(zone_ids):
-        raise InputError(path, "zone_ids", "duplicate zone id")
-    z = len(zone_ids)
-
-    def matrix(name: str, shape: tuple[int, int]) -> np.ndarray:
-        try:
-            arr = np.asarray(doc[name], dtype=float)
-        except (TypeError, ValueError):
-            raise InputError(path, name, "must be a numeric array") from None
-        if arr.shape != shape:
-            raise InputError(path, name, f"expected shape {list(shape)}, got {list(arr.shape)}")
-        if not np.isfinite(arr).all():
-            raise InputError(path, name, "contains non-finite values")
-        return arr
-
-    centroid_xy = matrix("centroid_xy", (z, 2))
-    dist_m = matrix("dist_m", (z, z))
-    time_s = matrix("time_s", (z, z))
-    if (dist_m < 0).any() or (time_s < 0).any():
-        raise InputError(path, "dist_m" if (dist_m < 0).any() else "time_s", "negative value")
-
-    adjacency = doc["adjacency"]
-    if not isinstance(adjacency, list) or len(adjacency) != z:
-        raise InputError(path, "adjacency", f"must be a list of {z} neighbour lists")
-    for i, row in enumerate(adjacency):
-        if not isinstance(row, list) or not all(isinstance(j, int) and 0 <= j < z and j != i for j in row):
-            raise InputError(path, f"adjacency[{i}]", f"must list zone indices in 0..{z - 1} other than {i}")
-
-    boundary = doc["boundary"]
-    if not isinstance(boundary, list) or len(boundary) != z:
-        raise InputError(path, "boundary", f"must be a list of {z} polylines")
-    for i, poly in enumerate(boundary):
-        try:
-            arr = np.asarray(poly, dtype=float)
-        except (TypeError, ValueError):
-            raise InputError(path, f"boundary[{i}]", "must be a list of [x, y] points") from None
-        if arr.ndim != 2 or arr.shape[1] != 2:
-            raise InputError(path, f"boundary[{i}]", "must be a list of [x, y] points")
-
-    edges = doc["edges"]
-    if not isinstance(edges, dict) or set(edges) != set(zone_ids):
-        raise InputError(path, "edges", "must map exactly the zone ids to edge lists")
-    seen: dict[str, str] = {}
-    for zid in zone_ids:
-        lst = edges[zid]
-        if not isinstance(lst, list) or not lst or not all(isinstance(e, str) for e in lst):
-            raise InputError(path, f"edges[{zid}]", "must be a non-empty list of edge ids")
-        for e in lst:
-            if e in seen:
-                raise InputError(path, f"edges[{zid}]", f"edge {e!r} is already in zone {seen[e]!r}")
-            seen[e] = zid
-
-    rep_edge = doc["rep_edge"]
-    if not isinstance(rep_edge, list) or len(rep_edge) != z:
-        raise InputError(path, "rep_edge", f"must list {z} edge ids")
-    for zid, e in zip(zone_ids, rep_edge):
-        if e not in edges[zid]:
-            raise InputError(path, "rep_edge", f"{e!r} is not an edge of zone {zid!r}")
-
+    doc = read_zones_file(path, sumo=True)
     return ZoneGeometry(
-        zone_ids=list(zone_ids),
-        centroid_xy=centroid_xy,
-        adjacency=[list(r) for r in adjacency],
-        boundary=[[[float(p[0]), float(p[1])] for p in poly] for poly in boundary],
-        dist_m=dist_m,
-        time_s=time_s,
-        edges={zid: list(edges[zid]) for zid in zone_ids},
-        rep_edge=list(rep_edge),
+        zone_ids=doc.zone_ids,
+        centroid_xy=doc.centroid_xy,
+        adjacency=doc.adjacency,
+        boundary=doc.boundary,
+        dist_m=doc.dist_m,
+        time_s=doc.time_s,
+        edges=doc.edges,
+        rep_edge=doc.rep_edge,
     )
 
 

@@ -29,7 +29,7 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
-from ..errors import InputError
+from ..errors import InputError, did_you_mean
 
 # SUMO's own dispatchers and idle behaviours (sumo --help, "Taxi Device Options").
 NATIVE_DISPATCH = ("greedy", "greedyClosest", "greedyShared", "routeExtension")
@@ -97,7 +97,8 @@ class SumoSettings:
         out = cls()
         for key, val in raw.items():
             if key not in known:
-                raise InputError(src, f"sumo.{key}", f"unknown setting (known: {', '.join(known)})")
+                raise InputError(src, f"sumo.{key}",
+                                 f"unknown setting{did_you_mean(key, known)} (known: {', '.join(known)})")
             if key == "background":
                 from .background import BackgroundSettings
 
@@ -105,8 +106,8 @@ class SumoSettings:
                 out.background = val if val.enabled else None
                 continue
             if key == "seed":
-                if not isinstance(val, int) or isinstance(val, bool):
-                    raise InputError(src, "sumo.seed", f"must be an integer (got {val!r})")
+                if not isinstance(val, int) or isinstance(val, bool) or not 0 <= val < 2**31:
+                    raise InputError(src, "sumo.seed", f"must be an integer in [0, 2147483647] (got {val!r})")
             elif key in ("native_dispatch", "native_idle", "dispatch_scope", "routing_algorithm"):
                 allowed = {"native_dispatch": NATIVE_DISPATCH, "native_idle": IDLE_ALGORITHMS,
                            "dispatch_scope": DISPATCH_SCOPES, "routing_algorithm": ROUTING_ALGORITHMS}[key]
