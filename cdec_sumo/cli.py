@@ -2,7 +2,10 @@
 
 Each subcommand's work lives in its own module (``simulate``, ``learn.commands``,
 ``sumo.commands``, ``viz.commands``), imported only when that subcommand runs so that
-``simulate`` never loads torch or SUMO. User errors (:class:`~cdec_sumo.errors.InputError`)
+``simulate`` never loads torch or SUMO. Before a command starts, :func:`check_flags` reads
+every flag it has (the one table :data:`FLAGS`: integer ranges, finite numbers) and the
+output paths (``--out``, ``--rerun``) are checked. User errors
+(:class:`~cdec_sumo.errors.InputError`) and outputs that cannot be written (a full disk)
 become one line on stderr and exit code 2; Ctrl-C exits 130 after the command has saved
 what it finished.
 """
@@ -10,12 +13,31 @@ what it finished.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
 from pathlib import Path
 
+from .config import check_integer, check_number
 from .errors import InputError
 
 DEFAULT_SCENARIO = "builtin:tiny"
+MAX_SEED = MAX_FLEET = 2**31 - 1  # as cdec_sumo.scenario (not imported here: it loads numpy)
+
+# Every numeric flag of every command, by argparse name: (kind, low, high); a float is finite
+# and, with a low bound of 0.0 in a tuple ``(0.0, "open")``, strictly above it.
+FLAGS: dict[str, tuple] = {
+    "seed": (int, 0, MAX_SEED),
+    "episodes": (int, 1, None),
+    "batch": (int, 1, None),
+    "iters": (int, 1, None),
+    "checkpoint_every": (int, 1, None),
+    "threads": (int, 1, 1024),
+    "fleet_size": (int, 1, MAX_FLEET),
+    "minutes": (float, (0.0, "open"), None),
+    "lr": (float, (0.0, "open"), 1.0),
+    "max_var": (float, 0.0, None),
+    "qos_weight": (float, 0.0, 1e9),
+}
 
 
 class _Parser(argparse.ArgumentParser):
@@ -30,58 +52,82 @@ def add_scenario_overrides(p: argparse.ArgumentParser) -> None:
     p.add_argument("--fleet-size", type=int, default=None, help="number of taxis M")
 
 
-def load_with_overrides(args):
-    from .scenario import load_scenario
+def check_flags(args: argparse.Namespace) -> None:
+    """Every numeric flag given, by :data:`FLAGS`; one line naming the flag otherwise."""
+    for name, (kind, lo, hi) in FLAGS.items():
+        value = getattr(args, name, None)
+        if value is None:
+            continue
+        flag = "--" + name.replace("_", "-")
+        fail = lambda reason, flag=flag: InputError(flag, None, reason)  # noqa: E731
+        if kind is int:
+            check_integer(value, lo, hi, fail)
+        else:
+            lo_open = isinstance(lo, tuple)
+            check_number(value, lo[0] if lo_open else lo, hi, lo_open, fail)
 
-    overrides = {}
-    if getattr(args, "max_var", None) is not None:
-        if args.max_var < 0:
-            raise InputError("--max-var", None, f"must be >= 0 (got {args.max_var})")
-        overrides["max_var"] = args.max_var
-    if getattr(args, "qos_weight", None) is not None:
-        if args.qos_weight < 0:
-            raise InputError("--qos-weight", None, f"must be >= 0 (got {args.qos_weight})")
-        overrides["qos_weight"] = args.qos_weight
-    if getattr(args, "fleet_size", None) is not None:
-        if args.fleet_size <= 0:
-            raise InputError("--fleet-size", None, f"must be positive (got {args.fleet_size})")
-        overrides["fleet_size"] = args.fleet_size
+
+def load_with_overrides(args):
+    """The scenario with ``--max-var``, ``--qos-weight``, ``--fleet-size`` applied, its
+    ``[learning]`` and ``[sumo]`` tables checked too (every command refuses their typos), and the
+    seed (``--seed`` or the scenario's)."""
+    from .learn.hparams import from_scenario
+    from .scenario import load_scenario
+    from .sumo.runner import SumoSettings
+
+    overrides = {key: getattr(args, key) for key in ("max_var", "qos_weight", "fleet_size")
+                 if getattr(args, key, None) is not None}
     scen = load_scenario(args.scenario, **overrides)
+    from_scenario(scen)
+    SumoSettings.from_scenario(scen)
     seed = scen.seed if getattr(args, "seed", None) is None else args.seed
     return scen, seed
 
 
 def _simulate(args) -> int:
     from .domains.taxi import TaxiDomain
+    from .outputs import make_out_dir, sigint_deferred, write_json
     from .registry import make_policy
-    from .counts import write_json
-    from .simulate import format_summary, run_simulation, summarise
+    from .simulate import SUMMARY, format_summary, open_outputs, run_simulation, summarise
 
-    if args.episodes <= 0:
-        raise InputError("--episodes", None, f"must be positive (got {args.episodes})")
     scen, seed = load_with_overrides(args)
+    scen.check_memory(args.batch)
     domain = TaxiDomain(scen)
     policy = make_policy(args.policy, scen, domain)
-    out = Path(args.out) if args.out else Path("runs") / f"simulate-{scen.name}-{args.policy.replace('/', '_')}"
-    out.mkdir(parents=True, exist_ok=True)
+    out = make_out_dir(args.out or Path("runs") / f"simulate-{scen.name}-{args.policy.replace('/', '_')}")
     recorder = None
     if args.rerun:
         from .viz.record import ModelRecorder
 
         recorder = ModelRecorder(args.rerun, scen, domain, application="simulate")
+    tables = open_outputs(out, {"scenario": scen.name, "source": scen.source, "policy": args.policy,
+                                "seed": seed, "episodes_asked": args.episodes, "periods": scen.horizon})
     try:
-        result = run_simulation(domain, policy, args.episodes, seed, out, batch=args.batch,
+        result = run_simulation(domain, policy, args.episodes, seed, tables, batch=args.batch,
                                 on_batch=recorder.log_rollout if recorder else None)
+    except BaseException:
+        with sigint_deferred(), contextlib.suppress(OSError):  # the disk may still be full
+            tables.finish("failed")
+        raise
     finally:
         if recorder is not None:
             recorder.close()
-    summary = summarise(result.kpis)
-    write_json(out / "summary.json", {"scenario": scen.name, "policy": args.policy, "seed": seed,
-                                      "episodes": args.episodes, "summary": summary.to_dict(orient="index")})
-    print(f"{scen.name}: policy {args.policy}, {args.episodes} episodes of {scen.horizon} periods, "
+    with sigint_deferred():
+        summary = summarise(result.kpis) if result.episodes else None
+        if summary is not None:
+            tables.add_file(SUMMARY, lambda path: write_json(path, {
+                "scenario": scen.name, "policy": args.policy, "seed": seed, "episodes": result.episodes,
+                "complete": not result.interrupted, "summary": summary.to_dict(orient="index")}))
+        tables.finish("interrupted" if result.interrupted else "complete")
+    print(f"{scen.name}: policy {args.policy}, {result.episodes} episodes of {scen.horizon} periods, "
           f"{scen.fleet_size} taxis, seed {seed}")
-    print(format_summary(summary))
+    if summary is not None:
+        print(format_summary(summary))
     print(f"outputs: {out}")
+    if result.interrupted:
+        print(f"cdec-sumo simulate: interrupted after {result.episodes} of {args.episodes} episodes; "
+              f"those are saved", file=sys.stderr)
+        return 130
     return 0
 
 
@@ -148,11 +194,21 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
+        check_flags(args)
         if getattr(args, "rerun", None):
             check_recording_path(args.rerun)
+        if getattr(args, "out", None):
+            from .outputs import check_out_dir
+
+            check_out_dir(args.out)
         return int(args.run(args) or 0)
     except InputError as err:
         print(f"cdec-sumo {args.command}: error: {err}", file=sys.stderr)
+        return 2
+    except OSError as err:  # an output that cannot be written: a full disk, a folder made read-only
+        where = f"{err.filename}: " if err.filename else ""
+        print(f"cdec-sumo {args.command}: error: {where}{err.strerror or err}; finished work was saved",
+              file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"cdec-sumo {args.command}: interrupted; finished work was saved", file=sys.stderr)

@@ -51,7 +51,7 @@ class Table:
         known = list(known)
         for key in self.table:
             if key not in known:
-                where = f"[{self.prefix.rstrip('.')}]" if self.prefix else "the top level"
+                where = f"in [{self.prefix.rstrip('.')}]" if self.prefix else "at the top level"
                 raise unknown_key(self.source, key, known, where)
         return self
 
@@ -120,7 +120,8 @@ def check_integer(val: Any, lo: int | None, hi: int | None, error) -> int:
     if isinstance(val, bool) or not isinstance(val, int):
         raise error(f"must be an integer, got {type(val).__name__} {val!r}")
     if (lo is not None and val < lo) or (hi is not None and val > hi):
-        raise error(f"must be an integer {_range_text(lo, hi, False)} (got {val!r})")
+        what = "positive" if (lo, hi) == (1, None) else f"an integer {_range_text(lo, hi, False)}"
+        raise error(f"must be {what} (got {val!r})")
     return val
 
 
@@ -131,7 +132,8 @@ def check_number(val: Any, lo: float | None, hi: float | None, lo_open: bool, er
     if not math.isfinite(val):
         raise error(f"must be a finite number (got {val!r})")
     if lo is not None and (val < lo or (lo_open and val == lo)) or hi is not None and val > hi:
-        raise error(f"must be {_range_text(lo, hi, lo_open)} (got {val!r})")
+        what = "positive" if (lo, hi, lo_open) == (0.0, None, True) else _range_text(lo, hi, lo_open)
+        raise error(f"must be {what} (got {val!r})")
     return val
 
 

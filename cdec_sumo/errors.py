@@ -33,7 +33,7 @@ def did_you_mean(name: str, known: Iterable[str]) -> str:
 
 
 def unknown_key(source: object, key: str, known: Iterable[str], where: str) -> InputError:
-    """``unknown key 'weigth' in [qos]; did you mean 'weight'?`` (``where``: ``"[qos]"``, ...)."""
+    """``unknown key 'weigth' in [qos]; did you mean 'weight'?`` (``where``: ``"in [qos]"``, ...)."""
     known = list(known)
     hint = did_you_mean(key, known) or f" (known: {', '.join(known)})"
-    return InputError(source, None, f"unknown key {key!r} in {where}{hint}")
+    return InputError(source, None, f"unknown key {key!r} {where}{hint}")

@@ -3,8 +3,10 @@
 Outputs in ``--out``: ``counts_sas.parquet`` (long ``n_sas`` table: episode, period, zone,
 action, next_zone, count), ``counts_s.parquet`` (``n_s`` incl. the state after the horizon),
 ``kpis.parquet`` / ``kpis.csv`` (per episode and period: requests, served, unserved, revenue,
-move_cost, qos_penalty, objective) and ``summary.json``. Episodes run in batches; every
-finished batch is written at once (atomically), so Ctrl-C keeps what is done.
+move_cost, qos_penalty, objective), ``summary.json`` and ``manifest.json``. Episodes run in
+batches; every finished batch is committed as one part of each Parquet table, rows appended to
+the CSV and the manifest rewritten last (:class:`~cdec_sumo.outputs.BatchTables`), so Ctrl-C
+keeps every finished batch and all files agree on which those are.
 """
 
 from __future__ import annotations
@@ -15,11 +17,15 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from .counts import CountTable, write_table
+from .counts import CountTable
 from .domains.taxi import TaxiDomain
+from .outputs import BatchTables
 from .sampler import Rollout, sample_episodes
 
 KPI_COLUMNS = ("requests", "served", "unserved", "revenue", "move_cost", "qos_penalty", "objective")
+TABLES = ("counts_sas.parquet", "counts_s.parquet", "kpis.parquet")
+CSV = {"kpis.csv": "kpis.parquet"}
+SUMMARY = "summary.json"
 
 
 def kpi_table(domain: TaxiDomain, rollout: Rollout, episode_offset: int = 0) -> pd.DataFrame:
@@ -59,41 +65,54 @@ class SimulationResult:
     kpis: pd.DataFrame
     counts: list[CountTable]
     rollouts: list[Rollout]
+    interrupted: bool = False  # Ctrl-C: the result holds the batches finished before it
+
+    @property
+    def episodes(self) -> int:
+        return sum(c.batch for c in self.counts)
 
 
-def run_simulation(domain: TaxiDomain, policy, episodes: int, seed: int, out: Path | None = None,
+def open_outputs(out: Path, meta: dict) -> BatchTables:
+    """The output set of a simulate run in ``out`` (an earlier run's files there are removed)."""
+    return BatchTables(out, TABLES, CSV, {"command": "simulate", **meta, "episodes": 0}, extra_files=(SUMMARY,))
+
+
+def run_simulation(domain: TaxiDomain, policy, episodes: int, seed: int, out: BatchTables | None = None,
                    batch: int = 16, progress: bool = True, on_batch=None) -> SimulationResult:
-    """Sample ``episodes`` episodes in batches; write outputs after every batch when ``out`` is set."""
+    """Sample ``episodes`` episodes in batches; commit every batch to ``out`` when it is set.
+
+    Ctrl-C stops after the batch being committed; the result then holds the finished batches.
+    """
     from tqdm import tqdm
 
     rng = np.random.default_rng(seed)
     rollouts: list[Rollout] = []
     kpis: list[pd.DataFrame] = []
-    sas: list[pd.DataFrame] = []
-    ss: list[pd.DataFrame] = []
     done = 0
+    interrupted = False
     bar = tqdm(total=episodes, unit="ep", desc=f"simulate {getattr(policy, 'name', 'policy')}",
                disable=not progress, leave=False)
     try:
         while done < episodes:
             b = min(batch, episodes - done)
             ro = sample_episodes(domain, policy, b, rng)
-            rollouts.append(ro)
-            kpis.append(kpi_table(domain, ro, done))
+            k = kpi_table(domain, ro, done)
             if out is not None:
-                for frames, level in ((sas, "sas"), (ss, "s")):
+                frames = {"kpis.parquet": k}
+                for name, level in (("counts_sas.parquet", "sas"), ("counts_s.parquet", "s")):
                     df = ro.counts.to_long(level, domain.state_labels, domain.action_labels)
                     df["episode"] += done
-                    frames.append(df)
-                write_table(pd.concat(sas, ignore_index=True), out / "counts_sas.parquet")
-                write_table(pd.concat(ss, ignore_index=True), out / "counts_s.parquet")
-                allk = pd.concat(kpis, ignore_index=True)
-                write_table(allk, out / "kpis.parquet")
-                write_table(allk, out / "kpis.csv")
+                    frames[name] = df
+                out.append(frames, episodes=b)
+            rollouts.append(ro)
+            kpis.append(k)
             if on_batch is not None:
                 on_batch(ro, done)
             done += b
             bar.update(b)
+    except KeyboardInterrupt:
+        interrupted = True
     finally:
         bar.close()
-    return SimulationResult(pd.concat(kpis, ignore_index=True), [r.counts for r in rollouts], rollouts)
+    table = pd.concat(kpis, ignore_index=True) if kpis else pd.DataFrame(columns=["episode", "period", *KPI_COLUMNS])
+    return SimulationResult(table, [r.counts for r in rollouts], rollouts, interrupted)

@@ -4,8 +4,10 @@ A checkpoint is one ``torch.save`` file holding ``{"meta": <JSON text>, "state":
 the state dicts of policy, critic and optimisers, and as metadata the
 algorithm, the hyper-parameters, the scenario's fingerprint (zones, adjacency, horizon, busy
 states), the observation layout, the iteration, the training time, the numpy RNG state and
-the metrics so far. It is read with ``torch.load(..., weights_only=True)`` (no pickled code).
-An unreadable file, or one made for an incompatible scenario, is an
+the metrics so far. It is read with ``torch.load(..., weights_only=True)`` (no pickled code)
+and its metadata strictly (:class:`~cdec_sumo.config.Table`: every field present and of its
+type, no unknown ones), so a hand-edited file fails as one line, not deep in a learner. An
+unreadable file, or one made for an incompatible scenario, is an
 :class:`~cdec_sumo.errors.InputError` naming the file and the field (``scenario.zone_ids``).
 
 Imports torch and the learner registry; never the CLI.
@@ -15,19 +17,22 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import torch
 
+from ..config import Table
 from ..errors import InputError
+from ..outputs import atomic_write
 from .algorithms import ALGORITHMS, make_learner
 from .hparams import HyperParams
 from .loop import Learner
 from .policy import TorchPolicy, obs_layout
 
 FORMAT = 1
+META_KEYS = ("format", "algo", "hparams", "seed", "scenario_name", "scenario", "obs_layout", "n_states",
+             "n_actions", "iteration", "wall_s", "rng", "metrics")
 
 
 def save_checkpoint(path: str | os.PathLike, learner: Learner, scenario, state: dict | None = None,
@@ -53,15 +58,7 @@ def save_checkpoint(path: str | os.PathLike, learner: Learner, scenario, state: 
         "metrics": metrics or [],
     }
     payload = {"meta": json.dumps(meta), "state": learner.state_dict() if state is None else state}
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
-        torch.save(payload, tmp)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-    return path
+    return atomic_write(path, lambda tmp: torch.save(payload, tmp))
 
 
 def read_checkpoint(path: str | os.PathLike) -> tuple[dict[str, Any], dict]:
@@ -79,12 +76,31 @@ def read_checkpoint(path: str | os.PathLike) -> tuple[dict[str, Any], dict]:
         meta = json.loads(payload["meta"])
     except (TypeError, ValueError) as err:
         raise InputError(path, "meta", f"unreadable metadata: {err}") from None
-    if meta.get("format") != FORMAT:
-        raise InputError(path, "format",
-                         f"unsupported checkpoint format {meta.get('format')!r} (want {FORMAT})")
-    if meta.get("algo") not in ALGORITHMS:
-        raise InputError(path, "algo", f"unknown algorithm {meta.get('algo')!r}")
+    if not isinstance(meta, dict):
+        raise InputError(path, "meta", "must be a JSON object")
+    _check_meta(Table(path, meta, "meta.").keys(META_KEYS))
+    if not isinstance(payload["state"], dict):
+        raise InputError(path, "state", "must be a table of state dicts")
     return meta, payload["state"]
+
+
+def _check_meta(m: Table) -> None:
+    """Every field a checkpoint's metadata must have, with its type (a hand edit fails here)."""
+    if m.any("format") != FORMAT:
+        raise m.error("format", f"unsupported checkpoint format {m.any('format')!r} (want {FORMAT})")
+    if m.any("algo") not in ALGORITHMS:
+        raise m.error("algo", f"unknown algorithm {m.any('algo')!r}")
+    for key in ("hparams", "scenario", "obs_layout", "rng"):
+        m.sub(key, required=True)
+    m.text("scenario_name")
+    m.integer("seed", lo=0)
+    m.integer("n_states", lo=1)
+    m.integer("n_actions", lo=1)
+    m.integer("iteration", lo=0)
+    m.number("wall_s", lo=0.0)
+    metrics = m.items("metrics")
+    if not all(isinstance(row, dict) and isinstance(row.get("iteration"), int) for row in metrics):
+        raise m.error("metrics", "must be a list of per-iteration rows, each with its iteration")
 
 
 def _brief(value: Any) -> str:
@@ -118,11 +134,14 @@ def load_learner(path: str | os.PathLike, scenario, domain) -> tuple[Learner, di
         learner = make_learner(meta["algo"], domain, hp, int(meta.get("seed", 0)))
     try:
         learner.load_state_dict(state)
-    except (KeyError, RuntimeError, ValueError) as err:
-        reason = str(err).splitlines()[0]
+    except (KeyError, RuntimeError, ValueError, TypeError, AttributeError, IndexError) as err:
+        reason = str(err).splitlines()[0] if str(err) else type(err).__name__
         raise InputError(path, "state", f"does not fit {meta['algo']}'s networks ({reason})") from None
     learner.iteration = int(meta["iteration"])
-    learner.set_rng_state(meta["rng"])
+    try:
+        learner.set_rng_state(meta["rng"])
+    except (KeyError, TypeError, ValueError) as err:
+        raise InputError(path, "meta.rng", f"not a numpy generator state ({err})") from None
     return learner, meta
 
 

@@ -5,7 +5,10 @@ trains one algorithm of :mod:`.algorithms` and writes to ``--out`` (default
 ``runs/train-<scenario>-<algo>-s<seed>``): ``checkpoint.pt`` (atomically, every
 ``--checkpoint-every`` iterations and at the end), ``metrics.parquet`` / ``metrics.csv`` (one
 row per iteration: objective, losses, entropy, times), ``learning_curve.png`` and ``run.json``.
-Ctrl-C keeps the last finished iteration's checkpoint and metrics and exits 130.
+Checkpoint and metrics are committed together with Ctrl-C held back (the checkpoint first, so
+the metrics files are never ahead of it); Ctrl-C keeps the last finished iteration's
+checkpoint and metrics and exits 130. A fresh run first removes an earlier run's metrics,
+curve and run.json from ``--out`` (a checkpoint there is refused: ``--resume`` it).
 
 ``evaluate SCENARIO --policy CKPT|stay|uniform|greedy|plus-one|min-cost-flow|oaa`` samples
 ``--episodes`` episodes and prints mean ± 95% CI of objective, revenue, served rate and QoS
@@ -18,15 +21,13 @@ and ``run_evaluate``. Torch and the learners are imported only when a command ru
 from __future__ import annotations
 
 import argparse
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
-from ..counts import write_json
 from ..errors import InputError
+from ..outputs import atomic_write, make_out_dir, sigint_deferred, write_json, write_table
 
 DEFAULT_ITERS = 100
 # The names of .algorithms.ALGORITHMS, repeated so that building the CLI does not import torch
@@ -35,6 +36,7 @@ ALGORITHM_NAMES = ("fafc", "fafc-0", "ac", "afc", "fac", "ga", "ra", "mcac", "cc
                    "fa-avg-flow", "smfu")
 SCENARIO_HELP = "scenario .toml, directory with scenario.toml, or builtin:NAME (default: builtin:tiny)"
 SUMMARY_KPIS = ("objective", "revenue", "served_rate", "qos_penalty", "move_cost", "served", "unserved")
+TRAIN_OUTPUTS = ("metrics.parquet", "metrics.csv", "learning_curve.png", "run.json")
 
 
 # --------------------------------------------------------------------------- train
@@ -63,11 +65,9 @@ def add_train_args(p: argparse.ArgumentParser) -> None:
     add_scenario_overrides(p)
 
 
-def _set_threads(n: int) -> None:
+def _set_threads(n: int) -> None:  # n >= 1: checked with every flag (cli.check_flags)
     import torch
 
-    if n <= 0:
-        raise InputError("--threads", None, f"must be positive (got {n})")
     torch.set_num_threads(n)
 
 
@@ -94,10 +94,6 @@ def run_train(args) -> int:
 
     algo = canonical_name(args.algo)
     _set_threads(args.threads)
-    for flag, value in (("--iters", args.iters), ("--minutes", args.minutes),
-                        ("--checkpoint-every", args.checkpoint_every)):
-        if value is not None and value <= 0:
-            raise InputError(flag, None, f"must be positive (got {value})")
     scen, seed = load_with_overrides(args)
     domain = TaxiDomain(scen)
     out = Path(args.out) if args.out else Path("runs") / f"train-{scen.name}-{algo}-s{seed}"
@@ -117,10 +113,13 @@ def run_train(args) -> int:
             raise InputError(out, "--out", "already holds a checkpoint; pass --resume to continue it "
                                            "or choose another --out")
         hp = from_scenario(scen, cli_hp)
+        scen.check_memory(hp.batch, "batch")
         learner = make_learner(algo, domain, hp, seed)
         history, wall = [], 0.0
+        for name in TRAIN_OUTPUTS:  # an earlier run's files, never mixed with this one's
+            (out / name).unlink(missing_ok=True)
     iters = args.iters if args.iters is not None or args.minutes is not None else DEFAULT_ITERS
-    out.mkdir(parents=True, exist_ok=True)
+    make_out_dir(out)
     write_json(out / "run.json", {"algo": algo, "scenario": scen.name, "source": scen.source, "seed": seed,
                                    "max_var": scen.max_var, "qos_weight": scen.qos_weight,
                                    "fleet_size": scen.fleet_size, "hparams": learner.hp.to_dict()})
@@ -130,9 +129,11 @@ def run_train(args) -> int:
 
     def save(snapshot) -> None:
         state, rng, iteration, wall_s = snapshot
-        save_checkpoint(ckpt, learner, scen, state=state, metrics=history, wall_s=wall_s,
-                        iteration=iteration, rng_state=rng)
-        write_metrics(history, out)
+        rows = [h for h in history if h["iteration"] <= iteration]
+        with sigint_deferred():  # checkpoint first: the metrics are never ahead of it
+            save_checkpoint(ckpt, learner, scen, state=state, metrics=rows, wall_s=wall_s,
+                            iteration=iteration, rng_state=rng)
+            write_metrics(rows, out)
 
     bar = tqdm(total=iters, initial=learner.iteration, desc=f"train {algo}", unit="it",
                disable=args.no_progress, dynamic_ncols=True)
@@ -151,8 +152,9 @@ def run_train(args) -> int:
     finally:
         bar.close()
     history[:] = [h for h in history if h["iteration"] <= done[2]]  # no row of an unsaved iteration
-    save(done)
-    plot_learning_curve(history, out / "learning_curve.png", f"{algo} on {scen.name}")
+    with sigint_deferred():
+        save(done)
+        plot_learning_curve(history, out / "learning_curve.png", f"{algo} on {scen.name}")
     tail = [h["objective"] for h in history[-10:]]
     last = f", mean objective of the last {len(tail)} iterations {np.mean(tail):.6g}" if tail else ""
     state = "interrupted at" if interrupted else "trained to"
@@ -162,8 +164,6 @@ def run_train(args) -> int:
 
 
 def write_metrics(history: list[dict], out: Path) -> None:
-    from ..counts import write_table
-
     df = pd.DataFrame(history)
     write_table(df, out / "metrics.parquet")
     write_table(df, out / "metrics.csv")
@@ -193,15 +193,10 @@ def plot_learning_curve(history: list[dict], path: Path, title: str) -> None:
     ax2.set_ylabel("critic loss (normalised)")
     ax2.set_xlabel("iteration")
     fig.tight_layout()
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".png")
-    os.close(fd)
     try:
-        fig.savefig(tmp, dpi=110)
-        os.replace(tmp, path)
+        atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=110, format="png"))
     finally:
         plt.close(fig)
-        if os.path.exists(tmp):
-            os.unlink(tmp)
 
 
 # --------------------------------------------------------------------------- evaluate
@@ -255,11 +250,9 @@ def run_evaluate(args) -> int:
     from ..domains.taxi import TaxiDomain
     from ..registry import make_policy
 
-    for flag, value in (("--episodes", args.episodes), ("--batch", args.batch)):
-        if value <= 0:
-            raise InputError(flag, None, f"must be positive (got {value})")
     _set_threads(args.threads)
     scen, seed = load_with_overrides(args)
+    scen.check_memory(args.batch)
     domain = TaxiDomain(scen)
     policy = make_policy(args.policy, scen, domain)
     recorder = None
