@@ -108,20 +108,27 @@ def write_json(path: str | os.PathLike, obj: Any) -> Path:
     return atomic_write(path, lambda tmp: Path(tmp).write_text(text))
 
 
+_deferring = False
+
+
 @contextlib.contextmanager
 def sigint_deferred() -> Iterator[None]:
     """Hold SIGINT back inside the block and raise KeyboardInterrupt after it, if one came.
 
-    Outside the main thread (where Python delivers no signals) the block simply runs.
+    Nested blocks defer to the outermost one. Outside the main thread (where Python delivers
+    no signals) the block simply runs.
     """
-    if threading.current_thread() is not threading.main_thread():
+    global _deferring
+    if _deferring or threading.current_thread() is not threading.main_thread():
         yield
         return
     caught: list[int] = []
     previous = signal.signal(signal.SIGINT, lambda signum, frame: caught.append(signum))
+    _deferring = True
     try:
         yield
     finally:
+        _deferring = False
         signal.signal(signal.SIGINT, previous)
     if caught:
         raise KeyboardInterrupt

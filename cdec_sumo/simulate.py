@@ -19,7 +19,7 @@ import pandas as pd
 
 from .counts import CountTable
 from .domains.taxi import TaxiDomain
-from .outputs import BatchTables
+from .outputs import BatchTables, sigint_deferred
 from .sampler import Rollout, sample_episodes
 
 KPI_COLUMNS = ("requests", "served", "unserved", "revenue", "move_cost", "qos_penalty", "objective")
@@ -97,15 +97,17 @@ def run_simulation(domain: TaxiDomain, policy, episodes: int, seed: int, out: Ba
             b = min(batch, episodes - done)
             ro = sample_episodes(domain, policy, b, rng)
             k = kpi_table(domain, ro, done)
+            frames = {"kpis.parquet": k}
             if out is not None:
-                frames = {"kpis.parquet": k}
                 for name, level in (("counts_sas.parquet", "sas"), ("counts_s.parquet", "s")):
                     df = ro.counts.to_long(level, domain.state_labels, domain.action_labels)
                     df["episode"] += done
                     frames[name] = df
-                out.append(frames, episodes=b)
-            rollouts.append(ro)
-            kpis.append(k)
+            with sigint_deferred():  # a batch is in the result exactly when it is in the files
+                if out is not None:
+                    out.append(frames, episodes=b)
+                rollouts.append(ro)
+                kpis.append(k)
             if on_batch is not None:
                 on_batch(ro, done)
             done += b
