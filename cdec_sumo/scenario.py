@@ -38,6 +38,7 @@ MAX_SEED = 2**31 - 1  # SUMO's --seed is a 32-bit int
 MAX_FLEET = 2**31 - 1  # counts are int32 (cdec_sumo.counts.COUNT_DTYPE)
 MAX_MONEY = 1e9  # a fare, cost or QoS weight beyond this is a typo (and revenue sums would overflow)
 MAX_TRIPS = 1e9  # passengers per period or table row (the Poisson sampler's limit is far above)
+MAX_KM = 1e4  # a zone size or spacing beyond this is a typo (a city is not wider than a continent)
 MEMORY_ENV = "CDEC_SUMO_MEMORY_GB"
 
 TOP_KEYS = ("name", "seed", "fleet_size", "horizon", "period_s", "start_hour", "zones", "network",
@@ -199,13 +200,13 @@ def _build(r: Table, base: Path) -> Scenario:
     seed = r.integer("seed", 0, lo=0, hi=MAX_SEED)
     fleet = r.integer("fleet_size", lo=1, hi=MAX_FLEET)
     horizon = r.integer("horizon", lo=1)
-    period_s = r.number("period_s", 1800.0, lo=0.0, lo_open=True)
+    period_s = r.number("period_s", 1800.0, lo=1.0, hi=86400.0)
     start_hour = r.number("start_hour", 0.0, lo=0.0, hi=24.0)
     if start_hour == 24.0:
         raise r.error("start_hour", "must be in [0, 24) (got 24.0)")
     busy = r.sub("busy", ("max_periods", "speed_kmh"))
     max_busy = busy.integer("max_periods", 0, lo=0)
-    speed_kmh = busy.number("speed_kmh", 25.0, lo=0.0, lo_open=True)
+    speed_kmh = busy.number("speed_kmh", 25.0, lo=1.0, hi=1000.0)
 
     network: dict[str, str] = {}
     zone_ids, xy_km, neighbors, dist_km, time_s = _zones(r, base, network, horizon, max_busy)
@@ -380,7 +381,7 @@ def _zones(r: Table, base: Path, network: dict[str, str], horizon: int, max_busy
 
 def _grid(g: Table, horizon: int, max_busy: int):
     nx, ny = g.integer("nx", lo=1), g.integer("ny", lo=1)
-    spacing = g.number("spacing_km", 2.0, lo=0.0, lo_open=True)
+    spacing = g.number("spacing_km", 2.0, lo=0.0, hi=MAX_KM, lo_open=True)
     diag = g.flag("diagonals", False)
     n = nx * ny
     check_memory(g.source, None, horizon, n, max_busy, 1 + min(n - 1, 8 if diag else 4))
@@ -426,7 +427,7 @@ def _explicit_zones(zones: Table):
             if j != index[z]:  # adjacency is symmetric: a road from z to n is a road back here
                 neighbors[index[z]].add(j)
                 neighbors[j].add(index[z])
-    intra = zones.number("intra_km", 1.0, lo=0.0, lo_open=True)
+    intra = zones.number("intra_km", 1.0, lo=0.0, hi=MAX_KM, lo_open=True)
     dist = _centroid_dist(xy, intra)
     if not np.isfinite(dist).all():
         raise zones.error("xy_km", "coordinates too large: distances overflow")
@@ -479,7 +480,7 @@ def _demand(d: Table, base: Path, index, horizon, period_s, start_hour, dist_km)
         trips = d.number("trips_per_period", lo=0.0, hi=MAX_TRIPS)
         business = [_zone_index(d, "business_zones", z, index) for z in d.items("business_zones", [])]
         residential = [_zone_index(d, "residential_zones", z, index) for z in d.items("residential_zones", [])]
-        peak_factor = d.number("peak_factor", 2.5, lo=1.0)
+        peak_factor = d.number("peak_factor", 2.5, lo=1.0, hi=100.0)
         night_factor = d.number("night_factor", 0.3, lo=0.0, hi=1.0, lo_open=True)
         hours = (start_hour + (np.arange(horizon) + 0.5) * period_s / 3600.0) % 24.0
         with np.errstate(divide="ignore", invalid="ignore", under="ignore"):
@@ -571,7 +572,7 @@ def _demand_file(path: Path, index, horizon) -> np.ndarray:
     row = lambda mask: int(np.argmax(np.asarray(mask))) + 2  # noqa: E731 (1-based, after the header)
     zones = {}
     for col in ("origin", "destination"):
-        names = df[col].astype(str)
+        names = pd.Series(["" if pd.isna(v) else str(v) for v in df[col]], dtype=object)
         unknown = ~names.isin(list(index))
         if unknown.any():
             bad = names[unknown].iloc[0]
@@ -585,7 +586,8 @@ def _demand_file(path: Path, index, horizon) -> np.ndarray:
     period = pd.to_numeric(df["period"], errors="coerce").astype(float)
     bad = ~np.isfinite(period) | (period != period.round()) | (period < 0) | (period >= horizon)
     if bad.any():
-        raise InputError(src, "period", f"must be integers in [0, {horizon}) (row {row(bad)}: {df['period'].iloc[row(bad) - 2]!r})")
+        raise InputError(src, "period", f"must be integers in [0, {horizon}) "
+                                        f"(row {row(bad)}: {str(df['period'].iloc[row(bad) - 2])!r})")
     out = np.zeros((horizon, len(index), len(index)))
     np.add.at(out, (period.to_numpy(int), zones["origin"], zones["destination"]), count.to_numpy(float))
     return out
