@@ -284,6 +284,7 @@ def _edit_meta(src, dst, edit):
     (lambda m: m.__setitem__("algos", "fafc"), "unknown key 'algos' in [meta]; did you mean 'algo'?"),
     (lambda m: m["hparams"].__setitem__("batch", -1), "hparams.batch: must be positive"),
     (lambda m: m.__setitem__("n_states", None), "meta.n_states: must be an integer"),
+    (lambda m: m["metrics"][0].pop("objective"), "meta.metrics[0]: must be a row of numbers"),
 ])
 def test_hand_edited_checkpoints_are_one_line(checkpoint, tmp_path, capsys, edit, message):
     bad = _edit_meta(checkpoint, tmp_path / "edited.pt", edit)

@@ -33,6 +33,7 @@ from .policy import TorchPolicy, obs_layout
 FORMAT = 1
 META_KEYS = ("format", "algo", "hparams", "seed", "scenario_name", "scenario", "obs_layout", "n_states",
              "n_actions", "iteration", "wall_s", "rng", "metrics")
+METRIC_KEYS = ("iteration", "objective", "objective_ci95", "critic_loss", "wall_s")  # what --resume plots
 
 
 def save_checkpoint(path: str | os.PathLike, learner: Learner, scenario, state: dict | None = None,
@@ -99,8 +100,10 @@ def _check_meta(m: Table) -> None:
     m.integer("iteration", lo=0)
     m.number("wall_s", lo=0.0)
     metrics = m.items("metrics")
-    if not all(isinstance(row, dict) and isinstance(row.get("iteration"), int) for row in metrics):
-        raise m.error("metrics", "must be a list of per-iteration rows, each with its iteration")
+    for k, row in enumerate(metrics):
+        if not isinstance(row, dict) or not isinstance(row.get("iteration"), int) or not all(
+                isinstance(row.get(key), (int, float)) for key in METRIC_KEYS):
+            raise m.error(f"metrics[{k}]", f"must be a row of numbers with {', '.join(METRIC_KEYS)}")
 
 
 def _brief(value: Any) -> str:
