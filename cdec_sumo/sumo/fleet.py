@@ -29,6 +29,10 @@ from .demand import ZoneMap
 FREE, TO_PICKUP, OCCUPIED, REPOSITIONING = 0, 1, 2, 3
 STATE_NAMES = ("free", "to_pickup", "occupied", "repositioning")
 INVALID_DOUBLE = -1073741824.0  # SUMO's "no value" (libsumo / traci INVALID_DOUBLE_VALUE)
+# Speed modes (TraCI ``setSpeedMode`` bits: safe speed, max accel, max decel, right of way at
+# junctions, brake for red): SUMO's default, and the same without giving way to foes.
+_SPEED_MODE_DEFAULT, _SPEED_MODE_FORCE = 0b11111, 0b10111
+_REROUTED, _FORCING = "rerouted", "forcing"
 
 
 @dataclass
@@ -38,7 +42,7 @@ class DispatchStats:
     failed: int = 0
     moves: int = 0
     move_failed: int = 0
-    unstuck: int = 0  # stuck taxis moved to a lane that leads on, or rerouted around a turn they could not make
+    unstuck: int = 0  # stuck vehicles moved to a lane that leads on, rerouted around a turn, or forced in (Fleet.unstick)
     routing_s: float = 0.0  # wall time of the commands SUMO answers by routing a taxi (dispatch, new stop)
     assignment: dict[str, tuple[str, float]] = field(default_factory=dict)  # person -> (taxi, time_s)
 
@@ -59,6 +63,7 @@ class Fleet:
         self.target = np.full(self.n, -1, int)  # [N] zone a repositioning taxi drives to, -1: none
         self.stats = DispatchStats()
         self._res_xy: dict[str, tuple[float, float]] = {}
+        self._helped: dict[str, str] = {}  # stuck vehicle -> _REROUTED | _FORCING, until it has moved
 
     # ------------------------------------------------------------------ reading
     def _edge_zone(self, v: str) -> int:
@@ -207,24 +212,36 @@ class Fleet:
         return gone
 
     def unstick(self, wait_s: float = 120.0) -> int:
-        """Move each taxi that has waited ``wait_s`` on a lane with no link to its next route edge
-        onto a lane of the same edge that has one, at the nearest gap; reroute one that has
-        waited ``2 * wait_s`` at a turn it cannot make; returns how many.
+        """Help every vehicle (taxi or background car) that has waited ``wait_s`` where SUMO
+        would leave it until it teleports it; returns how many were helped this round.
 
-        A taxi given a new route mid-edge (a dispatch, a move) may have to reach a turning lane
-        in a queue; SUMO's lane-change model can leave it waiting there until SUMO teleports it
-        ("waited too long (wrong lane)", seen on Luxembourg's three-lane arterials). This is the
-        lane change a driver would force. Counted in ``kpis.parquet`` (``unstuck``).
+        - On a lane with no link to its next route edge (SUMO: "waited too long (wrong lane)"):
+          moved onto a lane of the same edge that has one, at the nearest gap. A vehicle given a
+          new route mid-edge (a dispatch, a move) may have to reach a turning lane in a queue,
+          and SUMO's lane-change model can leave it waiting there; this is the lane change a
+          driver would force.
+        - At a give-way line for ``2 * wait_s`` with no gap in the stream it must cross or join
+          (SUMO: "waited too long (yield)", seen on Luxembourg's arterials with background
+          traffic; at a light only while its turn shows a yielding green ``g``, never at red):
+          rerouted around that turn, once; where no other way exists (its next stop lies just
+          behind the turn, e.g. a pickup across a U-turn) or it is still stuck on the new way, it
+          forces its way in: it stops giving way (``setSpeedMode``, right of way ignored) until
+          it has moved, then obeys the rules again. The prioritised cars brake for it, as they
+          would in a city.
+        Counted in ``kpis.parquet`` (``unstuck``).
         """
         api = self.api
         veh, lane_api = api.vehicle, api.lane
-        present = set(veh.getIDList())
+        present = veh.getIDList()
+        alive = set(present)
         n = 0
-        for v in self.ids:
-            if v not in present:
-                continue
+        for v in [v for v in self._helped if v not in alive or veh.getWaitingTime(v) == 0]:
+            if v in alive and self._helped[v] == _FORCING:  # it has moved: it gives way again
+                veh.setSpeedMode(v, _SPEED_MODE_DEFAULT)
+            del self._helped[v]
+        for v in present:
             waited = veh.getWaitingTime(v)
-            if waited < wait_s or veh.isStopped(v):
+            if waited < wait_s or self._helped.get(v) == _FORCING or veh.isStopped(v):
                 continue
             lane = veh.getLaneID(v)
             if not lane or lane.startswith(":"):
@@ -234,10 +251,15 @@ class Fleet:
                 continue
             nxt = route[k + 1]
             if self._leads_to(lane, nxt):
-                # Its lane leads on: waiting for a gap or a light. After ``2 * wait_s`` with no
-                # gap in the traffic it must cross (SUMO's "waited too long (yield)"), it takes
-                # another way: a route that avoids that turn.
-                if waited >= 2 * wait_s and self._avoid(v, nxt):
+                # Its lane leads on: waiting for a gap or a light (a light turns green; SUMO's
+                # check flags programs that never do). After ``2 * wait_s``: another way, or force.
+                if waited >= 2 * wait_s and not any(d < 10.0 and state not in "gs" for _, _, d, state
+                                                    in veh.getNextTLS(v)):  # not at a red, nor a free green
+                    if v not in self._helped and self._avoid(v, nxt):
+                        self._helped[v] = _REROUTED
+                    else:  # no other way, or still stuck on the new one
+                        veh.setSpeedMode(v, _SPEED_MODE_FORCE)
+                        self._helped[v] = _FORCING
                     n += 1
                 continue
             edge = route[k]
@@ -264,7 +286,7 @@ class Fleet:
         return any(link[0].rsplit("_", 1)[0] == edge for link in self.api.lane.getLinks(lane))
 
     def _avoid(self, v: str, edge: str) -> bool:
-        """Reroute taxi ``v`` (through its stops) around ``edge``; True if its next edge changed."""
+        """Reroute vehicle ``v`` (through its stops) around ``edge``; True if its next edge changed."""
         veh = self.api.vehicle
         k = veh.getRouteIndex(v)
         t0 = time.perf_counter()
