@@ -1,4 +1,4 @@
-"""The `cdec-sumo` command line: simulate, train, evaluate, validate, view.
+"""The `cdec-sumo` command line: simulate, train, evaluate, validate, check, calibrate, view.
 
 Each subcommand's work lives in its own module (``simulate``, ``learn.commands``,
 ``sumo.commands``, ``viz.commands``), imported only when that subcommand runs so that
@@ -32,6 +32,7 @@ FLAGS: dict[str, tuple] = {
     "iters": (int, 1, None),
     "checkpoint_every": (int, 1, None),
     "threads": (int, 1, 1024),
+    "jobs": (int, 1, 256),
     "fleet_size": (int, 1, MAX_FLEET),
     "minutes": (float, (0.0, "open"), None),
     "lr": (float, (0.0, "open"), 1.0),
@@ -154,6 +155,8 @@ def build_parser() -> argparse.ArgumentParser:
         ("validate", "sumo.commands", "add_validate_args", "run_validate", "run a policy in SUMO and compare with the model"),
         ("view", "viz.commands", "add_view_args", "run_view", "open a Rerun recording"),
         ("check", "sumo.check", "add_check_args", "run_check", "check a scenario's network and zones before a SUMO run"),
+        ("calibrate", "sumo.calibrate", "add_calibrate_args", "run_calibrate",
+         "fit the count model's service to SUMO runs (writes a [calibration] file)"),
     ):
         p = sub.add_parser(name, help=help_text)
         try:

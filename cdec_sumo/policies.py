@@ -48,6 +48,20 @@ class Uniform(Policy):
         return np.broadcast_to(pi, (n_s.shape[0],) + pi.shape).copy()
 
 
+class Mixture(Policy):
+    """Stay with probability ``1 - eps``, else a uniform valid action: exploration between the two
+    (``cdec-sumo calibrate``'s ``mix<eps>`` policies, e.g. ``mix0.3``)."""
+
+    def __init__(self, eps: float):
+        if not 0.0 <= eps <= 1.0:
+            raise ValueError(f"eps must be in [0, 1] (got {eps})")
+        self.eps = float(eps)
+        self.name = f"mix{eps:g}"
+
+    def probs(self, domain, obs, n_s, d_t, t):
+        return (1.0 - self.eps) * Stay().probs(domain, obs, n_s, d_t, t) + self.eps * Uniform().probs(domain, obs, n_s, d_t, t)
+
+
 class Greedy(Policy):
     """Send a zone's surplus taxis towards reachable zones that lack taxis.
 

@@ -47,7 +47,7 @@ GENERATOR_KEYS = ("generator", "trips_per_period", "business_zones", "residentia
                   "night_factor")
 DEMAND_KEYS = ("file", "max_var", "sampling", "distance_decay_km", "events") + GENERATOR_KEYS
 DEMAND_COLUMNS = ("period", "origin", "destination", "count")
-CALIBRATION_SUFFIXES = (".parquet", ".toml")
+CALIBRATION_SUFFIXES = (".toml",)  # what cdec-sumo calibrate writes
 
 
 @dataclass
@@ -273,7 +273,7 @@ def _calibration(r: Table, base: Path) -> Path | None:
     cal = r.sub("calibration", ("file",))
     path = base / cal.text("file")
     if path.suffix not in CALIBRATION_SUFFIXES:
-        raise cal.error("file", f"must be a Parquet or TOML file (got {path.name!r})")
+        raise cal.error("file", f"must be the .toml file cdec-sumo calibrate writes (got {path.name!r})")
     if not path.is_file():
         raise cal.error("file", f"{path}: calibration file not found")
     return path

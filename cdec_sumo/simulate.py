@@ -33,7 +33,7 @@ def kpi_table(domain: TaxiDomain, rollout: Rollout, episode_offset: int = 0) -> 
     B, H = rollout.counts.batch, rollout.counts.horizon
     cols: dict[str, list] = {k: [] for k in KPI_COLUMNS}
     for t in range(H):
-        k = domain.period_kpis(rollout.counts.n_sa[:, t], rollout.demand[:, t])
+        k = domain.period_kpis(rollout.counts.n_sa[:, t], rollout.demand[:, t], t)
         for name in KPI_COLUMNS:
             cols[name].append(k[name])
     df = pd.DataFrame({name: np.stack(v, 1).ravel() for name, v in cols.items()})

@@ -12,6 +12,10 @@ taxis arrive there), gets a passenger with probability ``min(d_t[z'] / nhat[z'],
 ``pbar[z', z'']``, otherwise stays in z' (A.3). Moving z -> z' costs ``cost[z, z']``.
 Local reward A.4 (trip revenue A.5 minus move cost), global QoS reward A.6.
 
+A scenario with ``[calibration]`` replaces A.1 by the service fitted from SUMO
+(:mod:`cdec_sumo.calibration`: several trips per taxi and period, passengers served by
+neighbour zones' spare taxis); transitions and rewards still depend on the counts only.
+
 Knows nothing about learning or SUMO; imports numpy and scipy only.
 """
 
@@ -20,6 +24,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.stats import truncnorm
 
+from ..calibration import load_calibration, neighbour_shares, service
 from ..domain import Domain
 from ..scenario import Scenario, busy_periods, qos_weights
 
@@ -75,6 +80,10 @@ class TaxiDomain(Domain):
             for i in range(S)
         ]
         self.obs_dim = Z + (C + 1 if C else 0) + 2 * A + self.horizon
+        self.calibration = None  # the thesis model; else the fitted service (cdec_sumo.calibration)
+        if scen.calibration is not None:
+            self.calibration = load_calibration(scen.calibration, list(scen.zone_ids), scen.horizon)
+            self._shares = neighbour_shares(scen.neighbors, Z)
 
     # ------------------------------------------------------------------ helpers
     def state_index(self, zone: np.ndarray, busy: np.ndarray | int = 0) -> np.ndarray:
@@ -91,13 +100,27 @@ class TaxiDomain(Domain):
         code = np.arange(B)[:, None] * self.n_zones + self._arrive_zone[None, :]
         return np.bincount(code.ravel(), weights=free.ravel(), minlength=B * self.n_zones).reshape(B, -1)
 
-    def _pickup(self, n_sa: np.ndarray, d_t: np.ndarray):
+    def _pickup(self, n_sa: np.ndarray, d_t: np.ndarray, t: int | None = None):
+        """(dz, nhat, p_pick, q, gain, served): zone demand, arriving taxis, the chance that a
+        taxi in z' gets work (eq. A.1), where it then ends (``q[b, z', z'']``, eq. A.2), the
+        fare it earns on average and the passengers served by zone, all [B, Z] but q."""
         dz = self.zone_demand(d_t).astype(float)
         nhat = self.incoming(n_sa)
+        mf = self.mean_fare(d_t)
         with np.errstate(divide="ignore", invalid="ignore"):
-            p_pick = np.where(nhat > 0, np.minimum(dz / nhat, 1.0), (dz > 0).astype(float))  # eq. A.1
             q = np.where(dz[..., None] > 0, d_t / dz[..., None], 0.0)  # destination split, eq. A.2
-        return dz, nhat, p_pick, q
+            if self.calibration is None:
+                p_pick = np.where(nhat > 0, np.minimum(dz / nhat, 1.0), (dz > 0).astype(float))  # eq. A.1
+                return dz, nhat, p_pick, q, p_pick * mf, np.minimum(dz, nhat)
+            cal = self.calibration
+            sv = service(nhat, dz, cal.kappa_at(t), cal.beta, self._shares)
+            trips = np.where(nhat > 0, sv.served_by / nhat, 0.0)  # trips per taxi of each zone
+            p_pick = np.minimum(trips, 1.0)
+            # A taxi with work ends where one of its trips (own zone's or a neighbour's) ends.
+            dest = sv.own[..., None] * q + np.einsum("bnz,bzk->bnk", sv.used, q)
+            q_mix = np.where(sv.served_by[..., None] > 0, dest / sv.served_by[..., None], 0.0)
+            gain = np.where(nhat > 0, (sv.own * mf + np.einsum("bnz,bz->bn", sv.used, mf)) / nhat, 0.0)
+        return dz, nhat, p_pick, q_mix, gain, sv.served
 
     def mean_fare(self, d_t: np.ndarray) -> np.ndarray:
         """Mean fare of a trip starting in each zone, ``sum_z'' d[z,z'']/d[z] pbar[z,z'']``: [B, Z]."""
@@ -147,7 +170,7 @@ class TaxiDomain(Domain):
         Group z' < Z is "drove to zone z'"; with busy states, group Z + s is "busy in state s".
         """
         B, Z, S = n_sa.shape[0], self.n_zones, self.n_states
-        _, _, p_pick, q = self._pickup(n_sa, d_t)
+        _, _, p_pick, q, _, _ = self._pickup(n_sa, d_t, t)
         # land[b, z', s']: where a free taxi that drove to z' is at the next period.
         # Groups: Z "drove to z'" groups, then one per busy state.
         free = np.zeros((B, Z, S))
@@ -168,8 +191,7 @@ class TaxiDomain(Domain):
 
     def local_reward(self, n_sa: np.ndarray, d_t: np.ndarray, t: int) -> np.ndarray:
         """eq. A.4: ``-cost[z, z'] + min(d[z']/nhat[z'], 1) * mean fare of z'`` per free (z, slot)."""
-        _, _, p_pick, _ = self._pickup(n_sa, d_t)
-        gain = (p_pick * self.mean_fare(d_t))[:, self.slot_zone]
+        gain = self._pickup(n_sa, d_t, t)[4][:, self.slot_zone]
         return np.where(self._free_valid, gain, 0.0) - self.slot_cost
 
     def global_reward(self, n_sa: np.ndarray, d_t: np.ndarray, t: int) -> np.ndarray:
@@ -182,10 +204,10 @@ class TaxiDomain(Domain):
         return (gap * self.qos_w).sum(-1)
 
     # ------------------------------------------------------------------ KPIs
-    def period_kpis(self, n_sa: np.ndarray, d_t: np.ndarray) -> dict[str, np.ndarray]:
-        """Per-period fleet KPIs, each [B]: requests, served, unserved, revenue, move cost, QoS."""
-        dz, nhat, p_pick, _ = self._pickup(n_sa, d_t)
-        served_z = np.minimum(dz, nhat)  # = nhat * min(d/nhat, 1), the expected pickups
+    def period_kpis(self, n_sa: np.ndarray, d_t: np.ndarray, t: int | None = None) -> dict[str, np.ndarray]:
+        """Per-period fleet KPIs of period t, each [B]: requests, served, unserved, revenue, move
+        cost, QoS (t matters only to a calibrated model; None: its mean over periods)."""
+        dz, _, _, _, _, served_z = self._pickup(n_sa, d_t, t)  # the expected pickups
         revenue = (served_z * self.mean_fare(d_t)).sum(-1)
         move_cost = (n_sa * self.slot_cost).sum((1, 2))
         qos = -self.global_reward(n_sa, d_t, 0)
@@ -200,9 +222,9 @@ class TaxiDomain(Domain):
             "objective": revenue - move_cost - qos,
         }
 
-    def zone_series(self, n_s: np.ndarray, n_sa: np.ndarray, d_t: np.ndarray) -> dict[str, np.ndarray]:
-        """Per-zone series of one period, each [B, Z]: free taxis, demand, served, unserved."""
-        dz, nhat, _, _ = self._pickup(n_sa, d_t)
-        served = np.minimum(dz, nhat)
+    def zone_series(self, n_s: np.ndarray, n_sa: np.ndarray, d_t: np.ndarray,
+                    t: int | None = None) -> dict[str, np.ndarray]:
+        """Per-zone series of period t, each [B, Z]: free taxis, demand, served, unserved."""
+        dz, _, _, _, _, served = self._pickup(n_sa, d_t, t)
         return {"free": n_s[:, : self.n_zones].astype(float), "demand": dz.astype(float),
                 "served": served, "unserved": dz - served}

@@ -178,19 +178,36 @@ class TaxiGlobalCritic(nn.Module):
             self.value[-1].weight.mul_(0.1)
             self.value[-1].bias.fill_(1.0)  # start at the mean reward per zone and period
         self.popart = PopArt(popart_beta)  # statistics of R_t, for the loss scale only
+        # A calibrated domain serves by its fitted service (cdec_sumo.calibration), not min(d, nhat).
+        cal = getattr(domain, "calibration", None)
+        self.calibrated = cal is not None
+        if self.calibrated:
+            self.register_buffer("kappa", torch.as_tensor(cal.kappa, dtype=torch.float32))  # [H, Z]
+            self.register_buffer("beta", torch.as_tensor(cal.beta, dtype=torch.float32))
+            self.register_buffer("shares", torch.as_tensor(domain._shares, dtype=torch.float32))
+
+    def served(self, dz: torch.Tensor, nhat: torch.Tensor, t: torch.Tensor | None) -> torch.Tensor:
+        """Expected pickups per zone: ``min(d, nhat)``, or the calibrated service of period t."""
+        if not self.calibrated:
+            return torch.minimum(dz, nhat)
+        kappa = self.kappa.mean(0) if t is None else self.kappa[t]
+        cap = kappa * nhat
+        own = torch.minimum(dz, cap)
+        offer = (cap - own) @ self.shares
+        return own + self.beta * torch.minimum(dz - own, offer)
 
     @torch.no_grad()
     def calibrate(self, n_sa: torch.Tensor, dz: torch.Tensor, reward: torch.Tensor) -> None:
         """Set the fare and value scales from a first batch (rewards [B, H] of counts n_sa)."""
         nhat = n_sa.flatten(-2) @ self.arrive
-        served = torch.minimum(dz, nhat).sum()
+        served = self.served(dz, nhat, None).sum()
         self.fare_scale.fill_(float(reward.sum().clamp(min=1e-6) / served.clamp(min=1e-6)))
         self.value_scale.fill_(float(reward.mean().clamp(min=1e-6)) / self.Z)
 
     def forward(self, n_sa: torch.Tensor, dz: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
         """``Q_w`` [...] of counts ``n_sa`` [..., S, A], zone demand ``dz`` [..., Z], period ``t`` [...]."""
         nhat = n_sa.flatten(-2) @ self.arrive  # incoming taxis, [..., Z]
-        served = torch.minimum(dz, nhat)  # dhat_t(z) = min(d_t(z), nhat_t(z))
+        served = self.served(dz, nhat, t)  # dhat_t(z) = min(d_t(z), nhat_t(z)) (or calibrated)
         split = torch.softmax(self.trans, -1)  # w_t^trans(z, z'), rows sum to 1: [H, Z, Z]
         # Passenger flows dhat^{zz'} = served(z) w(z, z'): taxis leave z with them, arrive in z'.
         if t.dim() and t.shape[-1] == self.H and bool((t == torch.arange(self.H)).all()):

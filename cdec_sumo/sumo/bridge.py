@@ -333,14 +333,18 @@ class Bridge:
         zid = np.asarray(self.zmap.zone_ids, dtype=object)
         assign = self.fleet.stats.assignment
         persons = self.pax["person"].to_numpy()
-        taxi = [assign.get(p, ("", math.nan))[0] if s == SERVED else "" for p, s in zip(persons, self.pax_status)]
-        assigned = np.array([assign.get(p, ("", math.nan))[1] for p in persons], float)
+        none = ("", math.nan, -1)
+        taxi = [assign.get(p, none)[0] if s == SERVED else "" for p, s in zip(persons, self.pax_status)]
+        assigned = np.array([assign.get(p, none)[1] for p in persons], float)
+        # The zone the assigned taxi was in ("" where SUMO's own dispatch chose it: not known).
+        taxi_zone = np.asarray(list(zid) + [""], dtype=object)[[assign.get(p, none)[2] for p in persons]]
         return pd.DataFrame({
             "person": persons, "period": self.pax_period, "origin": zid[self.pax_o],
             "destination": zid[self.pax_d], "from_edge": self.pax["from_edge"].to_numpy(),
             "to_edge": self.pax["to_edge"].to_numpy(), "request_s": self.pax_request,
             "assigned_s": assigned, "pickup_s": np.full(len(persons), np.nan), "dropoff_s": self.pax_dropoff,
-            "taxi": taxi, "fare": self.pax_fare, "route_length_m": np.full(len(persons), np.nan),
+            "taxi": taxi, "taxi_zone": taxi_zone, "fare": self.pax_fare,
+            "route_length_m": np.full(len(persons), np.nan),
             "status": np.asarray(STATUS_NAMES, dtype=object)[self.pax_status],
         })
 
@@ -388,7 +392,7 @@ def period_kpis(bridge: Bridge, trips: pd.DataFrame) -> pd.DataFrame:
     empty_km = bridge.empty_m[:h] / 1000.0
     move_cost = empty_km * bridge.move_per_km
     n_sa = bridge.table.n_sa[0, :h].astype(float)
-    model = [dom.period_kpis(n_sa[t][None], bridge.demand[t][None]) for t in range(h)]
+    model = [dom.period_kpis(n_sa[t][None], bridge.demand[t][None], t) for t in range(h)]
     qos = np.array([m["qos_penalty"][0] for m in model])
     tele_t = np.array([tt for tt, _ in bridge.runner.stats.teleported])
     teleports = np.array([((tele_t >= bridge.sim_start[t]) & (tele_t < (t + 1) * bridge.period_s)).sum()

@@ -44,7 +44,7 @@ class DispatchStats:
     move_failed: int = 0
     unstuck: int = 0  # stuck vehicles moved to a lane that leads on, rerouted around a turn, or forced in (Fleet.unstick)
     routing_s: float = 0.0  # wall time of the commands SUMO answers by routing a taxi (dispatch, new stop)
-    assignment: dict[str, tuple[str, float]] = field(default_factory=dict)  # person -> (taxi, time_s)
+    assignment: dict[str, tuple[str, float, int]] = field(default_factory=dict)  # person -> (taxi, time_s, taxi's zone)
 
 
 class Fleet:
@@ -361,7 +361,7 @@ class Fleet:
             pool.pop(best)
             self.target[k] = -1
             for p in res.persons:
-                self.stats.assignment[p] = (self.ids[k], now_s)
+                self.stats.assignment[p] = (self.ids[k], now_s, int(self.zone[k]))
             self._res_xy.pop(res.id, None)
             done += 1
         self.stats.assigned += done

@@ -203,7 +203,7 @@ def compare(setup: Setup, outcome: SumoOutcome, rollout: Rollout) -> pd.DataFram
     served_m = np.zeros(h)
     revenue_m = np.zeros(h)
     for t in range(h):
-        k = dom.period_kpis(rollout.counts.n_sa[:, t], rollout.demand[:, t])
+        k = dom.period_kpis(rollout.counts.n_sa[:, t], rollout.demand[:, t], t)
         served_m[t], revenue_m[t] = k["served"].mean(), k["revenue"].mean()
     zone_model = _zone_counts(dom, rollout.counts.n_s[:, :h].mean(0))  # [h, Z]
     zone_sumo = _zone_counts(dom, res.counts.n_s[0, :h].astype(float))

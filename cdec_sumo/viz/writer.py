@@ -108,14 +108,15 @@ class Writer:
         H = n_sa.shape[0]
         n_s, n_sa, demand = np.asarray(n_s)[:H], np.asarray(n_sa), np.asarray(demand)
         # The domain's per-period functions take a batch; the periods of one episode are that batch.
-        series, kpis = self._zone_values(n_s, n_sa, demand)
+        series, kpis = self._zone_values(n_s, n_sa, demand, np.arange(H))
         self.periods(root, episode * self.horizon + np.arange(H), n_sa, series, kpis)
 
-    def _zone_values(self, n_s: np.ndarray, n_sa: np.ndarray, demand: np.ndarray) -> tuple[dict, dict]:
-        """Per-zone series (with ``incoming``) and KPIs of a batch of periods: ([B, Z] each, [B] each)."""
-        series = self.domain.zone_series(n_s, n_sa, demand)
+    def _zone_values(self, n_s: np.ndarray, n_sa: np.ndarray, demand: np.ndarray,
+                     t: np.ndarray) -> tuple[dict, dict]:
+        """Per-zone series (with ``incoming``) and KPIs of a batch of periods ``t`` [B]: ([B, Z] each, [B] each)."""
+        series = self.domain.zone_series(n_s, n_sa, demand, t)
         series["incoming"] = self.domain.incoming(n_sa.astype(float))
-        return series, self.domain.period_kpis(n_sa, demand)
+        return series, self.domain.period_kpis(n_sa, demand, t)
 
     def prediction(self, root: str, n_s: np.ndarray, n_sa: np.ndarray, demand: np.ndarray, episode: int) -> None:
         """Per period the mean over episodes ``n_s`` [B, H(+1), S], ``n_sa`` [B, H, S, A], ``demand`` [B, H, Z, Z].
@@ -127,7 +128,7 @@ class Writer:
         series: dict[str, list] = {}
         kpis: dict[str, list] = {}
         for t in range(H):
-            zs, kp = self._zone_values(n_s[:, t], n_sa[:, t], demand[:, t])  # the batch: episodes
+            zs, kp = self._zone_values(n_s[:, t], n_sa[:, t], demand[:, t], t)  # the batch: episodes
             for k, v in zs.items():
                 series.setdefault(k, []).append(v.mean(0))
             for k, v in kp.items():

@@ -1,0 +1,263 @@
+"""The count model calibrated from SUMO: service capacity and cross-zone matching (issue 11).
+
+The thesis model lets a taxi that ends its move in zone z serve at most one passenger of z per
+period. In SUMO a taxi serves as many short trips as the period allows, and a passenger whose
+zone has no free taxi gets one from a neighbour zone (``dispatch_scope = "neighbours"``).
+Two fitted parameters per zone put that into the model, from the counts alone, so it stays a
+count model (transitions and rewards depend on ``n_sa`` and ``d`` only; the collective sampler
+stays exact; every learner runs unchanged):
+
+- ``kappa[h, z]``: trips per taxi per period in period h (service capacity). It also absorbs
+  what the count model does not see, e.g. that a taxi busy at the period start frees up later.
+- ``beta[z]``: the share of zone z's unmet demand that the spare capacity of its neighbour
+  zones serves.
+
+One period, per zone (``nhat`` taxis arriving, ``d`` passengers, ``N(n)`` neighbours of n)::
+
+    cap = kappa * nhat;  own = min(d, cap);  unmet = d - own;  spare = cap - own
+    offer[z] = sum_{n : z in N(n)} spare[n] / |N(n)|
+    cross[z] = beta[z] * min(unmet[z], offer[z])
+    used[n, z] = cross[z] * (spare[n] / |N(n)|) / offer[z]        (taxis of n serving z)
+
+A taxi in n serves ``(own[n] + sum_z used[n, z]) / nhat[n]`` trips; it has had work with
+probability ``min(1, that)`` and then ends in the destination of one of those trips (drawn in
+proportion). With ``kappa = 1`` and ``beta = 0`` this is eq. A.1 exactly; a scenario with no
+``[calibration]`` does not use this module at all.
+
+The file (``calibration.toml``, written by ``cdec-sumo calibrate``, named by a scenario's
+``[calibration] file``) holds ``zones``, ``kappa`` (one row per period) and ``beta``, plus how
+they were fitted. :func:`fit` estimates the parameters from per-period, per-zone observations.
+Imports numpy only (and tomllib to read).
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .errors import InputError
+
+FORMAT = "cdec-sumo-calibration"
+VERSION = 1
+KAPPA_GRID = np.exp(np.linspace(math.log(0.05), math.log(10.0), 161))  # the values fit searches
+
+
+@dataclass
+class Calibration:
+    """Fitted service parameters of one scenario: ``kappa`` [H, Z], ``beta`` [Z]."""
+
+    zones: list[str]
+    kappa: np.ndarray
+    beta: np.ndarray
+    meta: dict = field(default_factory=dict)
+
+    def kappa_at(self, t) -> np.ndarray:
+        """``kappa`` [Z] of period t, [B, Z] of periods t [B] (the mean over periods for ``None``)."""
+        if t is None:
+            return self.kappa.mean(0)
+        return self.kappa[np.clip(np.asarray(t, int), 0, len(self.kappa) - 1)]
+
+
+# ---------------------------------------------------------------------- the service formula
+def neighbour_shares(neighbors: list[list[int]], n_zones: int) -> np.ndarray:
+    """``W[n, z] = 1 / |N(n)|`` for z a neighbour of n (0 elsewhere): [Z, Z]."""
+    W = np.zeros((n_zones, n_zones))
+    for n, nbs in enumerate(neighbors):
+        nbs = [z for z in nbs if z != n]
+        if nbs:
+            W[n, nbs] = 1.0 / len(nbs)
+    return W
+
+
+@dataclass
+class Service:
+    """One period's service, each [B, Z] unless said: see the module docstring."""
+
+    own: np.ndarray
+    cross: np.ndarray
+    used: np.ndarray  # [B, Z(n), Z(z)]: trips of zone z served by taxis of zone n
+    served_by: np.ndarray  # trips served by the taxis of each zone: own + sum_z used
+
+    @property
+    def served(self) -> np.ndarray:
+        """Passengers served, by their zone: own + cross."""
+        return self.own + self.cross
+
+
+def service(nhat: np.ndarray, dz: np.ndarray, kappa: np.ndarray, beta: np.ndarray, W: np.ndarray) -> Service:
+    """The calibrated service of one period from ``nhat`` and zone demand ``dz`` (both [B, Z])."""
+    nhat = np.asarray(nhat, float)
+    dz = np.asarray(dz, float)
+    cap = kappa * nhat
+    own = np.minimum(dz, cap)
+    unmet = dz - own
+    spare = cap - own
+    give = spare[..., :, None] * W  # [B, n, z]: spare of n offered to z
+    offer = give.sum(-2)  # [B, z]
+    cross = beta * np.minimum(unmet, offer)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        frac = np.where(offer > 0, cross / offer, 0.0)  # share of each offer taken
+    used = give * frac[..., None, :]
+    return Service(own=own, cross=cross, used=used, served_by=own + used.sum(-1))
+
+
+# ---------------------------------------------------------------------- file
+def save_calibration(cal: Calibration, path: Path) -> None:
+    """Write ``cal`` as TOML (the format :func:`load_calibration` reads)."""
+    def num(x: float) -> str:
+        return f"{float(x):.6g}"
+
+    lines = [f'format = "{FORMAT}"', f"version = {VERSION}"]
+    for key, val in cal.meta.items():
+        if isinstance(val, str):
+            lines.append(f"{key} = {_toml_str(val)}")
+        elif isinstance(val, (int, float)) and not isinstance(val, bool):
+            lines.append(f"{key} = {num(val) if isinstance(val, float) else val}")
+        elif isinstance(val, (list, tuple)):
+            lines.append(f"{key} = [{', '.join(_toml_str(v) if isinstance(v, str) else num(v) for v in val)}]")
+    lines.append(f"zones = [{', '.join(_toml_str(z) for z in cal.zones)}]")
+    lines.append("# kappa: trips per taxi per period, one row per period, one column per zone")
+    lines.append("kappa = [")
+    lines += [f"  [{', '.join(num(v) for v in row)}]," for row in cal.kappa]
+    lines.append("]")
+    lines.append("# beta: share of a zone's unmet demand that neighbour zones' spare taxis serve")
+    lines.append(f"beta = [{', '.join(num(v) for v in cal.beta)}]")
+    from .outputs import atomic_write
+
+    text = "\n".join(lines) + "\n"
+    atomic_write(Path(path), lambda tmp: Path(tmp).write_text(text))
+
+
+def _toml_str(s: str) -> str:
+    return '"' + s.replace("\\", "\\\\").replace('"', '\\"') + '"'
+
+
+def load_calibration(path: Path, zone_ids: list[str], horizon: int) -> Calibration:
+    """Read a calibration file for a scenario with ``zone_ids`` and ``horizon`` periods."""
+    path = Path(path)
+    try:
+        raw = tomllib.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
+        raise InputError(str(path), "calibration", f"cannot read: {exc}") from None
+    if raw.get("format") != FORMAT or raw.get("version") != VERSION:
+        raise InputError(str(path), "format", f"not a {FORMAT} file of version {VERSION}")
+    zones = raw.get("zones")
+    if zones != list(zone_ids):
+        raise InputError(str(path), "zones", "the zones differ from the scenario's (recalibrate for this scenario)")
+    Z = len(zone_ids)
+    try:
+        kappa = np.asarray(raw.get("kappa"), float)
+        beta = np.asarray(raw.get("beta"), float)
+    except (TypeError, ValueError):
+        raise InputError(str(path), "kappa", "kappa and beta must be numbers") from None
+    if kappa.ndim != 2 or kappa.shape[1] != Z or len(kappa) < 1:
+        raise InputError(str(path), "kappa", f"must be rows of {Z} numbers (one row per period)")
+    if len(kappa) != horizon:
+        raise InputError(str(path), "kappa", f"has {len(kappa)} periods, the scenario {horizon}")
+    if beta.shape != (Z,):
+        raise InputError(str(path), "beta", f"must be {Z} numbers")
+    if not (np.isfinite(kappa).all() and (kappa >= 0).all() and kappa.max() <= 1e3):
+        raise InputError(str(path), "kappa", "must be finite numbers in [0, 1000]")
+    if not (np.isfinite(beta).all() and (beta >= 0).all() and (beta <= 1).all()):
+        raise InputError(str(path), "beta", "must be numbers in [0, 1]")
+    meta = {k: v for k, v in raw.items() if k not in ("format", "version", "zones", "kappa", "beta")}
+    return Calibration(list(zones), kappa, beta, meta)
+
+
+# ---------------------------------------------------------------------- fitting
+@dataclass
+class Observations:
+    """Per-period, per-zone measurements of R (run, period) records, each [R, Z] but ``t`` [R]:
+    taxis arriving (``nhat``), passengers (``d``), served by taxis of their own zone (``own``)
+    and by taxis of a neighbour zone (``cross``)."""
+
+    t: np.ndarray
+    nhat: np.ndarray
+    d: np.ndarray
+    own: np.ndarray
+    cross: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.t)
+
+    @staticmethod
+    def concat(parts: list["Observations"]) -> "Observations":
+        return Observations(*(np.concatenate([getattr(p, f) for p in parts]) for f in
+                              ("t", "nhat", "d", "own", "cross")))
+
+
+BETA_GRID = np.linspace(0.0, 1.0, 41)
+FACTOR_GRID = np.exp(np.linspace(math.log(0.25), math.log(4.0), 81))
+
+
+def _served_loss(obs: Observations, kappa: np.ndarray, beta: np.ndarray, W: np.ndarray) -> np.ndarray:
+    """Squared error of the served passengers per record and zone, for candidate parameters
+    ``kappa`` [K, R, Z] (or broadcastable) and ``beta`` [K, 1, Z]: [K]."""
+    sv = service(obs.nhat[None], obs.d[None], kappa, beta, W)
+    return ((sv.served - (obs.own + obs.cross)[None]) ** 2).sum((1, 2))
+
+
+def fit(obs: Observations, horizon: int, W: np.ndarray, zones: list[str], sweeps: int = 4,
+        ridge: float = 1.0) -> Calibration:
+    """Least-squares fit of ``kappa[h, z] = g[h] k[z]`` and ``beta[z]`` to the passengers served
+    per record and zone (own zone's taxis and neighbours' together), by coordinate descent on
+    grids: each zone's ``k`` (``KAPPA_GRID``), then each zone's ``beta`` (``BETA_GRID``), then each
+    period's factor ``g`` (``FACTOR_GRID``, periods with no record keep 1), ``sweeps`` rounds.
+
+    A zone whose capacity never bound serves the same for every larger ``k``, and a large ``k``
+    also lends neighbours spare taxis the data may not show: each ``log k[z]`` and ``log g[h]``
+    pays ``ridge`` squared passengers per record for each unit away from its start (``k``:
+    served trips per arriving taxi, pooled over all zones; ``g``: 1), so such a zone keeps that.
+    """
+    Z = obs.nhat.shape[1]
+    served = obs.own + obs.cross
+    tot_nhat = obs.nhat.sum()
+    k0 = float(served.sum() / tot_nhat) if tot_nhat > 0 else 1.0
+    k_start = min(max(k0, KAPPA_GRID[0]), KAPPA_GRID[-1])
+    k = np.full(Z, k_start)
+    beta = np.full(Z, 0.5)
+    g = np.ones(horizon)
+    t = np.minimum(obs.t, horizon - 1)
+
+    R = max(len(obs), 1)
+
+    def pick(grid: np.ndarray, losses: np.ndarray, current: float, start: float | None = None) -> float:
+        if start is not None:  # ridge on the log scale
+            losses = losses + ridge * R * np.log(grid / start) ** 2
+        best = losses.min()
+        ok = np.flatnonzero(losses <= best + 1e-9 * max(1.0, best))
+        return float(grid[ok[np.argmin(np.abs(np.log(grid[ok] + 1e-12) - np.log(current + 1e-12)))]])
+
+    for _ in range(sweeps):
+        for z in range(Z):
+            kk = np.broadcast_to(k, (len(KAPPA_GRID), Z)).copy()
+            kk[:, z] = KAPPA_GRID
+            k[z] = pick(KAPPA_GRID, _served_loss(obs, kk[:, None, :] * g[t][None, :, None], beta[None, None], W), k[z],
+                        k_start)
+        for z in range(Z):
+            bb = np.broadcast_to(beta, (len(BETA_GRID), Z)).copy()
+            bb[:, z] = BETA_GRID
+            beta[z] = pick(BETA_GRID, _served_loss(obs, (k[None] * g[t][:, None])[None], bb[:, None, :], W), beta[z])
+        for h in np.unique(t):
+            gg = np.broadcast_to(g, (len(FACTOR_GRID), horizon)).copy()
+            gg[:, h] = FACTOR_GRID
+            kap = gg[:, t][..., None] * k[None, None, :]  # [K, R, Z]
+            g[h] = pick(FACTOR_GRID, _served_loss(obs, kap, beta[None, None], W), g[h], 1.0)
+    kappa = np.clip(g[:, None] * k[None, :], 0.0, 1e3)
+    sse = float(_served_loss(obs, kappa[t][None], beta[None, None], W)[0])
+    meta = {"records": int(len(obs)), "fit_sse": sse, "served_per_taxi": k0}
+    return Calibration(list(zones), kappa, beta, meta)
+
+
+def predict(cal: Calibration, obs: Observations, W: np.ndarray) -> Service:
+    """The calibrated model's service for each observation record (its ``nhat`` and ``d``)."""
+    kappa = cal.kappa[np.minimum(obs.t, len(cal.kappa) - 1)]
+    return service(obs.nhat, obs.d, kappa, cal.beta, W)
+
+
+__all__ = ["Calibration", "Observations", "Service", "service", "neighbour_shares", "fit", "predict",
+           "load_calibration", "save_calibration", "KAPPA_GRID", "BETA_GRID", "FACTOR_GRID"]

@@ -1,0 +1,280 @@
+"""`cdec-sumo calibrate SCENARIO --out DIR`: fit the count model's service to SUMO runs.
+
+Runs the scenario in SUMO (through the bridge, as ``validate`` does) under exploration policies
+and seeds, records per period and zone what the model needs (taxis arriving ``nhat``, requests,
+passengers served by taxis of their own zone and of a neighbour zone, given up), fits the
+calibrated service of :mod:`cdec_sumo.calibration` on the fit seeds and reports it on the others.
+
+Writes to ``DIR``:
+
+- ``calibration.toml``: the parameters; a scenario uses them with ``[calibration] file = ...``.
+- ``observations.parquet``: one row per run, period and zone (policy, seed, period, zone,
+  nhat, requests, own, cross, lost, split = fit|test).
+- ``fit_report.txt`` (also printed): per test run the served passengers of SUMO against the
+  thesis model and the calibrated one, each given SUMO's own ``nhat`` and demand.
+- ``fit.png``: predicted against observed served per zone and period, test runs.
+- ``runs/<policy>-<seed>.parquet``: each run's rows, so that an interrupted calibration resumes.
+
+Each SUMO run takes what one ``validate`` run takes (Luxembourg: ~2 minutes); ``--jobs N``
+runs N at once, each SUMO in its own process.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from ..errors import InputError
+
+DEFAULT_POLICIES = ("stay", "uniform", "greedy", "min-cost-flow", "mix0.3")
+DEFAULT_FIT_SEEDS = (0, 1)
+DEFAULT_TEST_SEEDS = (2,)
+COLUMNS = ("nhat", "requests", "own", "cross", "lost")
+
+
+def add_calibrate_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("scenario", help="scenario .toml or directory with a [network]")
+    p.add_argument("--out", required=True, help="output folder (calibration.toml, fit report, runs)")
+    p.add_argument("--policies", nargs="+", default=list(DEFAULT_POLICIES),
+                   help=f"exploration policies: stay|uniform|greedy|plus-one|min-cost-flow|mix<eps> "
+                        f"(stay with 1-eps, uniform with eps) (default {' '.join(DEFAULT_POLICIES)})")
+    p.add_argument("--fit-seeds", nargs="+", type=int, default=list(DEFAULT_FIT_SEEDS),
+                   help=f"SUMO seeds the parameters are fitted on (default {' '.join(map(str, DEFAULT_FIT_SEEDS))})")
+    p.add_argument("--test-seeds", nargs="+", type=int, default=list(DEFAULT_TEST_SEEDS),
+                   help=f"SUMO seeds of the fit report, not used for fitting (default {' '.join(map(str, DEFAULT_TEST_SEEDS))})")
+    p.add_argument("--jobs", type=int, default=1, help="SUMO runs at once (default 1)")
+
+
+def exploration_policy(name: str, scenario, domain):
+    """A policy for ``name``: a registry name or ``mix<eps>``."""
+    from ..policies import Mixture
+    from ..registry import make_policy
+
+    if name.startswith("mix"):
+        try:
+            return Mixture(float(name[3:]))
+        except ValueError:
+            raise InputError("--policies", None, f"{name!r}: mix<eps> needs eps in [0, 1], e.g. mix0.3") from None
+    if Path(name).suffix == ".pt" or name in ("stay", "uniform", "greedy", "plus-one", "min-cost-flow", "oaa"):
+        return make_policy(name, scenario, domain)
+    raise InputError("--policies", None, f"unknown policy {name!r}")
+
+
+# ---------------------------------------------------------------------- one run's observations
+def run_rows(domain, result, policy: str, seed: int) -> pd.DataFrame:
+    """Per finished period and zone: nhat, requests, own, cross, lost of one bridged SUMO run."""
+    h = result.periods_done
+    Z = domain.n_zones
+    zones = list(domain.scenario.zone_ids)
+    nhat = domain.incoming(result.counts.n_sa[0, :h].astype(float)) if h else np.zeros((0, Z))
+    trips = result.trips
+    trips = trips[trips["period"] < h]
+    index = {z: i for i, z in enumerate(zones)}
+    o = trips["origin"].map(index).to_numpy(int)
+    t = trips["period"].to_numpy(int)
+    served = (trips["status"] == "served").to_numpy()
+    tz = trips["taxi_zone"].to_numpy(object) if "taxi_zone" in trips else np.full(len(trips), "", object)
+    own = served & (tz == trips["origin"].to_numpy(object))
+    cross = served & ~own & (tz != "")
+    lost = (trips["status"] == "lost").to_numpy()
+
+    def grid(mask) -> np.ndarray:
+        out = np.zeros((h, Z))
+        np.add.at(out, (t[mask], o[mask]), 1.0)
+        return out
+
+    rows = {"nhat": nhat, "requests": grid(np.ones(len(trips), bool)), "own": grid(own), "cross": grid(cross),
+            "lost": grid(lost)}
+    df = pd.DataFrame({"policy": policy, "seed": seed, "period": np.repeat(np.arange(h), Z),
+                       "zone": np.tile(zones, h)})
+    for k, v in rows.items():
+        df[k] = v.ravel()
+    return df
+
+
+def observations(df: pd.DataFrame, zones: list[str]):
+    """The :class:`~cdec_sumo.calibration.Observations` of rows ``df`` (runs x periods x zones)."""
+    from ..calibration import Observations
+
+    Z = len(zones)
+    df = df.sort_values(["policy", "seed", "period"], kind="stable")
+    df = df.set_index(["policy", "seed", "period", "zone"]).unstack("zone")
+    arrays = {k: df[k][zones].to_numpy(float) for k in COLUMNS}
+    t = df.index.get_level_values("period").to_numpy(int)
+    assert all(a.shape == (len(t), Z) for a in arrays.values())
+    return Observations(t=t, nhat=arrays["nhat"], d=arrays["requests"], own=arrays["own"], cross=arrays["cross"])
+
+
+# ---------------------------------------------------------------------- running
+_jobs: list[tuple] = []  # (policy name, seed, policy object, setup), inherited by forked workers
+
+
+def _one(i: int) -> tuple[int, pd.DataFrame, str]:
+    from .validate import run_in_sumo
+
+    name, seed, policy, setup = _jobs[i]
+    with tempfile.TemporaryDirectory(prefix="cdec-calibrate-") as tmp:
+        outcome = run_in_sumo(setup, name, Path(tmp), policy=policy, write=False)
+    res = outcome.result
+    note = "" if res.status == "ok" else f"{res.status}: {res.message}"
+    return i, run_rows(setup.domain, res, name, seed), note
+
+
+def collect(scen, policies: list[str], seeds: list[int], runs_dir: Path, jobs: int = 1) -> pd.DataFrame:
+    """Every (policy, seed) run's rows, from ``runs_dir`` where a run is there already."""
+    import multiprocessing
+
+    from tqdm import tqdm
+
+    from .validate import prepare
+
+    runs_dir.mkdir(parents=True, exist_ok=True)
+    setups = {s: prepare(scen, s) for s in seeds}
+    todo, frames = [], []
+    for seed in seeds:
+        for name in policies:
+            path = runs_dir / f"{name}-{seed}.parquet"
+            if path.exists():
+                frames.append(pd.read_parquet(path))
+                continue
+            todo.append((name, seed, exploration_policy(name, scen, setups[seed].domain), setups[seed]))
+    _jobs[:] = todo
+    bar = tqdm(total=len(todo), unit="run", desc=f"calibrate {scen.name}", disable=not todo)
+    from ..outputs import write_table
+
+    def done(i: int, rows: pd.DataFrame, note: str) -> None:
+        name, seed = todo[i][:2]
+        if note:
+            bar.write(f"  {name} seed {seed}: {note} (its finished periods are used)")
+        write_table(rows, runs_dir / f"{name}-{seed}.parquet")
+        frames.append(rows)
+        bar.update()
+
+    try:
+        if jobs <= 1 or len(todo) <= 1:
+            for i in range(len(todo)):
+                done(*_one(i))
+        else:
+            with multiprocessing.get_context("fork").Pool(min(jobs, len(todo))) as pool:
+                for out in pool.imap_unordered(_one, range(len(todo))):
+                    done(*out)
+    finally:
+        bar.close()
+        _jobs.clear()
+    return pd.concat(frames, ignore_index=True) if frames else pd.DataFrame()
+
+
+# ---------------------------------------------------------------------- report
+def fit_report(cal, test: pd.DataFrame, zones: list[str], W: np.ndarray) -> tuple[str, dict]:
+    """Served passengers per test run: SUMO, the thesis model and the calibrated one."""
+    from ..calibration import Calibration, predict
+
+    thesis = Calibration(zones, np.ones_like(cal.kappa), np.zeros_like(cal.beta))
+    lines = [f"{'policy':>14} {'seed':>4} {'served':>8} {'thesis':>8} {'err':>7} {'calibrated':>10} {'err':>7}"]
+    worst = {"thesis": 0.0, "calibrated": 0.0}
+    for (policy, seed), df in test.groupby(["policy", "seed"], sort=True):
+        obs = observations(df, zones)
+        sumo = float((obs.own + obs.cross).sum())
+        a = float(predict(thesis, obs, W).served.sum())
+        b = float(predict(cal, obs, W).served.sum())
+        ea, eb = (a - sumo) / sumo if sumo else math.nan, (b - sumo) / sumo if sumo else math.nan
+        worst["thesis"] = max(worst["thesis"], abs(ea))
+        worst["calibrated"] = max(worst["calibrated"], abs(eb))
+        lines.append(f"{policy:>14} {seed:>4d} {sumo:>8.0f} {a:>8.0f} {ea:>+7.1%} {b:>10.0f} {eb:>+7.1%}")
+    lines.append(f"largest |error|: thesis model {worst['thesis']:.1%}, calibrated {worst['calibrated']:.1%}")
+    return "\n".join(lines), worst
+
+
+def fit_plot(cal, test: pd.DataFrame, zones: list[str], W: np.ndarray, path: Path) -> None:
+    """Predicted against observed served passengers per zone and period, the test runs."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from ..calibration import Calibration, predict
+
+    obs = observations(test, zones)
+    seen = (obs.own + obs.cross).ravel()
+    thesis = Calibration(zones, np.ones_like(cal.kappa), np.zeros_like(cal.beta))
+    fig, ax = plt.subplots(figsize=(5.5, 5.5))
+    top = max(1.0, float(seen.max()) * 1.05)
+    ax.plot([0, top], [0, top], color="0.6", lw=1)
+    ax.scatter(seen, predict(thesis, obs, W).served.ravel(), s=8, alpha=0.5, label="thesis model")
+    ax.scatter(seen, predict(cal, obs, W).served.ravel(), s=8, alpha=0.5, label="calibrated")
+    ax.set_xlabel("served in SUMO (zone, period)")
+    ax.set_ylabel("served by the model, given SUMO's nhat and demand")
+    ax.set_title("cdec-sumo calibrate: test seeds")
+    ax.legend()
+    fig.tight_layout()
+    from ..outputs import atomic_write
+
+    atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=110, format="png"))
+    plt.close(fig)
+
+
+# ---------------------------------------------------------------------- command
+def run_calibrate(args) -> int:
+    from ..calibration import fit, neighbour_shares, save_calibration
+    from ..outputs import make_out_dir, write_table
+    from ..scenario import load_scenario
+    from .commands import _preflight
+
+    if args.jobs < 1:
+        raise InputError("--jobs", None, f"must be at least 1 (got {args.jobs})")
+    for flag, seeds in (("--fit-seeds", args.fit_seeds), ("--test-seeds", args.test_seeds)):
+        if any(s < 0 for s in seeds):
+            raise InputError(flag, None, "seeds are non-negative integers")
+    if set(args.fit_seeds) & set(args.test_seeds):
+        raise InputError("--test-seeds", None, "must differ from --fit-seeds (the report is on unseen seeds)")
+    scen = load_scenario(args.scenario)
+    _preflight(scen, args.scenario)
+    zones = list(scen.zone_ids)
+    from ..domains.taxi import TaxiDomain
+
+    dom = TaxiDomain(scen)
+    for name in args.policies:  # bad names fail before any SUMO run
+        exploration_policy(name, scen, dom)
+    out = make_out_dir(args.out)
+    seeds = list(dict.fromkeys(list(args.fit_seeds) + list(args.test_seeds)))
+    rows = collect(scen, list(args.policies), seeds, out / "runs", jobs=args.jobs)
+    rows = rows[rows["policy"].isin(args.policies) & rows["seed"].isin(seeds)]
+    rows["split"] = np.where(rows["seed"].isin(args.fit_seeds), "fit", "test")
+    write_table(rows, out / "observations.parquet")
+    W = neighbour_shares(scen.neighbors, len(zones))
+    fit_rows = rows[rows["split"] == "fit"]
+    if fit_rows.empty:
+        raise InputError("calibrate", None, "no finished SUMO period to fit on")
+    cal = fit(observations(fit_rows, zones), scen.horizon, W, zones)
+    cal.meta.update({"scenario": scen.name, "policies": list(args.policies), "fit_seeds": list(args.fit_seeds),
+                     "test_seeds": list(args.test_seeds), "period_s": float(scen.period_s),
+                     "fleet_size": int(scen.fleet_size)})
+    save_calibration(cal, out / "calibration.toml")
+    test = rows[rows["split"] == "test"]
+    head = (f"{scen.name}: calibrated on {fit_rows.groupby(['policy', 'seed']).ngroups} SUMO runs "
+            f"(policies {', '.join(args.policies)}; seeds {' '.join(map(str, args.fit_seeds))}); "
+            f"kappa {cal.kappa.min():.2f}..{cal.kappa.max():.2f} trips per taxi and period, "
+            f"beta {cal.beta.min():.2f}..{cal.beta.max():.2f}")
+    text = [head]
+    if not test.empty:
+        report, _ = fit_report(cal, test, zones, W)
+        text += [f"served per test run (seeds {' '.join(map(str, args.test_seeds))}; model given SUMO's nhat "
+                 f"and demand; err = (model - SUMO) / SUMO):", report]
+        fit_plot(cal, test, zones, W, out / "fit.png")
+    rel = Path(out / "calibration.toml").resolve()
+    text.append(f"use it: add to {scen.source}\n[calibration]\nfile = \"{rel}\"")
+    from ..outputs import atomic_write
+
+    atomic_write(out / "fit_report.txt", lambda tmp: Path(tmp).write_text("\n".join(text) + "\n"))
+    print("\n".join(text))
+    print(f"outputs: {out}")
+    return 0
+
+
+__all__ = ["add_calibrate_args", "run_calibrate", "run_rows", "observations", "collect", "exploration_policy"]

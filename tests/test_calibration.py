@@ -1,0 +1,185 @@
+"""The calibrated count model (cdec_sumo.calibration): a count model still, the thesis model at
+kappa = 1 and beta = 0, and ``fit`` recovers parameters from data the model made itself."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cdec_sumo.calibration import (Calibration, Observations, fit, load_calibration, neighbour_shares,
+                                   save_calibration, service)
+from cdec_sumo.domains.taxi import TaxiDomain
+from cdec_sumo.errors import InputError
+from cdec_sumo.policies import Greedy, Mixture, Uniform
+from cdec_sumo.sampler import sample_episodes
+from cdec_sumo.scenario import load_scenario
+
+from test_sampler import _agreement_pvalues
+
+
+def _calibrated(tmp_path, kappa, beta, **overrides) -> TaxiDomain:
+    scen = load_scenario("scenarios/tiny", **overrides)
+    cal = Calibration(list(scen.zone_ids), np.broadcast_to(np.asarray(kappa, float), (scen.horizon, scen.n_zones)).copy(),
+                      np.broadcast_to(np.asarray(beta, float), (scen.n_zones,)).copy())
+    path = tmp_path / "calibration.toml"
+    save_calibration(cal, path)
+    return TaxiDomain(dataclasses.replace(scen, calibration=path))
+
+
+def test_file_round_trip_and_bad_files(tmp_path):
+    scen = load_scenario("scenarios/tiny")
+    rng = np.random.default_rng(0)
+    cal = Calibration(list(scen.zone_ids), rng.uniform(0.5, 3, (scen.horizon, scen.n_zones)),
+                      rng.uniform(0, 1, scen.n_zones), {"scenario": "tiny", "fit_seeds": [0, 1]})
+    save_calibration(cal, tmp_path / "c.toml")
+    back = load_calibration(tmp_path / "c.toml", list(scen.zone_ids), scen.horizon)
+    np.testing.assert_allclose(back.kappa, cal.kappa, rtol=1e-5)
+    np.testing.assert_allclose(back.beta, cal.beta, rtol=1e-5)
+    assert back.meta["fit_seeds"] == [0, 1]
+    with pytest.raises(InputError, match="zones"):
+        load_calibration(tmp_path / "c.toml", list(scen.zone_ids)[::-1], scen.horizon)
+    with pytest.raises(InputError, match="periods"):
+        load_calibration(tmp_path / "c.toml", list(scen.zone_ids), scen.horizon + 1)
+    text = (tmp_path / "c.toml").read_text()
+    (tmp_path / "neg.toml").write_text(text.replace("beta = [", "beta = [-1, "))
+    with pytest.raises(InputError, match="beta"):
+        load_calibration(tmp_path / "neg.toml", list(scen.zone_ids), scen.horizon)
+    (tmp_path / "junk.toml").write_text("kappa = [")
+    with pytest.raises(InputError, match="cannot read"):
+        load_calibration(tmp_path / "junk.toml", list(scen.zone_ids), scen.horizon)
+
+
+def test_thesis_parameters_give_the_thesis_model_exactly(tmp_path):
+    """kappa = 1, beta = 0: the same counts, rewards and KPIs as the scenario with no [calibration]."""
+    plain = TaxiDomain(load_scenario("scenarios/tiny"))
+    assert plain.calibration is None
+    same = _calibrated(tmp_path, 1.0, 0.0)
+    for policy in (Uniform(), Greedy()):
+        a = sample_episodes(plain, policy, 8, np.random.default_rng(3))
+        b = sample_episodes(same, policy, 8, np.random.default_rng(3))
+        np.testing.assert_array_equal(a.counts.n_sas, b.counts.n_sas)
+        np.testing.assert_allclose(a.reward_local, b.reward_local, rtol=1e-12)
+        for t in range(plain.horizon):
+            ka = plain.period_kpis(a.counts.n_sa[:, t], a.demand[:, t], t)
+            kb = same.period_kpis(b.counts.n_sa[:, t], b.demand[:, t], t)
+            np.testing.assert_allclose(ka["served"], kb["served"], rtol=1e-12)
+
+
+def test_calibration_changes_the_model(tmp_path):
+    """More capacity serves more (the test above would pass for a calibration that did nothing)."""
+    plain = TaxiDomain(load_scenario("scenarios/tiny", fleet_size=20))
+    more = _calibrated(tmp_path, 2.0, 0.5, fleet_size=20)
+    a = sample_episodes(plain, Uniform(), 16, np.random.default_rng(3))
+    b = sample_episodes(more, Uniform(), 16, np.random.default_rng(3))
+    served = [sum(d.period_kpis(r.counts.n_sa[:, t], r.demand[:, t], t)["served"].sum() for t in range(d.horizon))
+              for d, r in ((plain, a), (more, b))]
+    assert served[1] > 1.3 * served[0]
+
+
+@pytest.mark.parametrize("busy", [0, 2], ids=["C=0", "C=2"])
+def test_calibrated_sampler_matches_agent_based_in_distribution(tmp_path, busy):
+    kw = dict(max_busy_periods=2, period_s=240.0) if busy else {}
+    rng = np.random.default_rng(1)
+    domain = _calibrated(tmp_path, rng.uniform(0.8, 2.5, 9), rng.uniform(0.2, 0.9, 9), fleet_size=30, **kw)
+    pvals = _agreement_pvalues(domain, Greedy(), episodes=600, seed=11)
+    assert pvals.min() > 1e-3 / len(pvals), f"min p = {pvals.min():.2g} over {len(pvals)} tests"
+
+
+def test_calibrated_episodes_are_in_omega(tmp_path):
+    rng = np.random.default_rng(2)
+    domain = _calibrated(tmp_path, rng.uniform(0.5, 3.0, 9), rng.uniform(0, 1, 9), fleet_size=40,
+                         max_busy_periods=1, period_s=600.0)
+    ro = sample_episodes(domain, Mixture(0.5), 8, np.random.default_rng(4))
+    ro.counts.validate(40, domain.valid)
+    # The transition of every (state, action) is a distribution, and the served trips never
+    # exceed the demand nor the capacity.
+    for t in range(domain.horizon):
+        P = domain.transition(ro.counts.n_sa[:, t].astype(float), ro.demand[:, t], t)
+        np.testing.assert_allclose(P.sum(-1)[:, domain.valid], 1.0, atol=1e-9)
+        served = domain._pickup(ro.counts.n_sa[:, t].astype(float), ro.demand[:, t], t)[5]
+        assert (served <= domain.zone_demand(ro.demand[:, t]) + 1e-9).all()
+
+
+def test_service_conserves_trips():
+    """Trips served by the taxis of each zone add up to the passengers served; no zone's taxis
+    serve more than their capacity."""
+    rng = np.random.default_rng(0)
+    scen = load_scenario("scenarios/tiny")
+    W = neighbour_shares(scen.neighbors, scen.n_zones)
+    nhat = rng.poisson(5, (50, scen.n_zones)).astype(float)
+    dz = rng.poisson(7, (50, scen.n_zones)).astype(float)
+    kappa = rng.uniform(0.5, 2, scen.n_zones)
+    sv = service(nhat, dz, kappa, rng.uniform(0, 1, scen.n_zones), W)
+    np.testing.assert_allclose(sv.served_by.sum(-1), sv.served.sum(-1))
+    assert (sv.served_by <= kappa * nhat + 1e-9).all() and (sv.served <= dz + 1e-9).all()
+
+
+def test_fit_recovers_known_parameters_from_the_models_own_data(tmp_path):
+    """Data made by a calibrated model (its counts and its expected service) give back its
+    parameters where the data say anything about them (zones whose capacity binds)."""
+    rng = np.random.default_rng(7)
+    Z = 9
+    k_true = rng.uniform(0.6, 2.5, Z)
+    b_true = rng.uniform(0.2, 0.9, Z)
+    # A fleet short of the demand, so that every zone's capacity binds in some periods.
+    domain = _calibrated(tmp_path, k_true, b_true, fleet_size=25)
+    W = neighbour_shares(domain.scenario.neighbors, Z)
+    parts = []
+    for policy in (Uniform(), Mixture(0.3), Greedy()):
+        ro = sample_episodes(domain, policy, 20, rng)
+        for t in range(domain.horizon):
+            nhat = domain.incoming(ro.counts.n_sa[:, t].astype(float))
+            dz = domain.zone_demand(ro.demand[:, t]).astype(float)
+            sv = service(nhat, dz, domain.calibration.kappa_at(t), domain.calibration.beta, W)
+            parts.append(Observations(np.full(len(nhat), t), nhat, dz, sv.own, sv.cross))
+    obs = Observations.concat(parts)
+    cal = fit(obs, domain.horizon, W, list(domain.scenario.zone_ids), ridge=0.0)
+    binding = ((obs.d - obs.own) > 0.5).sum(0) >= 20
+    assert binding.sum() >= 5
+    kappa_fit = cal.kappa.mean(0)
+    err = np.abs(kappa_fit[binding] / k_true[binding] - 1)
+    assert err.max() < 0.15 and np.median(err) < 0.05, err  # grid steps of ~3%, coordinate descent
+    # served totals are reproduced
+    pred = service(obs.nhat, obs.d, cal.kappa[obs.t], cal.beta, W).served.sum()
+    assert abs(pred - (obs.own + obs.cross).sum()) < 0.01 * (obs.own + obs.cross).sum()
+    # and a wrong model is not: the thesis model misses them by far
+    thesis = service(obs.nhat, obs.d, np.ones(Z), np.zeros(Z), W).served.sum()
+    assert abs(thesis - (obs.own + obs.cross).sum()) > 0.05 * (obs.own + obs.cross).sum()
+
+
+def test_calibrate_command_on_a_small_grid(tmp_path, capsys):
+    """Real SUMO runs on grid3: the file, the report, the plot; a scenario that names the file
+    runs the calibrated model; a second call resumes from the saved runs."""
+    from cdec_sumo.cli import main
+    from cdec_sumo.sumo.calibrate import observations
+
+    out = tmp_path / "cal"
+    args = ["calibrate", "scenarios/grid3", "--out", str(out), "--policies", "stay", "mix0.5",
+            "--fit-seeds", "0", "--test-seeds", "1"]
+    assert main(args) == 0
+    printed = capsys.readouterr().out
+    assert "largest |error|" in printed and "[calibration]" in printed
+    scen = load_scenario("scenarios/grid3")
+    cal = load_calibration(out / "calibration.toml", list(scen.zone_ids), scen.horizon)
+    assert (cal.kappa > 0).all() and cal.meta["fit_seeds"] == [0]
+    assert (out / "fit.png").read_bytes()[:4] == b"\x89PNG"
+    import pandas as pd
+
+    rows = pd.read_parquet(out / "observations.parquet")
+    assert len(rows) == 2 * 2 * scen.horizon * scen.n_zones  # policies x seeds x periods x zones
+    assert set(rows["split"]) == {"fit", "test"}
+    assert ((rows["own"] + rows["cross"] + rows["lost"]) <= rows["requests"]).all()
+    assert rows["requests"].sum() > 0 and rows["own"].sum() > 0
+    obs = observations(rows, list(scen.zone_ids))
+    assert obs.nhat.sum(1).max() == scen.fleet_size  # every taxi is somewhere each period
+    # A scenario naming the file: the calibrated model runs (simulate, in-process).
+    toml = Path("scenarios/grid3/scenario.toml").read_text().replace("../../networks", str(Path("networks").resolve()))
+    (tmp_path / "s.toml").write_text(toml + f'\n[calibration]\nfile = "{out / "calibration.toml"}"\n')
+    assert main(["simulate", str(tmp_path / "s.toml"), "--episodes", "2", "--out", str(tmp_path / "sim")]) == 0
+    # Resume: the saved runs are used, nothing is rerun; the same parameters come out.
+    before = (out / "calibration.toml").read_text()
+    assert main(args) == 0
+    assert (out / "calibration.toml").read_text() == before
