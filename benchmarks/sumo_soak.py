@@ -11,8 +11,9 @@ passenger and with 1000 taxis run slower than real time). Every run goes through
 exit 3, not as a dead benchmark. Each finished run is kept in ``--cache`` (one JSON per run),
 so an interrupted soak resumes; ``--jobs N`` runs N at once (each SUMO in its own process).
 
-Per run: exit code (0 ok, 1 teleports, 3 crashed, 4 gridlock), teleports, taxis moved off a
-lane that does not lead on (``unstuck``, see ``Fleet.unstick``), real-time factor
+Per run: exit code (0 ok, 1 teleports, 3 crashed, 4 gridlock), teleports, vehicles helped out
+of a place where SUMO would teleport them (``unstuck``, see ``Fleet.unstick``), collisions
+(SUMO warns and goes on; a vehicle forcing its way in may cause one), real-time factor
 (simulated / wall seconds of the bridged run) and bridge overhead
 
     y = wall time of the bridged run / (time inside SUMO's simulation steps
@@ -131,7 +132,7 @@ def main(argv=None) -> int:
     rows = run_jobs(one_run, todo, cache, args.jobs, describe)
 
     print()
-    print(f"{'scenario':<12}{'policy':<15}{'runs':>5}{'crash':>6}{'exit codes':>12}{'telep.':>7}{'unstuck':>8}"
+    print(f"{'scenario':<12}{'policy':<15}{'runs':>5}{'crash':>6}{'exit codes':>12}{'telep.':>7}{'unstuck':>8}{'collis.':>8}"
           f"{'served':>8}{'RTF':>6}{'y':>7}{'y (steps)':>10}")
     for name in args.scenarios:
         for policy in args.policies:
@@ -142,6 +143,7 @@ def main(argv=None) -> int:
             extra = f"  ({rs[0]['native_dispatch']} dispatch)" if policy == NATIVE else ""
             print(f"{name:<12}{policy:<15}{len(rs):>5}{sum(r['status'] == 'crashed' for r in rs):>6}{codes:>12}"
                   f"{sum(r['teleports'] for r in rs):>7}{sum(r.get('unstuck', 0) for r in rs):>8}"
+                  f"{sum(r.get('collisions', 0) for r in rs):>8}"
                   f"{np.mean([r['served'] for r in rs]):>8.0f}"
                   f"{np.median([r['rtf'] for r in rs]):>6.0f}{np.mean([r['overhead'] for r in rs]):>7.3f}"
                   f"{np.mean([r['overhead_vs_steps'] for r in rs]):>10.3f}{extra}")

@@ -1,0 +1,186 @@
+"""How well the count model predicts SUMO, before and after calibration, policy by policy.
+
+For each scenario: calibrate on ``--fit-seeds`` (``cdec-sumo calibrate``'s runs and fit, the
+exploration policies of ``--explore``), then run every policy of ``--policies`` in SUMO on
+``--test-seeds`` (never used for fitting) and the count model with the same policy, demand
+realisation and initial counts, once as the thesis model and once calibrated. Per policy and
+seed: |served error| and |revenue error| of the episode totals, ``(model - SUMO) / SUMO``, and
+the per-period total variation of the zone counts ``n_s`` (share of the fleet placed in other
+zones); per scenario, Kendall's tau between the model's ranking of the policies (mean served)
+and SUMO's.
+
+Policies: stay, greedy, plus-one, min-cost-flow, oaa, learned fAfC / MCAC / CCAC (trained
+``--train-minutes`` CPU minutes on the *uncalibrated* count model, or ``--checkpoints
+DIR/<scenario>-<algo>.pt``) and SUMO's own dispatch (``sumo-native``, only where the fleet
+has at most ``--native-max-taxis``; the model's stand-in for it is ``stay``: no repositioning,
+and the calibrated service's cross-zone share is what SUMO's city-wide dispatch adds).
+
+    python benchmarks/fidelity.py [--scenarios grid4-event grid9 lux] [--fit-seeds 0 1]
+                                  [--test-seeds 2 3] [--jobs 2] [--cache benchmarks/_cache/fidelity]
+
+Every SUMO run is cached (one JSON per run; calibration runs as ``cdec-sumo calibrate`` keeps
+them), so an interrupted benchmark resumes. Last line:
+``served_err_max_before=<a> served_err_max_after=<b> ns_tv_after=<c> rank_tau_after=<d>``
+(a, b: largest |served error| over policies, seeds and scenarios; c: largest mean n_s total
+variation after calibration; d: smallest Kendall's tau after calibration).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import dataclasses
+import io
+import math
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+from cdec_sumo.calibration import fit, neighbour_shares, save_calibration  # noqa: E402
+from cdec_sumo.domains.taxi import TaxiDomain  # noqa: E402
+from cdec_sumo.registry import make_policy  # noqa: E402
+from cdec_sumo.scenario import load_scenario  # noqa: E402
+from cdec_sumo.sumo.calibrate import DEFAULT_POLICIES, collect, observations  # noqa: E402
+from cdec_sumo.sumo.validate import NATIVE, compare, model_rollout, prepare, run_in_sumo, total_errors  # noqa: E402
+from _runs import run_jobs  # noqa: E402
+from sumo_validate import learned_policy  # noqa: E402
+
+SCENARIOS = ("grid4-event", "grid9", "lux")
+RULES = ("stay", "greedy", "plus-one", "min-cost-flow", "oaa")
+LEARNERS = ("fafc", "mcac", "ccac")
+STAND_IN = {NATIVE: "stay"}  # what the count model runs for SUMO's own dispatch
+
+_policies: dict[tuple[str, str], object] = {}  # (scenario, policy) -> policy, inherited by forked workers
+_domains: dict[tuple[str, str], TaxiDomain] = {}  # (scenario, "before" | "after") -> the model
+
+
+def one_run(scenario: str, policy: str, seed: int, episodes: int) -> dict:
+    """One SUMO run and the model's two predictions of it (works in a forked worker)."""
+    scen = load_scenario(ROOT / "scenarios" / scenario)
+    setup = prepare(scen, seed)
+    native = policy == NATIVE
+    model_policy = _policies[(scenario, STAND_IN.get(policy, policy))]
+    with tempfile.TemporaryDirectory() as tmp:
+        outcome = run_in_sumo(setup, policy, Path(tmp), native=native, policy=None if native else model_policy,
+                              write=False)
+    tot = outcome.totals()
+    row = dict(scenario=scenario, policy=policy, seed=seed, status=outcome.result.status,
+               served=tot["served"], revenue=tot["revenue"], requests=tot["requests"])
+    for side in ("before", "after"):
+        s = dataclasses.replace(setup, domain=_domains[(scenario, side)])
+        ro = model_rollout(s, model_policy, episodes)
+        err = total_errors(compare(s, outcome, ro))
+        row[f"served_err_{side}"] = err["served_err"]
+        row[f"revenue_err_{side}"] = err["revenue_err"]
+        row[f"ns_tv_{side}"] = err["ns_tv"]
+    return row
+
+
+def calibrated_domain(name: str, scen, args, cache: Path) -> TaxiDomain:
+    """The scenario's model calibrated on the fit seeds (runs cached as calibrate keeps them)."""
+    zones = list(scen.zone_ids)
+    rows = collect(scen, list(args.explore), list(args.fit_seeds), cache / name / "calibration-runs", jobs=args.jobs)
+    W = neighbour_shares(scen.neighbors, len(zones))
+    cal = fit(observations(rows, zones), scen.horizon, W, zones)
+    cal.meta.update({"scenario": name, "policies": list(args.explore), "fit_seeds": list(args.fit_seeds)})
+    path = cache / name / "calibration.toml"
+    save_calibration(cal, path)
+    print(f"{name}: calibrated on {len(args.explore) * len(args.fit_seeds)} SUMO runs: kappa "
+          f"{cal.kappa.min():.2f}..{cal.kappa.max():.2f}, beta {cal.beta.min():.2f}..{cal.beta.max():.2f} "
+          f"({path})", flush=True)
+    return TaxiDomain(dataclasses.replace(scen, calibration=path))
+
+
+def kendall_tau(a: list[float], b: list[float]) -> float:
+    from scipy.stats import kendalltau
+
+    return float(kendalltau(a, b).statistic) if len(a) > 1 else math.nan
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--scenarios", nargs="+", default=list(SCENARIOS))
+    ap.add_argument("--policies", nargs="+", default=list(RULES + LEARNERS) + [NATIVE])
+    ap.add_argument("--explore", nargs="+", default=list(DEFAULT_POLICIES), help="calibration's exploration policies")
+    ap.add_argument("--fit-seeds", type=int, nargs="+", default=[0, 1])
+    ap.add_argument("--test-seeds", type=int, nargs="+", default=[2, 3])
+    ap.add_argument("--episodes", type=int, default=8, help="count-model episodes per SUMO run")
+    ap.add_argument("--train-minutes", type=float, default=2.0, help="CPU minutes per learner and scenario")
+    ap.add_argument("--checkpoints", default=None, help="folder of <scenario>-<algo>.pt checkpoints to use")
+    ap.add_argument("--native-max-taxis", type=int, default=500)
+    ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--cache", default=str(ROOT / "benchmarks" / "_cache" / "fidelity"),
+                    help="SUMO runs, calibrations and checkpoints; delete it after changing the code")
+    args = ap.parse_args(argv)
+    if set(args.fit_seeds) & set(args.test_seeds):
+        ap.error("--test-seeds must differ from --fit-seeds")
+    cache = Path(args.cache)
+    todo = []
+    for name in args.scenarios:
+        scen = load_scenario(ROOT / "scenarios" / name)
+        before = TaxiDomain(scen)
+        _domains[(name, "before")] = before
+        _domains[(name, "after")] = calibrated_domain(name, scen, args, cache)
+        for policy in dict.fromkeys([STAND_IN.get(p, p) for p in args.policies]):
+            if policy in LEARNERS:
+                ckpt = (Path(args.checkpoints) if args.checkpoints else cache / name) / f"{name}-{policy}.pt"
+                have = ckpt.exists()
+                t0 = time.process_time()
+                _policies[(name, policy)], how = learned_policy(policy, scen, before, str(ckpt) if have else None,
+                                                                args.train_minutes, 0, None if have else ckpt)
+                print(f"{name}: {policy} {how} ({time.process_time() - t0:.0f} CPU s)", flush=True)
+            else:
+                _policies[(name, policy)] = make_policy(policy, scen, before)
+        for seed in args.test_seeds:
+            for policy in args.policies:
+                if policy == NATIVE and scen.fleet_size > args.native_max_taxis:
+                    continue
+                todo.append((name, policy, seed, args.episodes))
+
+    def describe(r: dict) -> str:
+        return (f"served {r['served']:.0f}, model error {r['served_err_before']:+.1%} -> "
+                f"{r['served_err_after']:+.1%}, n_s TV {r['ns_tv_before']:.1%} -> {r['ns_tv_after']:.1%}")
+
+    rows = run_jobs(one_run, todo, cache / "runs", args.jobs, describe)
+
+    print()
+    print(f"{'scenario':<12}{'policy':<15}{'served':>8}{'|served err|':>22}{'|revenue err|':>22}{'n_s TV':>18}")
+    print(f"{'':<35}{'before':>11}{'after':>11}{'before':>11}{'after':>11}{'before':>9}{'after':>9}")
+    worst = {"before": 0.0, "after": 0.0}
+    tv_after, taus = [], []
+    for name in args.scenarios:
+        sumo_rank, model_rank = [], {"before": [], "after": []}
+        for policy in args.policies:
+            rs = [r for r in rows if r["scenario"] == name and r["policy"] == policy]
+            if not rs:
+                continue
+            m = {k: float(np.mean([abs(r[k]) for r in rs])) for k in rs[0] if k.endswith(("_before", "_after"))}
+            for side in worst:
+                worst[side] = max(worst[side], max(abs(r[f"served_err_{side}"]) for r in rs))
+                model_rank[side].append(np.mean([r["served"] * (1 + r[f"served_err_{side}"]) for r in rs]))
+            sumo_rank.append(np.mean([r["served"] for r in rs]))
+            tv_after.append(m["ns_tv_after"])
+            print(f"{name:<12}{policy:<15}{np.mean([r['served'] for r in rs]):>8.0f}"
+                  f"{m['served_err_before']:>11.1%}{m['served_err_after']:>11.1%}"
+                  f"{m['revenue_err_before']:>11.1%}{m['revenue_err_after']:>11.1%}"
+                  f"{m['ns_tv_before']:>9.1%}{m['ns_tv_after']:>9.1%}")
+        tb, ta = kendall_tau(model_rank["before"], sumo_rank), kendall_tau(model_rank["after"], sumo_rank)
+        taus.append(ta)
+        print(f"{name:<12}Kendall's tau of the model's ranking against SUMO's: before {tb:+.2f}, after {ta:+.2f}")
+    print(f"served_err_max_before={worst['before']:.3f} served_err_max_after={worst['after']:.3f} "
+          f"ns_tv_after={max(tv_after) if tv_after else math.nan:.3f} "
+          f"rank_tau_after={min(taus) if taus else math.nan:.2f}")
+    return 0
+
+
+if __name__ == "__main__":
+    with contextlib.redirect_stdout(io.StringIO()):
+        import libsumo  # noqa: F401  (its import prints a pyarrow version note)
+    sys.exit(main())
