@@ -12,8 +12,8 @@ and SUMO's.
 Policies: stay, greedy, plus-one, min-cost-flow, oaa, learned fAfC / MCAC / CCAC (trained
 ``--train-minutes`` CPU minutes on the *uncalibrated* count model, or ``--checkpoints
 DIR/<scenario>-<algo>.pt``) and SUMO's own dispatch (``sumo-native``, only where the fleet
-has at most ``--native-max-taxis``; the model's stand-in for it is ``stay``: no repositioning,
-and the calibrated service's cross-zone share is what SUMO's city-wide dispatch adds).
+has at most ``--native-max-taxis``; the model's stand-in for it is ``stay``, no repositioning,
+on the service fitted to SUMO's own dispatch runs of the fit seeds).
 
     python benchmarks/fidelity.py [--scenarios grid4-event grid9 lux] [--fit-seeds 0 1]
                                   [--test-seeds 2 3] [--jobs 2] [--cache benchmarks/_cache/fidelity]
@@ -43,11 +43,11 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-from cdec_sumo.calibration import fit, neighbour_shares, save_calibration  # noqa: E402
+from cdec_sumo.calibration import neighbour_shares, save_calibration  # noqa: E402
 from cdec_sumo.domains.taxi import TaxiDomain  # noqa: E402
 from cdec_sumo.registry import make_policy  # noqa: E402
 from cdec_sumo.scenario import load_scenario  # noqa: E402
-from cdec_sumo.sumo.calibrate import DEFAULT_POLICIES, collect, observations  # noqa: E402
+from cdec_sumo.sumo.calibrate import DEFAULT_POLICIES, NATIVE_MAX_TAXIS, collect, fit_scenario  # noqa: E402
 from cdec_sumo.sumo.validate import NATIVE, compare, model_rollout, prepare, run_in_sumo, total_errors  # noqa: E402
 from _runs import run_jobs  # noqa: E402
 from sumo_validate import learned_policy  # noqa: E402
@@ -74,7 +74,8 @@ def one_run(scenario: str, policy: str, seed: int, episodes: int) -> dict:
     row = dict(scenario=scenario, policy=policy, seed=seed, status=outcome.result.status,
                served=tot["served"], revenue=tot["revenue"], requests=tot["requests"])
     for side in ("before", "after"):
-        s = dataclasses.replace(setup, domain=_domains[(scenario, side)])
+        key = (scenario, side + ("-native" if native and side == "after" else ""))
+        s = dataclasses.replace(setup, domain=_domains[key])
         ro = model_rollout(s, model_policy, episodes)
         err = total_errors(compare(s, outcome, ro))
         row[f"served_err_{side}"] = err["served_err"]
@@ -83,19 +84,23 @@ def one_run(scenario: str, policy: str, seed: int, episodes: int) -> dict:
     return row
 
 
-def calibrated_domain(name: str, scen, args, cache: Path) -> TaxiDomain:
-    """The scenario's model calibrated on the fit seeds (runs cached as calibrate keeps them)."""
+def calibrated_domains(name: str, scen, args, cache: Path) -> tuple[TaxiDomain, TaxiDomain]:
+    """The scenario's model calibrated on the fit seeds (runs cached as calibrate keeps them),
+    and its stand-in for SUMO's own dispatch (calibrated on native runs where the fleet allows)."""
     zones = list(scen.zone_ids)
-    rows = collect(scen, list(args.explore), list(args.fit_seeds), cache / name / "calibration-runs", jobs=args.jobs)
+    explore = list(args.explore) + ([NATIVE] if scen.fleet_size <= min(args.native_max_taxis, NATIVE_MAX_TAXIS)
+                                    and NATIVE in args.policies else [])
+    rows = collect(scen, explore, list(args.fit_seeds), cache / name / "calibration-runs", jobs=args.jobs)
     W = neighbour_shares(scen.neighbors, len(zones))
-    cal = fit(observations(rows, zones), scen.horizon, W, zones)
-    cal.meta.update({"scenario": name, "policies": list(args.explore), "fit_seeds": list(args.fit_seeds)})
+    cal = fit_scenario(rows, scen.horizon, W, zones)
+    cal.meta.update({"scenario": name, "policies": explore, "fit_seeds": list(args.fit_seeds)})
     path = cache / name / "calibration.toml"
     save_calibration(cal, path)
     print(f"{name}: calibrated on {len(args.explore) * len(args.fit_seeds)} SUMO runs: kappa "
           f"{cal.kappa.min():.2f}..{cal.kappa.max():.2f}, beta {cal.beta.min():.2f}..{cal.beta.max():.2f} "
           f"({path})", flush=True)
-    return TaxiDomain(dataclasses.replace(scen, calibration=path))
+    calibrated = dataclasses.replace(scen, calibration=path)
+    return TaxiDomain(calibrated), TaxiDomain(calibrated, native=True)
 
 
 def kendall_tau(a: list[float], b: list[float]) -> float:
@@ -127,7 +132,7 @@ def main(argv=None) -> int:
         scen = load_scenario(ROOT / "scenarios" / name)
         before = TaxiDomain(scen)
         _domains[(name, "before")] = before
-        _domains[(name, "after")] = calibrated_domain(name, scen, args, cache)
+        _domains[(name, "after")], _domains[(name, "after-native")] = calibrated_domains(name, scen, args, cache)
         for policy in dict.fromkeys([STAND_IN.get(p, p) for p in args.policies]):
             if policy in LEARNERS:
                 ckpt = (Path(args.checkpoints) if args.checkpoints else cache / name) / f"{name}-{policy}.pt"

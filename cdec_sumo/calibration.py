@@ -54,6 +54,7 @@ class Calibration:
     kappa: np.ndarray
     beta: np.ndarray
     meta: dict = field(default_factory=dict)
+    native: "Calibration | None" = None  # the same fitted to runs of SUMO's own dispatch, if any
 
     def kappa_at(self, t) -> np.ndarray:
         """``kappa`` [Z] of period t, [B, Z] of periods t [B] (the mean over periods for ``None``)."""
@@ -126,6 +127,13 @@ def save_calibration(cal: Calibration, path: Path) -> None:
     lines.append("]")
     lines.append("# beta: share of a zone's unmet demand that neighbour zones' spare taxis serve")
     lines.append(f"beta = [{', '.join(num(v) for v in cal.beta)}]")
+    if cal.native is not None:
+        lines.append("")
+        lines.append("[native]  # fitted to runs of SUMO's own dispatch: the model's stand-in for it (stay)")
+        lines.append("kappa = [")
+        lines += [f"  [{', '.join(num(v) for v in row)}]," for row in cal.native.kappa]
+        lines.append("]")
+        lines.append(f"beta = [{', '.join(num(v) for v in cal.native.beta)}]")
     from .outputs import atomic_write
 
     text = "\n".join(lines) + "\n"
@@ -148,24 +156,34 @@ def load_calibration(path: Path, zone_ids: list[str], horizon: int) -> Calibrati
     zones = raw.get("zones")
     if zones != list(zone_ids):
         raise InputError(str(path), "zones", "the zones differ from the scenario's (recalibrate for this scenario)")
-    Z = len(zone_ids)
+    kappa, beta = _parameters(raw, path, "", len(zone_ids), horizon)
+    native = None
+    if "native" in raw:
+        if not isinstance(raw["native"], dict):
+            raise InputError(str(path), "native", "must be a table with kappa and beta")
+        native = Calibration(list(zones), *_parameters(raw["native"], path, "native.", len(zone_ids), horizon))
+    meta = {k: v for k, v in raw.items() if k not in ("format", "version", "zones", "kappa", "beta", "native")}
+    return Calibration(list(zones), kappa, beta, meta, native)
+
+
+def _parameters(raw: dict, path: Path, prefix: str, Z: int, horizon: int) -> tuple[np.ndarray, np.ndarray]:
+    """``kappa`` [H, Z] and ``beta`` [Z] of a calibration table, checked."""
     try:
         kappa = np.asarray(raw.get("kappa"), float)
         beta = np.asarray(raw.get("beta"), float)
     except (TypeError, ValueError):
-        raise InputError(str(path), "kappa", "kappa and beta must be numbers") from None
+        raise InputError(str(path), f"{prefix}kappa", "kappa and beta must be numbers") from None
     if kappa.ndim != 2 or kappa.shape[1] != Z or len(kappa) < 1:
-        raise InputError(str(path), "kappa", f"must be rows of {Z} numbers (one row per period)")
+        raise InputError(str(path), f"{prefix}kappa", f"must be rows of {Z} numbers (one row per period)")
     if len(kappa) != horizon:
-        raise InputError(str(path), "kappa", f"has {len(kappa)} periods, the scenario {horizon}")
+        raise InputError(str(path), f"{prefix}kappa", f"has {len(kappa)} periods, the scenario {horizon}")
     if beta.shape != (Z,):
-        raise InputError(str(path), "beta", f"must be {Z} numbers")
+        raise InputError(str(path), f"{prefix}beta", f"must be {Z} numbers")
     if not (np.isfinite(kappa).all() and (kappa >= 0).all() and kappa.max() <= 1e3):
-        raise InputError(str(path), "kappa", "must be finite numbers in [0, 1000]")
+        raise InputError(str(path), f"{prefix}kappa", "must be finite numbers in [0, 1000]")
     if not (np.isfinite(beta).all() and (beta >= 0).all() and (beta <= 1).all()):
-        raise InputError(str(path), "beta", "must be numbers in [0, 1]")
-    meta = {k: v for k, v in raw.items() if k not in ("format", "version", "zones", "kappa", "beta")}
-    return Calibration(list(zones), kappa, beta, meta)
+        raise InputError(str(path), f"{prefix}beta", "must be numbers in [0, 1]")
+    return kappa, beta
 
 
 # ---------------------------------------------------------------------- fitting

@@ -34,7 +34,9 @@ class TaxiDomain(Domain):
 
     noop_action = 0  # slot 0: stay in the zone
 
-    def __init__(self, scenario: Scenario):
+    def __init__(self, scenario: Scenario, native: bool = False):
+        """``native``: the model's stand-in for SUMO's own dispatch, i.e. the service fitted to
+        its runs where the calibration file has one (``[native]``)."""
         self.scenario = scen = scenario
         self.n_zones = Z = scen.n_zones
         self.max_busy = C = scen.max_busy_periods
@@ -83,6 +85,8 @@ class TaxiDomain(Domain):
         self.calibration = None  # the thesis model; else the fitted service (cdec_sumo.calibration)
         if scen.calibration is not None:
             self.calibration = load_calibration(scen.calibration, list(scen.zone_ids), scen.horizon)
+            if native and self.calibration.native is not None:
+                self.calibration = self.calibration.native
             self._shares = neighbour_shares(scen.neighbors, Z)
 
     # ------------------------------------------------------------------ helpers

@@ -36,14 +36,17 @@ DEFAULT_POLICIES = ("stay", "uniform", "greedy", "min-cost-flow", "mix0.3")
 DEFAULT_FIT_SEEDS = (0, 1)
 DEFAULT_TEST_SEEDS = (2,)
 COLUMNS = ("nhat", "requests", "own", "cross", "lost")
+NATIVE_MAX_TAXIS = 500  # SUMO's own dispatch compares every idle taxi with every passenger (README)
 
 
 def add_calibrate_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("scenario", help="scenario .toml or directory with a [network]")
     p.add_argument("--out", required=True, help="output folder (calibration.toml, fit report, runs)")
-    p.add_argument("--policies", nargs="+", default=list(DEFAULT_POLICIES),
+    p.add_argument("--policies", nargs="+", default=None,
                    help=f"exploration policies: stay|uniform|greedy|plus-one|min-cost-flow|mix<eps> "
-                        f"(stay with 1-eps, uniform with eps) (default {' '.join(DEFAULT_POLICIES)})")
+                        f"(stay with 1-eps, uniform with eps)|sumo-native (fitted apart: the model's "
+                        f"stand-in for SUMO's dispatch) (default {' '.join(DEFAULT_POLICIES)}, and "
+                        f"sumo-native for fleets of at most {NATIVE_MAX_TAXIS} taxis)")
     p.add_argument("--fit-seeds", nargs="+", type=int, default=list(DEFAULT_FIT_SEEDS),
                    help=f"SUMO seeds the parameters are fitted on (default {' '.join(map(str, DEFAULT_FIT_SEEDS))})")
     p.add_argument("--test-seeds", nargs="+", type=int, default=list(DEFAULT_TEST_SEEDS),
@@ -52,10 +55,13 @@ def add_calibrate_args(p: argparse.ArgumentParser) -> None:
 
 
 def exploration_policy(name: str, scenario, domain):
-    """A policy for ``name``: a registry name or ``mix<eps>``."""
+    """A policy for ``name``: a registry name or ``mix<eps>``; None for SUMO's own dispatch."""
     from ..policies import Mixture
     from ..registry import make_policy
+    from .validate import NATIVE
 
+    if name == NATIVE:
+        return None
     if name.startswith("mix"):
         try:
             return Mixture(float(name[3:]))
@@ -80,8 +86,11 @@ def run_rows(domain, result, policy: str, seed: int) -> pd.DataFrame:
     t = trips["period"].to_numpy(int)
     served = (trips["status"] == "served").to_numpy()
     tz = trips["taxi_zone"].to_numpy(object) if "taxi_zone" in trips else np.full(len(trips), "", object)
-    own = served & (tz == trips["origin"].to_numpy(object))
-    cross = served & ~own & (tz != "")
+    if served.any() and (tz[served] == "").all():  # SUMO's own dispatch: whose taxi is not known
+        own, cross = served, np.zeros(len(trips), bool)  # (the fit uses own + cross only)
+    else:
+        own = served & (tz == trips["origin"].to_numpy(object))
+        cross = served & ~own & (tz != "")
     lost = (trips["status"] == "lost").to_numpy()
 
     def grid(mask) -> np.ndarray:
@@ -120,7 +129,7 @@ def _one(i: int) -> tuple[int, pd.DataFrame, str]:
 
     name, seed, policy, setup = _jobs[i]
     with tempfile.TemporaryDirectory(prefix="cdec-calibrate-") as tmp:
-        outcome = run_in_sumo(setup, name, Path(tmp), policy=policy, write=False)
+        outcome = run_in_sumo(setup, name, Path(tmp), policy=policy, native=policy is None, write=False)
     res = outcome.result
     note = "" if res.status == "ok" else f"{res.status}: {res.message}"
     return i, run_rows(setup.domain, res, name, seed), note
@@ -170,6 +179,21 @@ def collect(scen, policies: list[str], seeds: list[int], runs_dir: Path, jobs: i
     return pd.concat(frames, ignore_index=True) if frames else pd.DataFrame()
 
 
+def fit_scenario(rows: pd.DataFrame, horizon: int, W: np.ndarray, zones: list[str]):
+    """The calibration of the bridged runs in ``rows``, with a ``native`` one fitted to the runs
+    of SUMO's own dispatch where there are any."""
+    from ..calibration import fit
+    from .validate import NATIVE
+
+    bridged, native = rows[rows["policy"] != NATIVE], rows[rows["policy"] == NATIVE]
+    if bridged.empty:
+        raise InputError("--policies", None, "needs at least one policy besides sumo-native")
+    cal = fit(observations(bridged, zones), horizon, W, zones)
+    if not native.empty:
+        cal.native = fit(observations(native, zones), horizon, W, zones)
+    return cal
+
+
 # ---------------------------------------------------------------------- report
 def fit_report(cal, test: pd.DataFrame, zones: list[str], W: np.ndarray) -> tuple[str, dict]:
     """Served passengers per test run: SUMO, the thesis model and the calibrated one."""
@@ -178,11 +202,13 @@ def fit_report(cal, test: pd.DataFrame, zones: list[str], W: np.ndarray) -> tupl
     thesis = Calibration(zones, np.ones_like(cal.kappa), np.zeros_like(cal.beta))
     lines = [f"{'policy':>14} {'seed':>4} {'served':>8} {'thesis':>8} {'err':>7} {'calibrated':>10} {'err':>7}"]
     worst = {"thesis": 0.0, "calibrated": 0.0}
+    from .validate import NATIVE
+
     for (policy, seed), df in test.groupby(["policy", "seed"], sort=True):
         obs = observations(df, zones)
         sumo = float((obs.own + obs.cross).sum())
         a = float(predict(thesis, obs, W).served.sum())
-        b = float(predict(cal, obs, W).served.sum())
+        b = float(predict(cal.native if policy == NATIVE and cal.native else cal, obs, W).served.sum())
         ea, eb = (a - sumo) / sumo if sumo else math.nan, (b - sumo) / sumo if sumo else math.nan
         worst["thesis"] = max(worst["thesis"], abs(ea))
         worst["calibrated"] = max(worst["calibrated"], abs(eb))
@@ -200,6 +226,11 @@ def fit_plot(cal, test: pd.DataFrame, zones: list[str], W: np.ndarray, path: Pat
 
     from ..calibration import Calibration, predict
 
+    from .validate import NATIVE
+
+    test = test[test["policy"] != NATIVE]  # the bridged runs (their parameters)
+    if test.empty:
+        return
     obs = observations(test, zones)
     seen = (obs.own + obs.cross).ravel()
     thesis = Calibration(zones, np.ones_like(cal.kappa), np.zeros_like(cal.beta))
@@ -221,7 +252,7 @@ def fit_plot(cal, test: pd.DataFrame, zones: list[str], W: np.ndarray, path: Pat
 
 # ---------------------------------------------------------------------- command
 def run_calibrate(args) -> int:
-    from ..calibration import fit, neighbour_shares, save_calibration
+    from ..calibration import neighbour_shares, save_calibration
     from ..outputs import make_out_dir, write_table
     from ..scenario import load_scenario
     from .commands import _preflight
@@ -236,6 +267,10 @@ def run_calibrate(args) -> int:
     scen = load_scenario(args.scenario)
     _preflight(scen, args.scenario)
     zones = list(scen.zone_ids)
+    if args.policies is None:
+        from .validate import NATIVE
+
+        args.policies = list(DEFAULT_POLICIES) + ([NATIVE] if scen.fleet_size <= NATIVE_MAX_TAXIS else [])
     from ..domains.taxi import TaxiDomain
 
     dom = TaxiDomain(scen)
@@ -251,7 +286,7 @@ def run_calibrate(args) -> int:
     fit_rows = rows[rows["split"] == "fit"]
     if fit_rows.empty:
         raise InputError("calibrate", None, "no finished SUMO period to fit on")
-    cal = fit(observations(fit_rows, zones), scen.horizon, W, zones)
+    cal = fit_scenario(fit_rows, scen.horizon, W, zones)
     cal.meta.update({"scenario": scen.name, "policies": list(args.policies), "fit_seeds": list(args.fit_seeds),
                      "test_seeds": list(args.test_seeds), "period_s": float(scen.period_s),
                      "fleet_size": int(scen.fleet_size)})
@@ -277,4 +312,5 @@ def run_calibrate(args) -> int:
     return 0
 
 
-__all__ = ["add_calibrate_args", "run_calibrate", "run_rows", "observations", "collect", "exploration_policy"]
+__all__ = ["add_calibrate_args", "run_calibrate", "run_rows", "observations", "collect", "exploration_policy",
+           "fit_scenario", "DEFAULT_POLICIES", "NATIVE_MAX_TAXIS"]

@@ -4,7 +4,8 @@ Writes the SUMO run's count tables, trip records and per-period KPIs to ``--out`
 period, so a crash keeps the finished ones; see :mod:`.validate`), runs the count model with
 the same policy, demand realisation and initial counts (``--episodes`` times), writes
 ``compare.parquet`` and prints the per-period comparison. ``--sumo-native`` runs SUMO's own
-dispatch instead of a policy (its model counterpart is ``stay``).
+dispatch instead of a policy (its model counterpart is ``stay``, on the service fitted to SUMO's
+dispatch where the scenario's calibration has one, see :mod:`cdec_sumo.calibration`).
 
 Before SUMO starts, the network check of ``cdec-sumo check`` runs; a finding that would
 break the run (a traffic light that never gives a link green, a zone of dead ends, ...) stops
@@ -60,6 +61,12 @@ def run_validate(args) -> int:
     try:
         outcome = run_in_sumo(setup, name, out, native=args.sumo_native, use_traci=args.traci,
                               policy=None if args.sumo_native else policy, observer=observer)
+        if args.sumo_native and scen.calibration is not None:  # the stand-in's own service
+            import dataclasses
+
+            from ..domains.taxi import TaxiDomain
+
+            setup = dataclasses.replace(setup, domain=TaxiDomain(scen, native=True))
         rollout = model_rollout(setup, policy, args.episodes)
         if recording is not None:
             from ..viz.record import ModelRecorder
