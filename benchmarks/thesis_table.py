@@ -30,7 +30,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from cdec_sumo.counts import write_text  # noqa: E402
+from cdec_sumo.outputs import write_text  # noqa: E402
 from cdec_sumo.domains.taxi import TaxiDomain  # noqa: E402
 from cdec_sumo.registry import make_policy  # noqa: E402
 from cdec_sumo.sampler import sample_episodes  # noqa: E402

@@ -14,11 +14,7 @@ SUMO bridge write the same tables.
 
 from __future__ import annotations
 
-import json
-import os
-import tempfile
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Sequence
 
 import numpy as np
@@ -118,46 +114,6 @@ class CountTable:
             cols["next_zone"] = states[idx[4]] if states is not None else idx[4]
         cols["count"] = arr[idx].astype(np.int64)
         return pd.DataFrame(cols)
-
-
-def write_table(df: pd.DataFrame, path: str | os.PathLike) -> Path:
-    """Write a DataFrame atomically as Parquet or CSV (by suffix): a crash never leaves half a file."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
-        if path.suffix == ".parquet":
-            df.to_parquet(tmp, index=False)
-        elif path.suffix == ".csv":
-            df.to_csv(tmp, index=False)
-        else:
-            raise ValueError(f"{path}: unknown table format (use .parquet or .csv)")
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-    return path
-
-
-def write_text(path: str | os.PathLike, text: str) -> Path:
-    """Write a text file atomically (tmp file + ``os.replace``)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as fh:
-            fh.write(text)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-    return path
-
-
-def write_json(path: str | os.PathLike, obj) -> Path:
-    """Write JSON atomically; numpy scalars are written as floats."""
-    return write_text(path, json.dumps(obj, indent=2, default=float))
 
 
 def from_long(df: pd.DataFrame, batch: int, horizon: int, n_states: int, n_actions: int) -> CountTable:

@@ -102,10 +102,14 @@ def write_table(df: pd.DataFrame, path: str | os.PathLike) -> Path:
     raise ValueError(f"{path}: unknown table format (use .parquet or .csv)")
 
 
+def write_text(path: str | os.PathLike, text: str) -> Path:
+    """A text file, atomically."""
+    return atomic_write(path, lambda tmp: Path(tmp).write_text(text))
+
+
 def write_json(path: str | os.PathLike, obj: Any) -> Path:
     """JSON, atomically; numpy scalars are written as floats."""
-    text = json.dumps(obj, indent=2, default=float) + "\n"
-    return atomic_write(path, lambda tmp: Path(tmp).write_text(text))
+    return write_text(path, json.dumps(obj, indent=2, default=float) + "\n")
 
 
 _deferring = False

@@ -2,7 +2,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from cdec_sumo.counts import CountTable, OmegaViolation, from_long, write_table
+from cdec_sumo.counts import CountTable, OmegaViolation, from_long
+from cdec_sumo.outputs import write_table
 from cdec_sumo.domains.taxi import TaxiDomain
 from cdec_sumo.policies import Uniform
 from cdec_sumo.sampler import sample_episodes

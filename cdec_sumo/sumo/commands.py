@@ -39,7 +39,7 @@ def add_validate_args(p: argparse.ArgumentParser) -> None:
 def run_validate(args) -> int:
     from ..registry import make_policy
     from ..scenario import load_scenario
-    from ..counts import write_table
+    from ..outputs import write_table
     from .validate import NATIVE, compare, format_comparison, model_rollout, prepare, run_in_sumo
 
     if args.episodes <= 0:

@@ -32,7 +32,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from ..counts import CountTable, write_json, write_table
+from ..counts import CountTable
+from ..outputs import write_json, write_table
 from ..domains.taxi import TaxiDomain
 from ..sampler import Rollout, sample_episodes
 from .bridge import Bridge, BridgeResult, Observer, finalise
