@@ -37,16 +37,13 @@ def add_validate_args(p: argparse.ArgumentParser) -> None:
 
 
 def run_validate(args) -> int:
-    from ..registry import make_policy
-    from ..scenario import load_scenario
+    from ..cli import load_with_overrides
     from ..outputs import write_table
+    from ..registry import make_policy
     from .validate import NATIVE, compare, format_comparison, model_rollout, prepare, run_in_sumo
 
-    if args.episodes <= 0:
-        raise InputError("--episodes", None, f"must be positive (got {args.episodes})")
-    scen = load_scenario(args.scenario)
+    scen, seed = load_with_overrides(args)  # every table checked, [learning] too (--episodes: cli.FLAGS)
     _preflight(scen, args.scenario)
-    seed = scen.seed if args.seed is None else args.seed
     setup = prepare(scen, seed)
     name = NATIVE if args.sumo_native else args.policy
     # the policy is built (and a checkpoint checked) before SUMO starts
