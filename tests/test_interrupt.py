@@ -128,3 +128,31 @@ def test_an_interrupt_during_a_commit_waits_for_it(tmp_path):
     assert manifest["batches"] == 1 and len(calls) == 2
     assert len(pd.read_parquet(tmp_path / "b.parquet")) == len(pd.read_csv(tmp_path / "a.csv")) == 2
     assert Path(tmp_path / "a.parquet" / "part-00000000.parquet").is_file()
+
+
+def test_validate_interrupted_keeps_the_finished_periods_in_every_file(tmp_path):
+    """Ctrl-C in a SUMO run (the worker and the CLI both get it): exit 130, every table holds
+    the same finished periods, and an earlier run's summary is gone."""
+    out = tmp_path / "val"
+    out.mkdir()
+    (out / "summary.json").write_text(json.dumps({"periods_done": 99}))  # an earlier run's
+    proc = _start("validate", "scenarios/grid3", "--policy", "stay", "--out", str(out))
+
+    def one_period() -> bool:
+        try:
+            return len(pd.read_parquet(out / "kpis.parquet")) >= 1
+        except (OSError, ValueError):
+            return False
+
+    code, err = _interrupt_when(proc, one_period, timeout_s=120)
+    assert code == 130, err
+    assert "Traceback" not in err and "interrupted" in err
+    assert not (out / "summary.json").exists()
+    kpis = pd.read_parquet(out / "kpis.parquet")
+    h = len(kpis)
+    assert h >= 1 and list(kpis["period"]) == list(range(h))
+    sa = pd.read_parquet(out / "counts_sa.parquet")
+    s = pd.read_parquet(out / "counts_s.parquet")
+    assert sorted(sa["period"].unique()) == list(range(h))
+    assert sorted(s["period"].unique()) == list(range(h + 1))  # the state after the last finished period
+    assert sa.groupby("period")["count"].sum().nunique() == 1  # the whole fleet every period

@@ -33,7 +33,7 @@ import numpy as np
 import pandas as pd
 
 from ..counts import CountTable
-from ..outputs import write_json, write_table
+from ..outputs import sigint_deferred, write_json, write_table
 from ..domains.taxi import TaxiDomain
 from ..sampler import Rollout, sample_episodes
 from .bridge import Bridge, BridgeResult, Observer, finalise
@@ -115,6 +115,9 @@ def run_in_sumo(setup: Setup, policy_spec: str | None, out_dir: str | Path, *, n
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    if write:  # an earlier run's summary and comparison must not pass for this run's
+        for stale in ("summary.json", "compare.parquet"):
+            (out / stale).unlink(missing_ok=True)
     dom = setup.domain
     name = NATIVE if native else str(policy_spec)
     if not native and policy is None:
@@ -149,6 +152,11 @@ def run_in_sumo(setup: Setup, policy_spec: str | None, out_dir: str | Path, *, n
 
     if isolate:
         child = run_in_child(work, observer)
+        if child.interrupted:  # Ctrl-C: the finished periods' files, all from one snapshot
+            if write and child.last is not None:
+                with sigint_deferred():
+                    _write_outputs(out, dom, child.last.counts, child.last.kpis, child.last.trips)
+            raise KeyboardInterrupt
         result = child.final
         if child.died:  # SUMO took the worker with it: keep what the worker reported last
             result = child.last
@@ -158,7 +166,8 @@ def run_in_sumo(setup: Setup, policy_spec: str | None, out_dir: str | Path, *, n
         result = work(observer, lambda _snap: None)
     outcome = SumoOutcome(name, result, out, time.perf_counter() - t0)
     if write:
-        _write_outputs(out, dom, result.counts, result.kpis, result.trips)
+        with sigint_deferred():
+            _write_outputs(out, dom, result.counts, result.kpis, result.trips)
         write_json(out / "summary.json", {
             "scenario": setup.scenario.name, "policy": name, "seed": setup.seed, "status": result.status,
             "message": result.message, "periods_done": result.periods_done, "teleports": result.teleports,

@@ -38,6 +38,7 @@ class ChildOutcome:
     last: Any = None  # the last snapshot the work reported
     signal: int | None = None  # the signal that killed the worker
     exitcode: int | None = None
+    interrupted: bool = False  # Ctrl-C: the worker stopped SUMO; ``last`` holds what was finished
 
     @property
     def died(self) -> bool:
@@ -76,7 +77,8 @@ def run_in_child(work: Callable[[Any, Callable[[Any], None]], Any], observer=Non
     """Run ``work(observer, report)`` in a forked worker and return what came back.
 
     ``work`` gets an observer (a proxy of ``observer``, or None) and ``report(snapshot)``, to
-    call after each finished period. Exceptions raised by ``work`` are raised here again.
+    call after each finished period. Exceptions raised by ``work`` are raised here again; a
+    Ctrl-C comes back as ``interrupted`` (the caller saves ``last`` and stops).
     """
     if not can_fork():
         last: list = [None]
@@ -118,7 +120,8 @@ def run_in_child(work: Callable[[Any, Callable[[Any], None]], Any], observer=Non
     if proc.exitcode is not None and proc.exitcode < 0:
         out.signal = -proc.exitcode
     if interrupted or (error is not None and error[0] == "interrupt"):
-        raise KeyboardInterrupt
+        out.interrupted = True
+        return out
     if error is not None:
         kind, exc = error
         if kind == "exception":
