@@ -96,7 +96,7 @@ def calibrated_domains(name: str, scen, args, cache: Path) -> tuple[TaxiDomain, 
     cal.meta.update({"scenario": name, "policies": explore, "fit_seeds": list(args.fit_seeds)})
     path = cache / name / "calibration.toml"
     save_calibration(cal, path)
-    print(f"{name}: calibrated on {len(args.explore) * len(args.fit_seeds)} SUMO runs: kappa "
+    print(f"{name}: calibrated on {len(explore) * len(args.fit_seeds)} SUMO runs ({', '.join(explore)}): kappa "
           f"{cal.kappa.min():.2f}..{cal.kappa.max():.2f}, beta {cal.beta.min():.2f}..{cal.beta.max():.2f} "
           f"({path})", flush=True)
     calibrated = dataclasses.replace(scen, calibration=path)

@@ -209,7 +209,8 @@ def test_a_calibration_file_is_resolved_and_joins_the_fingerprint_only_when_set(
     scen = load_scenario(write_scenario(scenario_toml(extra='[calibration]\nfile = "cal.toml"\n'), "c.toml"))
     assert scen.calibration == tmp_path / "cal.toml" and scen.fingerprint()["calibration"] == "cal.toml"
     for extra, message in (('[calibration]\nfile = "none.parquet"\n', "calibration.file: "),
-                           ('[calibration]\nfile = "cal.csv"\n', "must be a Parquet or TOML file"),
+                           ('[calibration]\nfile = "cal.csv"\n', "must be the .toml file cdec-sumo calibrate writes"),
+                           ('[calibration]\nfile = "cal.toml"\n', "not a cdec-sumo-calibration file"),
                            ('[calibration]\nfiles = "cal.toml"\n', "did you mean 'file'?")):
         path = write_scenario(scenario_toml(extra=extra), "bad.toml")
         assert message in simulate(capsys, path, "--episodes", 1, "--out", tmp_path / "o")

@@ -42,7 +42,7 @@ from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any
 
-from ..errors import InputError, unknown_key
+from ..errors import InputError, did_you_mean
 
 VTYPE_ID = "background"  # the bridge's mark for a background car
 ID_PREFIX = "bg"
@@ -80,7 +80,8 @@ class BackgroundSettings:
         for key, val in table.items():
             name = f"sumo.background.{key}"
             if key not in known:
-                raise unknown_key(source, key, known, "in [sumo.background]")
+                hint = did_you_mean(key, known) or f" (known: {', '.join(known)})"
+                raise InputError(source, name, f"unknown key {key!r}{hint}")
             setattr(out, key, _check(key, val, lambda reason: InputError(source, name, reason)))
         return out
 

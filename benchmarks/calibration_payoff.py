@@ -1,0 +1,147 @@
+"""Does calibration pay? Learners trained on the calibrated count model, against every rule, in SUMO.
+
+For one scenario: calibrate it (``cdec-sumo calibrate``'s runs and fit on ``--fit-seeds``, or
+the calibration ``benchmarks/fidelity.py`` left in ``--cache``), train fAfC, MCAC and CCAC
+``--train-minutes`` CPU minutes each on the calibrated model and on the thesis model (the
+uncalibrated one), then run in SUMO, on each of ``--seeds`` (never used for fitting): stay,
+greedy, plus-one, min-cost-flow, SUMO's own dispatch (fleets of at most 500 taxis) and the six
+learned policies, all on the same passengers and initial fleet.
+
+    python benchmarks/calibration_payoff.py --scenario grid9 [--seeds 2 3 4] [--train-minutes 5]
+                                            [--jobs 2] [--cache benchmarks/_cache/fidelity]
+
+Prints served passengers per seed and policy, means with 95% t-intervals over the seeds, and
+whether the best learned policy trained on the calibrated model beats every non-learned one in
+every seed and the same learner trained on the thesis model. Last line:
+``scenario=<s> cal_wins=<k>/<n> best_cal=<x> best_rule=<y> uncal_same=<z>`` (x: mean served of
+the best calibrated learner; y: of the best non-learned policy; z: the same learner trained on
+the thesis model).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import io
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+from cdec_sumo.calibration import neighbour_shares, save_calibration  # noqa: E402
+from cdec_sumo.domains.taxi import TaxiDomain  # noqa: E402
+from cdec_sumo.registry import make_policy  # noqa: E402
+from cdec_sumo.scenario import load_scenario  # noqa: E402
+from cdec_sumo.sumo.calibrate import DEFAULT_POLICIES, NATIVE_MAX_TAXIS, collect, fit_scenario  # noqa: E402
+from cdec_sumo.sumo.validate import NATIVE  # noqa: E402
+import sumo_validate  # noqa: E402
+from _runs import run_jobs  # noqa: E402
+
+RULES = ("stay", "greedy", "plus-one", "min-cost-flow")
+LEARNERS = ("fafc", "mcac", "ccac")
+
+
+def calibrated_scenario(name: str, scen, args, cache: Path) -> Path:
+    """A copy of the scenario's TOML naming its calibration (fitted here unless cached)."""
+    folder = cache / name
+    cal_path = folder / "calibration.toml"
+    if not cal_path.exists():
+        zones = list(scen.zone_ids)
+        explore = list(DEFAULT_POLICIES) + ([NATIVE] if scen.fleet_size <= NATIVE_MAX_TAXIS else [])
+        rows = collect(scen, explore, list(args.fit_seeds), folder / "calibration-runs", jobs=args.jobs)
+        cal = fit_scenario(rows, scen.horizon, neighbour_shares(scen.neighbors, len(zones)), zones)
+        cal.meta.update({"scenario": name, "policies": explore, "fit_seeds": list(args.fit_seeds)})
+        save_calibration(cal, cal_path)
+    src = Path(scen.source)
+    text = src.read_text()
+    for rel in ("../../networks", "../networks"):
+        text = text.replace(f'"{rel}', f'"{(src.parent / rel).resolve()}')
+    out = folder / f"{name}-calibrated.toml"
+    out.write_text(text + f'\n[calibration]\nfile = "{cal_path.resolve()}"\n')
+    return out
+
+
+def interval(x: list[float]) -> tuple[float, float]:
+    """Mean and the half-width of its 95% t-interval."""
+    from scipy.stats import t
+
+    a = np.asarray(x, float)
+    if len(a) < 2:
+        return float(a.mean()), math.nan
+    return float(a.mean()), float(t.ppf(0.975, len(a) - 1) * a.std(ddof=1) / math.sqrt(len(a)))
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--scenario", default="grid9", help="scenario folder under scenarios/")
+    ap.add_argument("--seeds", type=int, nargs="+", default=[2, 3, 4])
+    ap.add_argument("--fit-seeds", type=int, nargs="+", default=[0, 1])
+    ap.add_argument("--train-minutes", type=float, default=5.0)
+    ap.add_argument("--train-seed", type=int, default=0)
+    ap.add_argument("--episodes", type=int, default=8)
+    ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--cache", default=str(ROOT / "benchmarks" / "_cache" / "fidelity"))
+    args = ap.parse_args(argv)
+    if set(args.seeds) & set(args.fit_seeds):
+        ap.error("--seeds must differ from --fit-seeds")
+    name = args.scenario
+    cache = Path(args.cache)
+    plain = load_scenario(ROOT / "scenarios" / name)
+    cal_toml = calibrated_scenario(name, plain, args, cache)
+    cal = load_scenario(cal_toml)
+    dom_plain, dom_cal = TaxiDomain(plain), TaxiDomain(cal)
+    c = dom_cal.calibration
+    print(f"{name}: {plain.fleet_size} taxis, {plain.horizon} periods; calibration {cal.calibration} "
+          f"(kappa {c.kappa.min():.2f}..{c.kappa.max():.2f}, beta {c.beta.min():.2f}..{c.beta.max():.2f})")
+    policies: dict[str, object] = {r: make_policy(r, plain, dom_plain) for r in RULES}
+    for algo in LEARNERS:
+        for tag, scen, dom in (("", plain, dom_plain), ("-cal", cal, dom_cal)):
+            ckpt = cache / name / f"payoff{tag}-{algo}-{args.train_minutes:g}min-seed{args.train_seed}.pt"
+            have = ckpt.exists()
+            t0 = time.process_time()
+            policies[algo + tag], how = sumo_validate.learned_policy(
+                algo, scen, dom, str(ckpt) if have else None, args.train_minutes, args.train_seed,
+                None if have else ckpt)
+            print(f"{algo + tag}: {how} ({time.process_time() - t0:.0f} CPU s)", flush=True)
+    sumo_validate._policies.update(policies)
+    names = list(policies) + ([NATIVE] if plain.fleet_size <= NATIVE_MAX_TAXIS else [])
+    jobs = [(str(cal_toml), seed, n, args.episodes, False) for seed in args.seeds for n in names]
+    rows = run_jobs(sumo_validate.run_one, jobs, cache / name / "payoff-runs", args.jobs,
+                    lambda r: f"served {r['served']:.0f}, status {r['status']}")
+    served = {n: [next(r["served"] for r in rows if r["policy"] == n and r["seed"] == s) for s in args.seeds]
+              for n in names}
+
+    print()
+    print(f"served passengers in SUMO ({name}, seeds {' '.join(map(str, args.seeds))}):")
+    print(f"{'policy':<16}" + "".join(f"{'seed ' + str(s):>10}" for s in args.seeds) + f"{'mean':>10}{'95% CI':>10}")
+    for n in names:
+        m, h = interval(served[n])
+        label = n if not n.endswith("-cal") else n.replace("-cal", " (calibrated)")
+        print(f"{label:<16}" + "".join(f"{v:>10.0f}" for v in served[n]) + f"{m:>10.1f}{'±' + format(h, '.1f'):>10}")
+    peers = [n for n in names if n in RULES or n == NATIVE]
+    best_rule = max(peers, key=lambda n: np.mean(served[n]))
+    best_cal = max([a + "-cal" for a in LEARNERS], key=lambda n: np.mean(served[n]))
+    same = best_cal.replace("-cal", "")
+    wins = sum(served[best_cal][k] > max(served[p][k] for p in peers) for k in range(len(args.seeds)))
+    over_same = sum(served[best_cal][k] > served[same][k] for k in range(len(args.seeds)))
+    diff = [served[best_cal][k] - served[best_rule][k] for k in range(len(args.seeds))]
+    m, h = interval(diff)
+    print(f"best learned on the calibrated model: {best_cal} ({np.mean(served[best_cal]):.1f}); best non-learned: "
+          f"{best_rule} ({np.mean(served[best_rule]):.1f}); gain {m:+.1f} ± {h:.1f} passengers (95% CI over seeds)")
+    print(f"{best_cal} beats every non-learned policy ({', '.join(peers)}) in {wins}/{len(args.seeds)} seeds, "
+          f"and {same} trained on the thesis model ({np.mean(served[same]):.1f}) in {over_same}/{len(args.seeds)}")
+    print(f"scenario={name} cal_wins={wins}/{len(args.seeds)} best_cal={np.mean(served[best_cal]):.1f} "
+          f"best_rule={np.mean(served[best_rule]):.1f} uncal_same={np.mean(served[same]):.1f}")
+    return 0
+
+
+if __name__ == "__main__":
+    with contextlib.redirect_stdout(io.StringIO()):
+        import libsumo  # noqa: F401  (its import prints a pyarrow version note)
+    sys.exit(main())
