@@ -22,7 +22,9 @@ Every SUMO run is cached (one JSON per run; calibration runs as ``cdec-sumo cali
 them), so an interrupted benchmark resumes. Last line:
 ``served_err_max_before=<a> served_err_max_after=<b> ns_tv_after=<c> rank_tau_after=<d>``
 (a, b: largest |served error| over policies, seeds and scenarios; c: largest mean n_s total
-variation after calibration; d: smallest Kendall's tau after calibration).
+variation after calibration; d: smallest Kendall's tau after calibration). Printed beside
+n_s TV: the same for one episode of the calibrated model against its own mean, the part of TV
+that sampling noise alone makes (a SUMO run is one draw).
 """
 
 from __future__ import annotations
@@ -103,6 +105,22 @@ def calibrated_domains(name: str, scen, args, cache: Path) -> tuple[TaxiDomain, 
     return TaxiDomain(calibrated), TaxiDomain(calibrated, native=True)
 
 
+def tv_floor(name: str, policy: str, seeds: list[int], episodes: int) -> float:
+    """Mean n_s total variation of one episode of the calibrated model against the model's own
+    mean: what sampling noise alone gives (one SUMO run is one draw, the model side a mean)."""
+    from cdec_sumo.sumo.validate import _zone_counts
+
+    scen = load_scenario(ROOT / "scenarios" / name)
+    dom = _domains[(name, "after")]
+    vals = []
+    for seed in seeds:
+        setup = dataclasses.replace(prepare(scen, seed), domain=dom)
+        ro = model_rollout(setup, _policies[(name, policy)], max(episodes, 8))
+        z = _zone_counts(dom, ro.counts.n_s[:, : dom.horizon].astype(float))  # [E, H, Z]
+        vals.append(float((np.abs(z - z.mean(0)).sum(-1) / (2 * dom.fleet_size)).mean()))
+    return float(np.mean(vals))
+
+
 def kendall_tau(a: list[float], b: list[float]) -> float:
     from scipy.stats import kendalltau
 
@@ -176,6 +194,9 @@ def main(argv=None) -> int:
                   f"{m['served_err_before']:>11.1%}{m['served_err_after']:>11.1%}"
                   f"{m['revenue_err_before']:>11.1%}{m['revenue_err_after']:>11.1%}"
                   f"{m['ns_tv_before']:>9.1%}{m['ns_tv_after']:>9.1%}")
+        floor = tv_floor(name, "stay", args.test_seeds, args.episodes)
+        print(f"{name:<12}n_s TV of one model episode against the model's mean (sampling noise alone, stay): "
+              f"{floor:.1%}")
         tb, ta = kendall_tau(model_rank["before"], sumo_rank), kendall_tau(model_rank["after"], sumo_rank)
         taus.append(ta)
         print(f"{name:<12}Kendall's tau of the model's ranking against SUMO's: before {tb:+.2f}, after {ta:+.2f}")
