@@ -29,11 +29,9 @@ from .demand import ZoneMap
 FREE, TO_PICKUP, OCCUPIED, REPOSITIONING = 0, 1, 2, 3
 STATE_NAMES = ("free", "to_pickup", "occupied", "repositioning")
 INVALID_DOUBLE = -1073741824.0  # SUMO's "no value" (libsumo / traci INVALID_DOUBLE_VALUE)
-# Speed modes (TraCI ``setSpeedMode`` bits 0-5: safe speed, max accel, max decel, right of way
-# at junctions, brake for red, disregard right of way inside junctions): SUMO's default, and
-# the same giving way to no foe, approaching or already in the junction (still safe speed and
-# red lights).
-_SPEED_MODE_DEFAULT, _SPEED_MODE_FORCE = 0b011111, 0b110111
+# Speed modes (TraCI ``setSpeedMode`` bits: safe speed, max accel, max decel, right of way at
+# junctions, brake for red): SUMO's default, and the same without giving way to foes.
+_SPEED_MODE_DEFAULT, _SPEED_MODE_FORCE = 0b11111, 0b10111
 _REROUTED, _FORCING = "rerouted", "forcing"
 
 
