@@ -25,7 +25,6 @@ import contextlib
 import io
 import math
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -103,12 +102,8 @@ def main(argv=None) -> int:
     for algo in LEARNERS:
         for tag, scen, dom in (("", plain, dom_plain), ("-cal", cal, dom_cal)):
             ckpt = cache / name / f"payoff{tag}-{algo}-{args.train_minutes:g}min-seed{args.train_seed}.pt"
-            have = ckpt.exists()
-            t0 = time.process_time()
-            policies[algo + tag], how = sumo_validate.learned_policy(
-                algo, scen, dom, str(ckpt) if have else None, args.train_minutes, args.train_seed,
-                None if have else ckpt)
-            print(f"{algo + tag}: {how} ({time.process_time() - t0:.0f} CPU s)", flush=True)
+            policies[algo + tag] = sumo_validate.cached_learner(algo, algo + tag, scen, dom, ckpt, args.train_minutes,
+                                                                args.train_seed)
     sumo_validate._policies.update(policies)
     names = list(policies) + ([NATIVE] if plain.fleet_size <= NATIVE_MAX_TAXIS else [])
     jobs = [(str(cal_toml), seed, n, args.episodes, False) for seed in args.seeds for n in names]

@@ -36,7 +36,6 @@ import io
 import math
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
@@ -52,7 +51,7 @@ from cdec_sumo.scenario import load_scenario  # noqa: E402
 from cdec_sumo.sumo.calibrate import DEFAULT_POLICIES, NATIVE_MAX_TAXIS, collect, fit_scenario  # noqa: E402
 from cdec_sumo.sumo.validate import NATIVE, compare, model_rollout, prepare, run_in_sumo, total_errors  # noqa: E402
 from _runs import run_jobs  # noqa: E402
-from sumo_validate import learned_policy  # noqa: E402
+from sumo_validate import cached_learner  # noqa: E402
 
 SCENARIOS = ("grid4-event", "grid9", "lux")
 RULES = ("stay", "greedy", "plus-one", "min-cost-flow", "oaa")
@@ -154,11 +153,8 @@ def main(argv=None) -> int:
         for policy in dict.fromkeys([STAND_IN.get(p, p) for p in args.policies]):
             if policy in LEARNERS:
                 ckpt = (Path(args.checkpoints) if args.checkpoints else cache / name) / f"{name}-{policy}.pt"
-                have = ckpt.exists()
-                t0 = time.process_time()
-                _policies[(name, policy)], how = learned_policy(policy, scen, before, str(ckpt) if have else None,
-                                                                args.train_minutes, 0, None if have else ckpt)
-                print(f"{name}: {policy} {how} ({time.process_time() - t0:.0f} CPU s)", flush=True)
+                _policies[(name, policy)] = cached_learner(policy, f"{name}: {policy}", scen, before, ckpt,
+                                                           args.train_minutes)
             else:
                 _policies[(name, policy)] = make_policy(policy, scen, before)
         for seed in args.test_seeds:

@@ -38,7 +38,6 @@ import contextlib
 import io
 import math
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -51,7 +50,7 @@ from cdec_sumo.registry import make_policy  # noqa: E402
 from cdec_sumo.scenario import load_scenario  # noqa: E402
 from cdec_sumo.sumo.validate import NATIVE, prepare, run_in_sumo  # noqa: E402
 from _runs import run_jobs  # noqa: E402
-from sumo_validate import learned_policy  # noqa: E402
+from sumo_validate import cached_learner  # noqa: E402
 
 SCENARIOS = ("grid4-event", "grid9", "lux", "drt")
 POLICIES = ("stay", "greedy", "plus-one", "min-cost-flow", "mcac", NATIVE)
@@ -109,11 +108,8 @@ def main(argv=None) -> int:
                 continue
             if policy == LEARNED:
                 ckpt = Path(args.checkpoints) / f"{name}.pt" if args.checkpoints else cache / f"{name}-{LEARNED}.pt"
-                have = ckpt.exists()
-                t0 = time.process_time()
-                _policies[(name, policy)], how = learned_policy(LEARNED, scen, domain, str(ckpt) if have else None,
-                                                                args.train_minutes, 0, None if have else ckpt)
-                print(f"{name}: {LEARNED} {how} ({time.process_time() - t0:.0f} CPU s)", flush=True)
+                _policies[(name, policy)] = cached_learner(LEARNED, f"{name}: {LEARNED}", scen, domain, ckpt,
+                                                           args.train_minutes)
             else:
                 _policies[(name, policy)] = make_policy(policy, scen, domain)
         skip_native = NATIVE in args.policies and scen.fleet_size > args.native_max_taxis

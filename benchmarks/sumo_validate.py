@@ -91,6 +91,16 @@ def learned_policy(algo: str, scenario, domain, checkpoint: str | None, minutes:
     return learner.as_policy(), f"trained {learner.iteration} iterations ({minutes:g} CPU min)"
 
 
+def cached_learner(algo: str, label: str, scenario, domain, ckpt: Path, minutes: float, seed: int = 0):
+    """The policy in ``ckpt``, or ``algo`` trained ``minutes`` CPU minutes and saved there; says which."""
+    have = ckpt.exists()
+    t0 = time.process_time()
+    policy, how = learned_policy(algo, scenario, domain, str(ckpt) if have else None, minutes, seed,
+                                 None if have else ckpt)
+    print(f"{label}: {how} ({time.process_time() - t0:.0f} CPU s)", flush=True)
+    return policy
+
+
 _policies: dict[str, object] = {}  # name -> policy, inherited by forked workers
 
 

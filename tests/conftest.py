@@ -9,6 +9,18 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 
+# A three-zone line a - b - c with a demand table (tests write demand.csv beside it).
+EXPLICIT = textwrap.dedent("""
+    fleet_size = 10
+    horizon = 2
+    [zones]
+    ids = ["a", "b", "c"]
+    xy_km = [[0, 0], [1, 0], [2, 0]]
+    adjacency = { a = ["b"], b = ["c"] }
+    [demand]
+    file = "demand.csv"
+""")
+
 
 def scenario_toml(nx=3, ny=3, fleet=50, horizon=6, period_s=1800, max_busy=0, max_var=1.0,
                   trips=30.0, qos_weight=0.0, seed=0, extra="") -> str:

@@ -17,18 +17,8 @@ import pytest
 
 from cdec_sumo.cli import main
 from cdec_sumo.scenario import load_scenario
-from conftest import ROOT, scenario_toml
+from conftest import EXPLICIT, ROOT, scenario_toml
 
-EXPLICIT = textwrap.dedent("""
-    fleet_size = 10
-    horizon = 2
-    [zones]
-    ids = ["a", "b", "c"]
-    xy_km = [[0, 0], [1, 0], [2, 0]]
-    adjacency = { a = ["b"], b = ["c"] }
-    [demand]
-    file = "demand.csv"
-""")
 DEMAND = "period,origin,destination,count\n0,a,c,4\n1,c,a,2\n"
 
 
