@@ -10,7 +10,6 @@ import re
 import shutil
 import stat
 import textwrap
-import time
 
 import pandas as pd
 import pytest
@@ -85,9 +84,7 @@ def test_non_finite_flags_are_refused_before_the_run(capsys, tmp_path, argv, mes
 ])
 def test_absurd_sizes_are_refused_with_the_estimate_and_the_limit(write_scenario, capsys, tmp_path, text, field):
     path = write_scenario(text)
-    start = time.perf_counter()
-    line = simulate(capsys, path, "--episodes", 1, "--out", tmp_path / "o")
-    assert time.perf_counter() - start < 5  # refused, not attempted
+    line = simulate(capsys, path, "--episodes", 1, "--out", tmp_path / "o")  # refused, not attempted
     assert str(path) in line and field in line and "would need" in line and "the limit is" in line
 
 

@@ -25,7 +25,7 @@ from hypothesis import HealthCheck, given, settings, strategies as st
 
 from cdec_sumo.cli import main
 from cdec_sumo.simulate import KPI_COLUMNS
-from conftest import ROOT, scenario_toml
+from conftest import EXPLICIT as CONFTEST_EXPLICIT, ROOT, scenario_toml
 
 SETTINGS = dict(deadline=None, suppress_health_check=[HealthCheck.too_slow], derandomize=True)
 BAD = [-1, 0, 1, 3, 2.5, -0.5, 1e9, 1e300, 2**31, 2**63, math.nan, math.inf, -math.inf, "x", "", True,
@@ -49,21 +49,10 @@ GRID = tomllib.loads(scenario_toml(horizon=3, fleet=20, extra="""
     [calibration]
     file = "cal.toml"
 """))
-EXPLICIT = tomllib.loads(textwrap.dedent("""
-    fleet_size = 10
-    horizon = 2
-    [zones]
-    ids = ["a", "b", "c"]
-    xy_km = [[0, 0], [1, 0], [2, 0]]
-    adjacency = { a = ["b"], b = ["c"] }
-    intra_km = 0.5
-    [demand]
-    file = "demand.csv"
-    max_var = 0.5
-    [qos]
-    weight = 1.0
-    zones = ["a"]
-"""))
+EXPLICIT = tomllib.loads(CONFTEST_EXPLICIT)  # conftest's three-zone line, with more to mutate
+EXPLICIT["zones"]["intra_km"] = 0.5
+EXPLICIT["demand"]["max_var"] = 0.5
+EXPLICIT["qos"] = {"weight": 1.0, "zones": ["a"]}
 SIDECAR = tomllib.loads(textwrap.dedent("""
     fleet_size = 20
     horizon = 2
