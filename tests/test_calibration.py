@@ -151,14 +151,14 @@ def test_fit_recovers_known_parameters_from_the_models_own_data(tmp_path):
 
 
 def test_calibrate_command_on_a_small_grid(tmp_path, capsys):
-    """Real SUMO runs on grid3: the file, the report, the plot; a scenario that names the file
-    runs the calibrated model; a second call resumes from the saved runs."""
+    """Real SUMO runs on grid3, two at once: the file, the report, the plot; a scenario that
+    names the file runs the calibrated model; a second call resumes from the saved runs."""
     from cdec_sumo.cli import main
     from cdec_sumo.sumo.calibrate import observations
 
     out = tmp_path / "cal"
     args = ["calibrate", "scenarios/grid3", "--out", str(out), "--policies", "stay", "mix0.5",
-            "--fit-seeds", "0", "--test-seeds", "1"]
+            "--fit-seeds", "0", "--test-seeds", "1", "--jobs", "2"]
     assert main(args) == 0
     printed = capsys.readouterr().out
     assert "largest |error|" in printed and "[calibration]" in printed

@@ -137,6 +137,7 @@ def _one(i: int) -> tuple[int, pd.DataFrame, str]:
 def collect(scen, policies: list[str], seeds: list[int], runs_dir: Path, jobs: int = 1) -> pd.DataFrame:
     """Every (policy, seed) run's rows, from ``runs_dir`` where a run is there already."""
     import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor, as_completed
 
     from tqdm import tqdm
 
@@ -169,9 +170,10 @@ def collect(scen, policies: list[str], seeds: list[int], runs_dir: Path, jobs: i
             for i in range(len(todo)):
                 done(*_one(i))
         else:
-            with multiprocessing.get_context("fork").Pool(min(jobs, len(todo))) as pool:
-                for out in pool.imap_unordered(_one, range(len(todo))):
-                    done(*out)
+            # Not multiprocessing.Pool: its workers are daemonic and may not fork SUMO's worker.
+            with ProcessPoolExecutor(min(jobs, len(todo)), mp_context=multiprocessing.get_context("fork")) as pool:
+                for fut in as_completed([pool.submit(_one, i) for i in range(len(todo))]):
+                    done(*fut.result())
     finally:
         bar.close()
         _jobs.clear()
