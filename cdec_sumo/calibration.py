@@ -56,6 +56,11 @@ class Calibration:
     meta: dict = field(default_factory=dict)
     native: "Calibration | None" = None  # the same fitted to runs of SUMO's own dispatch, if any
 
+    @classmethod
+    def thesis(cls, zones: list[str], horizon: int) -> "Calibration":
+        """``kappa = 1``, ``beta = 0``: the thesis model's service (eq. A.1)."""
+        return cls(list(zones), np.ones((horizon, len(zones))), np.zeros(len(zones)))
+
     def kappa_at(self, t) -> np.ndarray:
         """``kappa`` [Z] of period t, [B, Z] of periods t [B] (the mean over periods for ``None``)."""
         if t is None:

@@ -99,7 +99,7 @@ def test_calibrated_episodes_are_in_omega(tmp_path):
     for t in range(domain.horizon):
         P = domain.transition(ro.counts.n_sa[:, t].astype(float), ro.demand[:, t], t)
         np.testing.assert_allclose(P.sum(-1)[:, domain.valid], 1.0, atol=1e-9)
-        served = domain._pickup(ro.counts.n_sa[:, t].astype(float), ro.demand[:, t], t)[5]
+        served = domain._pickup(ro.counts.n_sa[:, t].astype(float), ro.demand[:, t], t)[4]
         assert (served <= domain.zone_demand(ro.demand[:, t]) + 1e-9).all()
 
 

@@ -105,26 +105,23 @@ class TaxiDomain(Domain):
         return np.bincount(code.ravel(), weights=free.ravel(), minlength=B * self.n_zones).reshape(B, -1)
 
     def _pickup(self, n_sa: np.ndarray, d_t: np.ndarray, t: int | None = None):
-        """(dz, nhat, p_pick, q, gain, served): zone demand, arriving taxis, the chance that a
-        taxi in z' gets work (eq. A.1), where it then ends (``q[b, z', z'']``, eq. A.2), the
-        fare it earns on average and the passengers served by zone, all [B, Z] but q."""
+        """(dz, nhat, p_pick, q, served, sv): zone demand, arriving taxis, the chance that a taxi
+        in z' gets work (eq. A.1), where it then ends (``q[b, z', z'']``, eq. A.2), the passengers
+        served by zone (all [B, Z] but q), and the calibrated service (None: the thesis model)."""
         dz = self.zone_demand(d_t).astype(float)
         nhat = self.incoming(n_sa)
-        mf = self.mean_fare(d_t)
         with np.errstate(divide="ignore", invalid="ignore"):
             q = np.where(dz[..., None] > 0, d_t / dz[..., None], 0.0)  # destination split, eq. A.2
             if self.calibration is None:
                 p_pick = np.where(nhat > 0, np.minimum(dz / nhat, 1.0), (dz > 0).astype(float))  # eq. A.1
-                return dz, nhat, p_pick, q, p_pick * mf, np.minimum(dz, nhat)
+                return dz, nhat, p_pick, q, np.minimum(dz, nhat), None
             cal = self.calibration
             sv = service(nhat, dz, cal.kappa_at(t), cal.beta, self._shares)
             trips = np.where(nhat > 0, sv.served_by / nhat, 0.0)  # trips per taxi of each zone
-            p_pick = np.minimum(trips, 1.0)
             # A taxi with work ends where one of its trips (own zone's or a neighbour's) ends.
             dest = sv.own[..., None] * q + np.einsum("bnz,bzk->bnk", sv.used, q)
             q_mix = np.where(sv.served_by[..., None] > 0, dest / sv.served_by[..., None], 0.0)
-            gain = np.where(nhat > 0, (sv.own * mf + np.einsum("bnz,bz->bn", sv.used, mf)) / nhat, 0.0)
-        return dz, nhat, p_pick, q_mix, gain, sv.served
+        return dz, nhat, np.minimum(trips, 1.0), q_mix, sv.served, sv
 
     def mean_fare(self, d_t: np.ndarray) -> np.ndarray:
         """Mean fare of a trip starting in each zone, ``sum_z'' d[z,z'']/d[z] pbar[z,z'']``: [B, Z]."""
@@ -195,7 +192,14 @@ class TaxiDomain(Domain):
 
     def local_reward(self, n_sa: np.ndarray, d_t: np.ndarray, t: int) -> np.ndarray:
         """eq. A.4: ``-cost[z, z'] + min(d[z']/nhat[z'], 1) * mean fare of z'`` per free (z, slot)."""
-        gain = self._pickup(n_sa, d_t, t)[4][:, self.slot_zone]
+        _, nhat, p_pick, _, _, sv = self._pickup(n_sa, d_t, t)
+        mf = self.mean_fare(d_t)
+        if sv is None:
+            gain = p_pick * mf
+        else:  # the fares of its own zone's trips and of the neighbours' it serves, per taxi
+            with np.errstate(divide="ignore", invalid="ignore"):
+                gain = np.where(nhat > 0, (sv.own * mf + np.einsum("bnz,bz->bn", sv.used, mf)) / nhat, 0.0)
+        gain = gain[:, self.slot_zone]
         return np.where(self._free_valid, gain, 0.0) - self.slot_cost
 
     def global_reward(self, n_sa: np.ndarray, d_t: np.ndarray, t: int) -> np.ndarray:
@@ -211,7 +215,7 @@ class TaxiDomain(Domain):
     def period_kpis(self, n_sa: np.ndarray, d_t: np.ndarray, t: int | None = None) -> dict[str, np.ndarray]:
         """Per-period fleet KPIs of period t, each [B]: requests, served, unserved, revenue, move
         cost, QoS (t matters only to a calibrated model; None: its mean over periods)."""
-        dz, _, _, _, _, served_z = self._pickup(n_sa, d_t, t)  # the expected pickups
+        dz, _, _, _, served_z, _ = self._pickup(n_sa, d_t, t)  # the expected pickups
         revenue = (served_z * self.mean_fare(d_t)).sum(-1)
         move_cost = (n_sa * self.slot_cost).sum((1, 2))
         qos = -self.global_reward(n_sa, d_t, 0)
@@ -229,6 +233,6 @@ class TaxiDomain(Domain):
     def zone_series(self, n_s: np.ndarray, n_sa: np.ndarray, d_t: np.ndarray,
                     t: int | None = None) -> dict[str, np.ndarray]:
         """Per-zone series of period t, each [B, Z]: free taxis, demand, served, unserved."""
-        dz, _, _, _, _, served = self._pickup(n_sa, d_t, t)
+        dz, _, _, _, served, _ = self._pickup(n_sa, d_t, t)
         return {"free": n_s[:, : self.n_zones].astype(float), "demand": dz.astype(float),
                 "served": served, "unserved": dz - served}

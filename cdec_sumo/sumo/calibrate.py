@@ -200,7 +200,7 @@ def fit_report(cal, test: pd.DataFrame, zones: list[str], W: np.ndarray) -> tupl
     """Served passengers per test run: SUMO, the thesis model and the calibrated one."""
     from ..calibration import Calibration, predict
 
-    thesis = Calibration(zones, np.ones_like(cal.kappa), np.zeros_like(cal.beta))
+    thesis = Calibration.thesis(zones, len(cal.kappa))
     lines = [f"{'policy':>14} {'seed':>4} {'served':>8} {'thesis':>8} {'err':>7} {'calibrated':>10} {'err':>7}"]
     worst = {"thesis": 0.0, "calibrated": 0.0}
     from .validate import NATIVE
@@ -234,7 +234,7 @@ def fit_plot(cal, test: pd.DataFrame, zones: list[str], W: np.ndarray, path: Pat
         return
     obs = observations(test, zones)
     seen = (obs.own + obs.cross).ravel()
-    thesis = Calibration(zones, np.ones_like(cal.kappa), np.zeros_like(cal.beta))
+    thesis = Calibration.thesis(zones, len(cal.kappa))
     fig, ax = plt.subplots(figsize=(5.5, 5.5))
     top = max(1.0, float(seen.max()) * 1.05)
     ax.plot([0, top], [0, top], color="0.6", lw=1)
