@@ -223,8 +223,9 @@ class Fleet:
         - At a give-way line for ``2 * wait_s`` with no gap in the stream it must cross or join
           (SUMO: "waited too long (yield)", seen on Luxembourg's arterials with background
           traffic; at a light only while its turn shows a yielding green ``g``, never at red):
-          rerouted around that turn, once; where no other way exists (its next stop lies just
-          behind the turn, e.g. a pickup across a U-turn) or it is still stuck on the new way, it
+          rerouted around the edge behind that turn, once, or where its next stop lies on that edge
+          round the block to reach it from another side (:meth:`_detour`); where no other way
+          exists (a pickup across a U-turn) or it is still stuck on the new way, it
           forces its way in: it stops giving way (``setSpeedMode``, right of way ignored) until
           it has moved, then obeys the rules again. The prioritised cars brake for it, as they
           would in a city.
@@ -255,7 +256,7 @@ class Fleet:
                 # check flags programs that never do). After ``2 * wait_s``: another way, or force.
                 if waited >= 2 * wait_s and not any(d < 10.0 and state not in "gs" for _, _, d, state
                                                     in veh.getNextTLS(v)):  # not at a red, nor a free green
-                    if v not in self._helped and self._avoid(v, nxt):
+                    if v not in self._helped and (self._avoid(v, nxt) or self._detour(v, lane)):
                         self._helped[v] = _REROUTED
                     else:  # no other way, or still stuck on the new one
                         veh.setSpeedMode(v, _SPEED_MODE_FORCE)
@@ -300,6 +301,36 @@ class Fleet:
             self.stats.routing_s += time.perf_counter() - t0
         route = veh.getRoute(v)
         return k + 1 < len(route) and route[k + 1] != edge
+
+    def _detour(self, v: str, lane: str) -> bool:
+        """Route vehicle ``v`` around the turn it waits at, not around the edge behind it: out by
+        another link of its lane, then back to that edge by a way that does not come through
+        this turn again (a driver who cannot turn left into a pickup's street goes straight on
+        and comes round the block). For a next edge that cannot be avoided (a stop lies on it);
+        True if a detour was set."""
+        veh, sim = self.api.vehicle, self.api.simulation
+        route, k = veh.getRoute(v), veh.getRouteIndex(v)
+        here, nxt = route[k], route[k + 1]
+        vtype = veh.getTypeID(v)
+        t0 = time.perf_counter()
+        best: tuple[float, list[str]] | None = None
+        try:
+            for link in self.api.lane.getLinks(lane):
+                out = link[0].rsplit("_", 1)[0]
+                if out == nxt:
+                    continue
+                way = sim.findRoute(out, nxt, vType=vtype)
+                edges = list(way.edges)
+                if edges and here not in edges and (best is None or way.travelTime < best[0]):
+                    best = (way.travelTime, edges)
+            if best is None:
+                return False
+            veh.setRoute(v, [here, *best[1], *route[k + 2:]])
+        except Exception:  # SUMO refused the route (a stop it cannot keep): no detour
+            return False
+        finally:
+            self.stats.routing_s += time.perf_counter() - t0
+        return True
 
     def dispatch(self, now_s: float) -> int:
         """Assign waiting passengers to free taxis of their zone, oldest request first, nearest taxi.
