@@ -8,7 +8,7 @@ greedy, plus-one, min-cost-flow, SUMO's own dispatch (fleets of at most 500 taxi
 learned policies, all on the same passengers and initial fleet.
 
     python benchmarks/calibration_payoff.py --scenario grid9 [--seeds 2 3 4] [--train-minutes 5]
-                                            [--jobs 2] [--cache benchmarks/_cache/fidelity]
+                                            [--workers 2] [--cache benchmarks/_cache/fidelity]
 
 Prints served passengers per seed and policy, means with 95% t-intervals over the seeds, and
 whether the best learned policy trained on the calibrated model beats every non-learned one in
@@ -35,12 +35,11 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 
 from cdec_sumo.calibration import neighbour_shares, save_calibration  # noqa: E402
 from cdec_sumo.domains.taxi import TaxiDomain  # noqa: E402
-from cdec_sumo.registry import make_policy  # noqa: E402
 from cdec_sumo.scenario import load_scenario  # noqa: E402
 from cdec_sumo.sumo.calibrate import DEFAULT_POLICIES, NATIVE_MAX_TAXIS, collect, fit_scenario  # noqa: E402
 from cdec_sumo.sumo.validate import NATIVE  # noqa: E402
 import sumo_validate  # noqa: E402
-from _runs import run_jobs  # noqa: E402
+from cdec_sumo.parallel import add_parallel_args, run_jobs  # noqa: E402
 
 RULES = ("stay", "greedy", "plus-one", "min-cost-flow")
 LEARNERS = ("fafc", "mcac", "ccac")
@@ -53,7 +52,8 @@ def calibrated_scenario(name: str, scen, args, cache: Path) -> Path:
     if not cal_path.exists():
         zones = list(scen.zone_ids)
         explore = list(DEFAULT_POLICIES) + ([NATIVE] if scen.fleet_size <= NATIVE_MAX_TAXIS else [])
-        rows = collect(scen, explore, list(args.fit_seeds), folder / "calibration-runs", jobs=args.jobs)
+        rows = collect(scen, explore, list(args.fit_seeds), folder / "calibration-runs", workers=args.workers,
+                       address=args.address)
         cal = fit_scenario(rows, scen.horizon, neighbour_shares(scen.neighbors, len(zones)), zones)
         cal.meta.update({"scenario": name, "policies": explore, "fit_seeds": list(args.fit_seeds)})
         save_calibration(cal, cal_path)
@@ -84,7 +84,7 @@ def main(argv=None) -> int:
     ap.add_argument("--train-minutes", type=float, default=5.0)
     ap.add_argument("--train-seed", type=int, default=0)
     ap.add_argument("--episodes", type=int, default=8)
-    ap.add_argument("--jobs", type=int, default=2)
+    add_parallel_args(ap, default=2)
     ap.add_argument("--cache", default=str(ROOT / "benchmarks" / "_cache" / "fidelity"))
     args = ap.parse_args(argv)
     if set(args.seeds) & set(args.fit_seeds):
@@ -98,17 +98,19 @@ def main(argv=None) -> int:
     c = dom_cal.calibration
     print(f"{name}: {plain.fleet_size} taxis, {plain.horizon} periods; calibration {cal.calibration} "
           f"(kappa {c.kappa.min():.2f}..{c.kappa.max():.2f}, beta {c.beta.min():.2f}..{c.beta.max():.2f})")
-    policies: dict[str, object] = {r: make_policy(r, plain, dom_plain) for r in RULES}
+    specs: dict[str, str] = {r: r for r in RULES}  # what make_policy reads in the job: a name or a checkpoint
     for algo in LEARNERS:
         for tag, scen, dom in (("", plain, dom_plain), ("-cal", cal, dom_cal)):
             ckpt = cache / name / f"payoff{tag}-{algo}-{args.train_minutes:g}min-seed{args.train_seed}.pt"
-            policies[algo + tag] = sumo_validate.cached_learner(algo, algo + tag, scen, dom, ckpt, args.train_minutes,
-                                                                args.train_seed)
-    sumo_validate._policies.update(policies)
-    names = list(policies) + ([NATIVE] if plain.fleet_size <= NATIVE_MAX_TAXIS else [])
-    jobs = [(str(cal_toml), seed, n, args.episodes, False) for seed in args.seeds for n in names]
-    rows = run_jobs(sumo_validate.run_one, jobs, cache / name / "payoff-runs", args.jobs,
-                    lambda r: f"served {r['served']:.0f}, status {r['status']}")
+            sumo_validate.cached_learner(algo, algo + tag, scen, dom, ckpt, args.train_minutes, args.train_seed)
+            specs[algo + tag] = str(ckpt)
+    names = list(specs) + ([NATIVE] if plain.fleet_size <= NATIVE_MAX_TAXIS else [])
+    plain_path = str(ROOT / "scenarios" / name)  # the scenario the thesis-model learners were trained for
+    jobs = [(str(cal_toml), seed, n, specs.get(n, n), args.episodes, False, plain_path if n in LEARNERS else None)
+            for seed in args.seeds for n in names]
+    rows = run_jobs(sumo_validate.run_one, jobs, cache / name / "payoff-runs", workers=args.workers,
+                    address=args.address, describe=lambda r: f"served {r['served']:.0f}, status {r['status']}",
+                    name=sumo_validate.run_name)
     served = {n: [next(r["served"] for r in rows if r["policy"] == n and r["seed"] == s) for s in args.seeds]
               for n in names}
 

@@ -16,7 +16,7 @@ has at most ``--native-max-taxis``; the model's stand-in for it is ``stay``, no 
 on the service fitted to SUMO's own dispatch runs of the fit seeds).
 
     python benchmarks/fidelity.py [--scenarios grid4-event grid9 lux] [--fit-seeds 0 1]
-                                  [--test-seeds 2 3] [--jobs 2] [--cache benchmarks/_cache/fidelity]
+                                  [--test-seeds 2 3] [--workers 2] [--cache benchmarks/_cache/fidelity]
 
 Every SUMO run is cached (one JSON per run; calibration runs as ``cdec-sumo calibrate`` keeps
 them), so an interrupted benchmark resumes. Last line:
@@ -45,12 +45,12 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
 from cdec_sumo.calibration import neighbour_shares, save_calibration  # noqa: E402
+from cdec_sumo.parallel import add_parallel_args, job_name, run_jobs  # noqa: E402
 from cdec_sumo.domains.taxi import TaxiDomain  # noqa: E402
 from cdec_sumo.registry import make_policy  # noqa: E402
 from cdec_sumo.scenario import load_scenario  # noqa: E402
 from cdec_sumo.sumo.calibrate import DEFAULT_POLICIES, NATIVE_MAX_TAXIS, collect, fit_scenario  # noqa: E402
 from cdec_sumo.sumo.validate import NATIVE, compare, model_rollout, prepare, run_in_sumo, total_errors  # noqa: E402
-from _runs import run_jobs  # noqa: E402
 from sumo_validate import cached_learner  # noqa: E402
 
 SCENARIOS = ("grid4-event", "grid9", "lux")
@@ -58,25 +58,23 @@ RULES = ("stay", "greedy", "plus-one", "min-cost-flow", "oaa")
 LEARNERS = ("fafc", "mcac", "ccac")
 STAND_IN = {NATIVE: "stay"}  # what the count model runs for SUMO's own dispatch
 
-_policies: dict[tuple[str, str], object] = {}  # (scenario, policy) -> policy, inherited by forked workers
-_domains: dict[tuple[str, str], TaxiDomain] = {}  # (scenario, "before" | "after") -> the model
-
-
-def one_run(scenario: str, policy: str, seed: int, episodes: int) -> dict:
-    """One SUMO run and the model's two predictions of it (works in a forked worker)."""
+def one_run(scenario: str, policy: str, seed: int, episodes: int, spec: str, calibration: str) -> dict:
+    """One SUMO run of ``policy`` (``spec``: what make_policy reads for the model's side, a name
+    or a checkpoint) and the model's two predictions of it, thesis and ``calibration``."""
     scen = load_scenario(ROOT / "scenarios" / scenario)
     setup = prepare(scen, seed)
     native = policy == NATIVE
-    model_policy = _policies[(scenario, STAND_IN.get(policy, policy))]
+    calibrated = dataclasses.replace(scen, calibration=Path(calibration))
+    models = {"before": setup.domain, "after": TaxiDomain(calibrated, native=native)}
+    model_policy = make_policy(spec, scen, setup.domain)
     with tempfile.TemporaryDirectory() as tmp:
         outcome = run_in_sumo(setup, policy, Path(tmp), native=native, policy=None if native else model_policy,
                               write=False)
     tot = outcome.totals()
     row = dict(scenario=scenario, policy=policy, seed=seed, status=outcome.result.status,
                served=tot["served"], revenue=tot["revenue"], requests=tot["requests"])
-    for side in ("before", "after"):
-        key = (scenario, side + ("-native" if native and side == "after" else ""))
-        s = dataclasses.replace(setup, domain=_domains[key])
+    for side, model in models.items():
+        s = dataclasses.replace(setup, domain=model)
         ro = model_rollout(s, model_policy, episodes)
         err = total_errors(compare(s, outcome, ro))
         row[f"served_err_{side}"] = err["served_err"]
@@ -85,13 +83,14 @@ def one_run(scenario: str, policy: str, seed: int, episodes: int) -> dict:
     return row
 
 
-def calibrated_domains(name: str, scen, args, cache: Path) -> tuple[TaxiDomain, TaxiDomain]:
-    """The scenario's model calibrated on the fit seeds (runs cached as calibrate keeps them),
-    and its stand-in for SUMO's own dispatch (calibrated on native runs where the fleet allows)."""
+def calibrate(name: str, scen, args, cache: Path) -> Path:
+    """The scenario's calibration file, fitted on the fit seeds (runs cached as calibrate keeps
+    them), with a ``[native]`` part fitted on SUMO's own dispatch where the fleet allows."""
     zones = list(scen.zone_ids)
     explore = list(args.explore) + ([NATIVE] if scen.fleet_size <= min(args.native_max_taxis, NATIVE_MAX_TAXIS)
                                     and NATIVE in args.policies else [])
-    rows = collect(scen, explore, list(args.fit_seeds), cache / name / "calibration-runs", jobs=args.jobs)
+    rows = collect(scen, explore, list(args.fit_seeds), cache / name / "calibration-runs", workers=args.workers,
+                   address=args.address)
     W = neighbour_shares(scen.neighbors, len(zones))
     cal = fit_scenario(rows, scen.horizon, W, zones)
     cal.meta.update({"scenario": name, "policies": explore, "fit_seeds": list(args.fit_seeds)})
@@ -100,21 +99,21 @@ def calibrated_domains(name: str, scen, args, cache: Path) -> tuple[TaxiDomain, 
     print(f"{name}: calibrated on {len(explore) * len(args.fit_seeds)} SUMO runs ({', '.join(explore)}): kappa "
           f"{cal.kappa.min():.2f}..{cal.kappa.max():.2f}, beta {cal.beta.min():.2f}..{cal.beta.max():.2f} "
           f"({path})", flush=True)
-    calibrated = dataclasses.replace(scen, calibration=path)
-    return TaxiDomain(calibrated), TaxiDomain(calibrated, native=True)
+    return path
 
 
-def tv_floor(name: str, policy: str, seeds: list[int], episodes: int) -> float:
+def tv_floor(name: str, calibration: Path, seeds: list[int], episodes: int) -> float:
     """Mean n_s total variation of one episode of the calibrated model against the model's own
-    mean: what sampling noise alone gives (one SUMO run is one draw, the model side a mean)."""
+    mean, under stay: what sampling noise alone gives (one SUMO run is one draw, the model side
+    a mean)."""
     from cdec_sumo.sumo.validate import _zone_counts
 
     scen = load_scenario(ROOT / "scenarios" / name)
-    dom = _domains[(name, "after")]
+    dom = TaxiDomain(dataclasses.replace(scen, calibration=calibration))
     vals = []
     for seed in seeds:
         setup = dataclasses.replace(prepare(scen, seed), domain=dom)
-        ro = model_rollout(setup, _policies[(name, policy)], max(episodes, 8))
+        ro = model_rollout(setup, make_policy("stay", scen, dom), max(episodes, 8))
         z = _zone_counts(dom, ro.counts.n_s[:, : dom.horizon].astype(float))  # [E, H, Z]
         vals.append(float((np.abs(z - z.mean(0)).sum(-1) / (2 * dom.fleet_size)).mean()))
     return float(np.mean(vals))
@@ -137,37 +136,38 @@ def main(argv=None) -> int:
     ap.add_argument("--train-minutes", type=float, default=2.0, help="CPU minutes per learner and scenario")
     ap.add_argument("--checkpoints", default=None, help="folder of <scenario>-<algo>.pt checkpoints to use")
     ap.add_argument("--native-max-taxis", type=int, default=500)
-    ap.add_argument("--jobs", type=int, default=2)
+    add_parallel_args(ap, default=2)
     ap.add_argument("--cache", default=str(ROOT / "benchmarks" / "_cache" / "fidelity"),
                     help="SUMO runs, calibrations and checkpoints; delete it after changing the code")
     args = ap.parse_args(argv)
     if set(args.fit_seeds) & set(args.test_seeds):
         ap.error("--test-seeds must differ from --fit-seeds")
     cache = Path(args.cache)
-    todo = []
+    todo, calibrations = [], {}
     for name in args.scenarios:
         scen = load_scenario(ROOT / "scenarios" / name)
         before = TaxiDomain(scen)
-        _domains[(name, "before")] = before
-        _domains[(name, "after")], _domains[(name, "after-native")] = calibrated_domains(name, scen, args, cache)
-        for policy in dict.fromkeys([STAND_IN.get(p, p) for p in args.policies]):
-            if policy in LEARNERS:
-                ckpt = (Path(args.checkpoints) if args.checkpoints else cache / name) / f"{name}-{policy}.pt"
-                _policies[(name, policy)] = cached_learner(policy, f"{name}: {policy}", scen, before, ckpt,
-                                                           args.train_minutes)
-            else:
-                _policies[(name, policy)] = make_policy(policy, scen, before)
+        calibrations[name] = calibrate(name, scen, args, cache)
+        specs = {}  # policy -> what make_policy reads for the model's side
+        for policy in args.policies:
+            model_side = STAND_IN.get(policy, policy)
+            specs[policy] = model_side
+            if model_side in LEARNERS:
+                ckpt = (Path(args.checkpoints) if args.checkpoints else cache / name) / f"{name}-{model_side}.pt"
+                cached_learner(model_side, f"{name}: {model_side}", scen, before, ckpt, args.train_minutes)
+                specs[policy] = str(ckpt)
         for seed in args.test_seeds:
             for policy in args.policies:
                 if policy == NATIVE and scen.fleet_size > args.native_max_taxis:
                     continue
-                todo.append((name, policy, seed, args.episodes))
+                todo.append((name, policy, seed, args.episodes, specs[policy], str(calibrations[name])))
 
     def describe(r: dict) -> str:
         return (f"served {r['served']:.0f}, model error {r['served_err_before']:+.1%} -> "
                 f"{r['served_err_after']:+.1%}, n_s TV {r['ns_tv_before']:.1%} -> {r['ns_tv_after']:.1%}")
 
-    rows = run_jobs(one_run, todo, cache / "runs", args.jobs, describe)
+    rows = run_jobs(one_run, todo, cache / "runs", workers=args.workers, address=args.address, describe=describe,
+                    name=lambda job: job_name(job[:4]))
 
     print()
     print(f"{'scenario':<12}{'policy':<15}{'served':>8}{'|served err|':>22}{'|revenue err|':>22}{'n_s TV':>18}")
@@ -190,7 +190,7 @@ def main(argv=None) -> int:
                   f"{m['served_err_before']:>11.1%}{m['served_err_after']:>11.1%}"
                   f"{m['revenue_err_before']:>11.1%}{m['revenue_err_after']:>11.1%}"
                   f"{m['ns_tv_before']:>9.1%}{m['ns_tv_after']:>9.1%}")
-        floor = tv_floor(name, "stay", args.test_seeds, args.episodes)
+        floor = tv_floor(name, calibrations[name], args.test_seeds, args.episodes)
         print(f"{name:<12}n_s TV of one model episode against the model's mean (sampling noise alone, stay): "
               f"{floor:.1%}")
         tb, ta = kendall_tau(model_rank["before"], sumo_rank), kendall_tau(model_rank["after"], sumo_rank)

@@ -9,7 +9,8 @@ dispatch (``sumo-native``, the scenario's ``native_dispatch``; only where the fl
 passenger and with 1000 taxis run slower than real time). Every run goes through
 ``run_in_sumo`` as ``validate`` does (SUMO in a worker process), so a SUMO crash shows up as
 exit 3, not as a dead benchmark. Each finished run is kept in ``--cache`` (one JSON per run),
-so an interrupted soak resumes; ``--jobs N`` runs N at once (each SUMO in its own process).
+so an interrupted soak resumes; ``--workers N`` runs N at once on Ray (each SUMO in its own
+process; ``--address`` for a Ray cluster).
 
 Per run: exit code (0 ok, 1 teleports, 3 crashed, 4 gridlock), teleports, vehicles helped out
 of a place where SUMO would teleport them (``unstuck``, see ``Fleet.unstick``), collisions
@@ -25,7 +26,7 @@ for a dispatched or repositioned taxi are simulation work every dispatcher pays,
 included. The raw ratio against the steps alone is printed beside it.
 
     python benchmarks/sumo_soak.py [--scenarios grid4-event grid9 lux drt] [--seeds 0 1 2 3 4]
-                                   [--policies ...] [--train-minutes 2] [--jobs 2] [--cache DIR]
+                                   [--policies ...] [--train-minutes 2] [--workers 2] [--cache DIR]
 
 Last line: ``runs=<n> crashes=<c> teleport_runs=<t> lux_rtf=<r> lux_bridge_overhead=<y>``
 (r: median real-time factor of lux's bridged runs; y: their mean overhead).
@@ -46,21 +47,19 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
+from cdec_sumo.parallel import add_parallel_args, run_jobs  # noqa: E402
 from cdec_sumo.registry import make_policy  # noqa: E402
 from cdec_sumo.scenario import load_scenario  # noqa: E402
 from cdec_sumo.sumo.validate import NATIVE, prepare, run_in_sumo  # noqa: E402
-from _runs import run_jobs  # noqa: E402
 from sumo_validate import cached_learner  # noqa: E402
 
 SCENARIOS = ("grid4-event", "grid9", "lux", "drt")
 POLICIES = ("stay", "greedy", "plus-one", "min-cost-flow", "mcac", NATIVE)
 LEARNED = "mcac"
 
-_policies: dict[tuple[str, str], object] = {}  # (scenario, policy) -> policy, inherited by forked workers
 
-
-def one_run(scenario: str, policy: str, seed: int) -> dict:
-    """One SUMO run; a row of what it did (works in a forked worker)."""
+def one_run(scenario: str, policy: str, seed: int, spec: str) -> dict:
+    """One SUMO run of ``policy`` (``spec``: its name or checkpoint); a row of what it did."""
     import tempfile
 
     scen = load_scenario(ROOT / "scenarios" / scenario)
@@ -68,7 +67,7 @@ def one_run(scenario: str, policy: str, seed: int) -> dict:
     native = policy == NATIVE
     with tempfile.TemporaryDirectory() as out_dir:
         outcome = run_in_sumo(setup, policy, Path(out_dir), native=native,
-                              policy=None if native else _policies[(scenario, policy)], write=False)
+                              policy=None if native else make_policy(spec, scen, setup.domain), write=False)
     res = outcome.result
     tot = outcome.totals()
     inside = res.wall_sumo_s + res.wall_routing_s
@@ -89,7 +88,7 @@ def main(argv=None) -> int:
     ap.add_argument("--policies", nargs="+", default=list(POLICIES))
     ap.add_argument("--train-minutes", type=float, default=2.0, help="CPU minutes of MCAC training per scenario")
     ap.add_argument("--checkpoints", default=None, help="folder of <scenario>.pt learned checkpoints to use")
-    ap.add_argument("--jobs", type=int, default=2, help="runs at once (default 2)")
+    add_parallel_args(ap, default=2)
     ap.add_argument("--native-max-taxis", type=int, default=500,
                     help="run sumo-native only on scenarios with at most this many taxis (default 500: "
                          "SUMO's dispatchers compare every taxi with every waiting passenger)")
@@ -103,15 +102,11 @@ def main(argv=None) -> int:
     for name in args.scenarios:
         scen = load_scenario(ROOT / "scenarios" / name)
         domain = prepare(scen, args.seeds[0]).domain
-        for policy in args.policies:
-            if policy == NATIVE:
-                continue
-            if policy == LEARNED:
-                ckpt = Path(args.checkpoints) / f"{name}.pt" if args.checkpoints else cache / f"{name}-{LEARNED}.pt"
-                _policies[(name, policy)] = cached_learner(LEARNED, f"{name}: {LEARNED}", scen, domain, ckpt,
-                                                           args.train_minutes)
-            else:
-                _policies[(name, policy)] = make_policy(policy, scen, domain)
+        spec = {p: p for p in args.policies}
+        if LEARNED in args.policies:
+            ckpt = Path(args.checkpoints) / f"{name}.pt" if args.checkpoints else cache / f"{name}-{LEARNED}.pt"
+            cached_learner(LEARNED, f"{name}: {LEARNED}", scen, domain, ckpt, args.train_minutes)
+            spec[LEARNED] = str(ckpt)
         skip_native = NATIVE in args.policies and scen.fleet_size > args.native_max_taxis
         if skip_native:
             print(f"{name}: {NATIVE} skipped: SUMO's own dispatch runs slower than real time with "
@@ -119,13 +114,14 @@ def main(argv=None) -> int:
         for seed in args.seeds:
             for policy in args.policies:
                 if not (policy == NATIVE and skip_native):
-                    todo.append((name, policy, seed))
+                    todo.append((name, policy, seed, spec[policy]))
 
     def describe(row: dict) -> str:
         return (f"exit {row['exit_code']}, teleports {row['teleports']}, RTF {row['rtf']:.0f}, "
                 f"overhead {row['overhead']:.3f}{' ' + row['message'] if row['message'] else ''}")
 
-    rows = run_jobs(one_run, todo, cache, args.jobs, describe)
+    rows = run_jobs(one_run, todo, cache, workers=args.workers, address=args.address, describe=describe,
+                    name=lambda job: "-".join(map(str, job[:3])))
 
     print()
     print(f"{'scenario':<12}{'policy':<15}{'runs':>5}{'crash':>6}{'exit codes':>12}{'telep.':>7}{'unstuck':>8}{'collis.':>8}"

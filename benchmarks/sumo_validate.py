@@ -23,12 +23,16 @@ fleet, passengers and outputs); also shown: the bridged run's wall time over the
 spent in its own simulation steps and in routing the taxis it was told to serve or move (the
 Python share; ``benchmarks/sumo_soak.py`` reports it for every run).
 
-``--jobs N`` runs N SUMO runs at once; ``--cache DIR`` keeps every finished run, so that an
-interrupted benchmark resumes (delete it after changing the code or the scenario).
+``--workers N`` runs N SUMO runs at once on Ray (a local Ray, or the cluster at ``--address``);
+``--cache DIR`` keeps every finished run, so that an interrupted benchmark resumes (delete it
+after changing the code or the scenario). ``--compare-serial`` runs the jobs twice, serially in
+this process and on ``--workers`` (at least 2) Ray workers, and ends with
+``parallel_speedup=<serial wall / Ray wall> same_results=<yes|no>`` (all but the timings equal).
 
     python benchmarks/sumo_validate.py [--scenario scenarios/grid4-event] [--seeds 0 1 2] [--train-minutes 3]
                                        [--train-seed 0] [--learned fafc mcac ccac] [--checkpoints DIR]
-                                       [--episodes 16] [--no-oaa] [--traci] [--jobs N] [--cache DIR]
+                                       [--episodes 16] [--no-oaa] [--traci] [--workers N] [--address A]
+                                       [--cache DIR] [--compare-serial]
 
 Last line: ``served_gain_vs_sumo_native=<x> bridge_overhead=<y> abs_vs_sumo_served_err=<z>``:
 x = mean served by the best learned policy / mean served by sumo-native (nan without learned policies),
@@ -51,12 +55,11 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from cdec_sumo.domains.taxi import TaxiDomain  # noqa: E402
+from cdec_sumo.parallel import add_parallel_args, job_name, run_jobs  # noqa: E402
 from cdec_sumo.registry import make_policy  # noqa: E402
 from cdec_sumo.scenario import load_scenario  # noqa: E402
 from cdec_sumo.sumo.validate import NATIVE, compare, model_rollout, prepare, run_in_sumo, total_errors  # noqa: E402
-
-sys.path.insert(0, str(ROOT / "benchmarks"))
-from _runs import run_jobs  # noqa: E402
 
 HEURISTIC = ("stay", "greedy", "plus-one", "min-cost-flow")
 LEARNED = ("fafc", "mcac", "ccac")
@@ -101,18 +104,19 @@ def cached_learner(algo: str, label: str, scenario, domain, ckpt: Path, minutes:
     return policy
 
 
-_policies: dict[str, object] = {}  # name -> policy, inherited by forked workers
-
-
-def run_one(scenario_path: str, seed: int, name: str, episodes: int, traci: bool) -> dict:
-    """One policy (or sumo-native) in SUMO on the passengers and fleet of ``seed``, and the
-    count model's prediction of the same run (works in a forked worker)."""
+def run_one(scenario_path: str, seed: int, name: str, spec: str, episodes: int, traci: bool,
+            policy_scenario: str | None = None) -> dict:
+    """One policy (``spec``: its name or checkpoint, made for ``policy_scenario``, default the
+    scenario run; or sumo-native) in SUMO on the passengers and fleet of ``seed``, and the count
+    model's prediction of the same run."""
     scen = load_scenario(scenario_path)
     setup = prepare(scen, seed)
     native = name == NATIVE
+    own = load_scenario(policy_scenario) if policy_scenario else scen
+    policy = None if native else make_policy(spec, own, setup.domain if own is scen else TaxiDomain(own))
     with tempfile.TemporaryDirectory() as tmp:
         outcome = run_in_sumo(setup, name, Path(tmp) / "run", native=native, use_traci=traci,
-                              policy=None if native else _policies[name], write=False)
+                              policy=policy, write=False)
     res = outcome.result
     tot = outcome.totals()
     served = res.trips[res.trips["status"] == "served"]
@@ -122,9 +126,14 @@ def run_one(scenario_path: str, seed: int, name: str, episodes: int, traci: bool
                teleports=res.teleports, wall_s=outcome.wall_s, sumo_s=res.wall_sumo_s + res.wall_routing_s,
                rtf=outcome.real_time_factor, served_err=math.nan, revenue_err=math.nan)
     if not native:
-        err = total_errors(compare(setup, outcome, model_rollout(setup, _policies[name], episodes)))
+        err = total_errors(compare(setup, outcome, model_rollout(setup, policy, episodes)))
         row["served_err"], row["revenue_err"] = err["served_err"], err["revenue_err"]
     return row
+
+
+def run_name(job: tuple) -> str:
+    """The cache file name of a :func:`run_one` job (what its policy is made from left out)."""
+    return job_name(job[:3] + job[4:6])
 
 
 def main(argv=None) -> int:
@@ -141,7 +150,10 @@ def main(argv=None) -> int:
     ap.add_argument("--checkpoints", default=None,
                     help="directory of ALGO.pt checkpoints: used where present, written where trained")
     ap.add_argument("--traci", action="store_true", help="run SUMO through traci instead of libsumo")
-    ap.add_argument("--jobs", type=int, default=1, help="SUMO runs at once (each in its own process; default 1)")
+    add_parallel_args(ap)
+    ap.add_argument("--compare-serial", action="store_true",
+                    help="run the SUMO jobs twice, one at a time in this process and on --workers Ray "
+                         "workers (no cache), and end with their speed-up and whether the results agree")
     ap.add_argument("--cache", default=None,
                     help="folder keeping each finished run (JSON), so that a rerun resumes; default: none")
     ap.add_argument("--no-oaa", action="store_true", help="skip the OAA reference planner")
@@ -156,33 +168,48 @@ def main(argv=None) -> int:
           f"{scen.period_s:g} s, ~{len(setup.passengers)} passengers per seed, seeds {args.seeds}, "
           f"dispatch scope {setup.settings.dispatch_scope}, patience {setup.settings.patience_s:g} s")
 
-    policies: dict[str, object] = {name: make_policy(name, scen, dom) for name in HEURISTIC}
-    if not args.no_oaa:
-        policies.update({name: make_policy(name, scen, dom) for name in REFERENCE})
-    ckdir = Path(args.checkpoints) if args.checkpoints else None
-    if ckdir is not None:
-        ckdir.mkdir(parents=True, exist_ok=True)
+    # Every job names its policy by what make_policy reads (a name, or a checkpoint file), so
+    # a job runs the same in this process, a Ray worker here or one on a cluster.
+    specs: dict[str, str] = {name: name for name in HEURISTIC + (() if args.no_oaa else REFERENCE)}
+    ckdir = Path(args.checkpoints) if args.checkpoints else Path(tempfile.mkdtemp(prefix="sumo-validate-ck-"))
+    ckdir.mkdir(parents=True, exist_ok=True)
     for algo in args.learned:
-        ckpt = ckdir / f"{algo}.pt" if ckdir else None
-        saved = ckpt is not None and ckpt.exists()
+        ckpt = ckdir / f"{algo}.pt"
+        saved = ckpt.exists()
         if args.train_minutes <= 0 and not saved:
             continue
         t0 = time.perf_counter()
         try:
-            policies[algo], how = learned_policy(algo, scen, dom, str(ckpt) if saved else None,
-                                                 args.train_minutes, args.train_seed, ckpt)
+            _, how = learned_policy(algo, scen, dom, str(ckpt) if saved else None,
+                                    args.train_minutes, args.train_seed, ckpt)
         except ImportError as err:  # the learning side is not installed
             print(f"{algo}: unavailable ({err})")
             continue
+        specs[algo] = str(ckpt)
         print(f"{algo}: {how} in {time.perf_counter() - t0:.0f} s", flush=True)
 
-    _policies.update(policies)
-    names = (*policies,) if args.no_native else (*policies, NATIVE)
-    cache = Path(args.cache) if args.cache else Path(tempfile.mkdtemp(prefix="sumo-validate-"))
-    jobs = [(str(Path(args.scenario).resolve()), seed, name, args.episodes, args.traci)
+    names = (*specs,) if args.no_native else (*specs, NATIVE)
+    jobs = [(str(Path(args.scenario).resolve()), seed, name, specs.get(name, name), args.episodes, args.traci)
             for seed in args.seeds for name in names]
-    rows_all = run_jobs(run_one, jobs, cache, args.jobs,
-                        lambda r: f"served {r['served']:.0f}, RTF {r['rtf']:.0f}, status {r['status']}")
+
+    def describe(r: dict) -> str:
+        return f"served {r['served']:.0f}, RTF {r['rtf']:.0f}, status {r['status']}"
+
+    if args.compare_serial:
+        t0 = time.perf_counter()
+        serial = run_jobs(run_one, jobs, describe=describe, label="serial runs")
+        t_serial = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        rows_all = run_jobs(run_one, jobs, workers=max(2, args.workers), address=args.address,
+                            describe=describe, label="Ray runs")
+        t_ray = time.perf_counter() - t0
+        timing = ("wall_s", "sumo_s", "rtf")
+        same = all({k: v for k, v in a.items() if k not in timing} == {k: v for k, v in b.items() if k not in timing}
+                   for a, b in zip(serial, rows_all))
+    else:
+        cache = Path(args.cache) if args.cache else None
+        rows_all = run_jobs(run_one, jobs, cache, workers=args.workers, address=args.address, describe=describe,
+                            name=run_name)
     per_seed = [{r["policy"]: r for r in rows_all if r["seed"] == seed} for seed in args.seeds]
     for seed, r in zip(args.seeds, per_seed):
         print(f"seed {seed}: served " + ", ".join(f"{n} {r[n]['served']:.0f}" for n in names), flush=True)
@@ -235,6 +262,10 @@ def main(argv=None) -> int:
           f"stay run / its SUMO steps and routing = {py_share:.2f}; SUMO real-time factor {by['stay']['rtf']:.0f} (stay), "
           f"{native['rtf']:.0f} (native)")
     print(f"served_gain_vs_sumo_native={gain:.3f} bridge_overhead={overhead:.3f} abs_vs_sumo_served_err={abs_err:.3f}")
+    if args.compare_serial:
+        print(f"{len(jobs)} SUMO runs: serial {t_serial:.1f} s, on {max(2, args.workers)} Ray workers "
+              f"{t_ray:.1f} s (Ray's start included)")
+        print(f"parallel_speedup={t_serial / t_ray:.2f} same_results={'yes' if same else 'no'}")
     return 0
 
 

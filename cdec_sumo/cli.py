@@ -32,7 +32,7 @@ FLAGS: dict[str, tuple] = {
     "iters": (int, 1, None),
     "checkpoint_every": (int, 1, None),
     "threads": (int, 1, 1024),
-    "jobs": (int, 1, 256),
+    "workers": (int, 1, 256),
     "fleet_size": (int, 1, MAX_FLEET),
     "minutes": (float, (0.0, "open"), None),
     "lr": (float, (0.0, "open"), 1.0),
@@ -157,6 +157,8 @@ def build_parser() -> argparse.ArgumentParser:
         ("check", "sumo.check", "add_check_args", "run_check", "check a scenario's network and zones before a SUMO run"),
         ("calibrate", "sumo.calibrate", "add_calibrate_args", "run_calibrate",
          "fit the count model's service to SUMO runs (writes a [calibration] file)"),
+        ("sweep", "sweep", "add_sweep_args", "run_sweep",
+         "a grid of scenario overrides x policies x seeds on the count model (one Parquet table)"),
     ):
         p = sub.add_parser(name, help=help_text)
         try:

@@ -55,3 +55,16 @@ def write_scenario(tmp_path):
         path.write_text(text)
         return path
     return write
+
+
+@pytest.fixture(scope="session")
+def local_ray():
+    """One local Ray of 2 CPUs for every test that runs jobs on Ray (its start takes seconds);
+    :func:`cdec_sumo.parallel.map_jobs` uses it and leaves it up."""
+    import ray
+
+    from cdec_sumo.parallel import start_ray
+
+    start_ray(2)
+    yield
+    ray.shutdown()

@@ -15,8 +15,8 @@ Writes to ``DIR``:
 - ``fit.png``: predicted against observed served per zone and period, test runs.
 - ``runs/<policy>-<seed>.parquet``: each run's rows, so that an interrupted calibration resumes.
 
-Each SUMO run takes what one ``validate`` run takes (Luxembourg: ~2 minutes); ``--jobs N``
-runs N at once, each SUMO in its own process.
+Each SUMO run takes what one ``validate`` run takes (Luxembourg: ~2 minutes); ``--workers N``
+runs N at once on a local Ray (``--address``: a Ray cluster), each SUMO in its own process.
 """
 
 from __future__ import annotations
@@ -30,6 +30,7 @@ import numpy as np
 import pandas as pd
 
 from ..errors import InputError
+from ..parallel import add_parallel_args, map_jobs
 
 DEFAULT_POLICIES = ("stay", "uniform", "greedy", "min-cost-flow", "mix0.3")
 DEFAULT_FIT_SEEDS = (0, 1)
@@ -50,7 +51,7 @@ def add_calibrate_args(p: argparse.ArgumentParser) -> None:
                    help=f"SUMO seeds the parameters are fitted on (default {' '.join(map(str, DEFAULT_FIT_SEEDS))})")
     p.add_argument("--test-seeds", nargs="+", type=int, default=list(DEFAULT_TEST_SEEDS),
                    help=f"SUMO seeds of the fit report, not used for fitting (default {' '.join(map(str, DEFAULT_TEST_SEEDS))})")
-    p.add_argument("--jobs", type=int, default=1, help="SUMO runs at once (default 1)")
+    add_parallel_args(p)
 
 
 def exploration_policy(name: str, scenario, domain):
@@ -120,27 +121,21 @@ def observations(df: pd.DataFrame, zones: list[str]):
 
 
 # ---------------------------------------------------------------------- running
-_jobs: list[tuple] = []  # (policy name, seed, policy object, setup), inherited by forked workers
-
-
-def _one(i: int) -> tuple[int, pd.DataFrame, str]:
+def one_run(name: str, seed: int, policy, setup) -> tuple[pd.DataFrame, str]:
+    """One exploration run in SUMO: its rows, and a note where SUMO stopped early."""
     from .validate import run_in_sumo
 
-    name, seed, policy, setup = _jobs[i]
     with tempfile.TemporaryDirectory(prefix="cdec-calibrate-") as tmp:
         outcome = run_in_sumo(setup, name, Path(tmp), policy=policy, native=policy is None, write=False)
     res = outcome.result
     note = "" if res.status == "ok" else f"{res.status}: {res.message}"
-    return i, run_rows(setup.domain, res, name, seed), note
+    return run_rows(setup.domain, res, name, seed), note
 
 
-def collect(scen, policies: list[str], seeds: list[int], runs_dir: Path, jobs: int = 1) -> pd.DataFrame:
+def collect(scen, policies: list[str], seeds: list[int], runs_dir: Path, workers: int = 1,
+            address: str | None = None) -> pd.DataFrame:
     """Every (policy, seed) run's rows, from ``runs_dir`` where a run is there already."""
-    import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor, as_completed
-
-    from tqdm import tqdm
-
+    from ..outputs import write_table
     from .validate import prepare
 
     runs_dir.mkdir(parents=True, exist_ok=True)
@@ -153,30 +148,13 @@ def collect(scen, policies: list[str], seeds: list[int], runs_dir: Path, jobs: i
                 frames.append(pd.read_parquet(path))
                 continue
             todo.append((name, seed, exploration_policy(name, scen, setups[seed].domain), setups[seed]))
-    _jobs[:] = todo
-    bar = tqdm(total=len(todo), unit="run", desc=f"calibrate {scen.name}", disable=not todo)
-    from ..outputs import write_table
-
-    def done(i: int, rows: pd.DataFrame, note: str) -> None:
+    for i, (rows, note) in map_jobs(one_run, todo, workers=min(workers, len(todo)), address=address,
+                                    label=f"calibrate {scen.name}"):
         name, seed = todo[i][:2]
         if note:
-            bar.write(f"  {name} seed {seed}: {note} (its finished periods are used)")
+            print(f"  {name} seed {seed}: {note} (its finished periods are used)", flush=True)
         write_table(rows, runs_dir / f"{name}-{seed}.parquet")
         frames.append(rows)
-        bar.update()
-
-    try:
-        if jobs <= 1 or len(todo) <= 1:
-            for i in range(len(todo)):
-                done(*_one(i))
-        else:
-            # Not multiprocessing.Pool: its workers are daemonic and may not fork SUMO's worker.
-            with ProcessPoolExecutor(min(jobs, len(todo)), mp_context=multiprocessing.get_context("fork")) as pool:
-                for fut in as_completed([pool.submit(_one, i) for i in range(len(todo))]):
-                    done(*fut.result())
-    finally:
-        bar.close()
-        _jobs.clear()
     return pd.concat(frames, ignore_index=True) if frames else pd.DataFrame()
 
 
@@ -258,8 +236,8 @@ def run_calibrate(args) -> int:
     from ..scenario import load_scenario
     from .commands import _preflight
 
-    if args.jobs < 1:
-        raise InputError("--jobs", None, f"must be at least 1 (got {args.jobs})")
+    if args.workers < 1:
+        raise InputError("--workers", None, f"must be at least 1 (got {args.workers})")
     for flag, seeds in (("--fit-seeds", args.fit_seeds), ("--test-seeds", args.test_seeds)):
         if any(s < 0 for s in seeds):
             raise InputError(flag, None, "seeds are non-negative integers")
@@ -279,7 +257,7 @@ def run_calibrate(args) -> int:
         exploration_policy(name, scen, dom)
     out = make_out_dir(args.out)
     seeds = list(dict.fromkeys(list(args.fit_seeds) + list(args.test_seeds)))
-    rows = collect(scen, list(args.policies), seeds, out / "runs", jobs=args.jobs)
+    rows = collect(scen, list(args.policies), seeds, out / "runs", workers=args.workers, address=args.address)
     rows = rows[rows["policy"].isin(args.policies) & rows["seed"].isin(seeds)]
     rows["split"] = np.where(rows["seed"].isin(args.fit_seeds), "fit", "test")
     write_table(rows, out / "observations.parquet")
