@@ -187,11 +187,35 @@ class FleetEnv(gymnasium.Env):
         return self.demand[self.t] if self.t < self.domain.horizon else np.zeros_like(self.demand[0])
 
     def _obs(self) -> np.ndarray:
-        M, H = self.domain.fleet_size, self.domain.horizon
-        dz = self.domain.zone_demand(self._d_t())
-        period = np.zeros(H)
-        period[min(self.t, H - 1)] = 1.0
-        return np.concatenate([self.n_s / M, np.minimum(dz / M, 1.0), period]).astype(np.float32)
+        return fleet_observation(self.domain, self.n_s, self._d_t(), self.t)
+
+
+def fleet_observation(domain: TaxiDomain, n_s: np.ndarray, d_t: np.ndarray, t: int) -> np.ndarray:
+    """:class:`FleetEnv`'s observation of counts ``n_s [S]`` and demand ``d_t`` at period ``t``."""
+    M, H = domain.fleet_size, domain.horizon
+    period = np.zeros(H)
+    period[min(t, H - 1)] = 1.0
+    dz = domain.zone_demand(d_t)
+    return np.concatenate([n_s / M, np.minimum(dz / M, 1.0), period]).astype(np.float32)
+
+
+class FleetAgentPolicy(Policy):
+    """A :class:`FleetEnv` agent (anything with ``predict(obs, deterministic=...)``, e.g. a
+    Stable-Baselines3 model) as a policy of the samplers and of the SUMO bridge: the logits it
+    answers to the fleet observation, a softmax over each state's valid slots, as in the env."""
+
+    centralised = False
+
+    def __init__(self, agent, name: str = "fleet-agent", deterministic: bool = True):
+        self.agent, self.name, self.deterministic = agent, name, deterministic
+
+    def probs(self, domain, obs, n_s, d_t, t):
+        B = n_s.shape[0]
+        o = np.stack([fleet_observation(domain, n_s[b], d_t[b], t) for b in range(B)])  # [B, S + Z + H]
+        logits, _ = self.agent.predict(o, deterministic=self.deterministic)
+        logits = np.clip(np.asarray(logits, float).reshape(B, domain.n_states, domain.n_actions),
+                         -LOGIT_BOUND, LOGIT_BOUND)
+        return masked_softmax(logits, domain.valid[None])
 
 
 if ENV_ID not in gymnasium.registry:  # a re-import (importlib.reload) must not register twice

@@ -137,7 +137,7 @@ def run_jobs(fn: Callable[..., dict], jobs: list[tuple], cache: Path | None = No
             tmp.write_text(json.dumps(row))
             os.replace(tmp, path_of[k])
         done[k] = row
-        tqdm.write(f"[{i}/{len(pending)} {time.perf_counter() - t0:.0f} s] {name(jobs[k]).replace('-', ' ')}: "
+        tqdm.write(f"[{i}/{len(pending)} {time.perf_counter() - t0:.0f} s] {name(jobs[k])}: "
                    f"{describe(row)}")
     return [done[k] for k in range(len(jobs))]
 

@@ -180,22 +180,38 @@ def test_core_package_does_not_import_the_environments():
 
 
 def test_readme_ppo_example_trains_and_plays_an_episode(monkeypatch):
-    monkeypatch.chdir(ROOT)
-    # --- as in README.md, "Gymnasium and PettingZoo" ---
-    from stable_baselines3 import PPO
-    from cdec_sumo.envs import FleetEnv
+    """The README's example itself (the python block of its "Gymnasium and PettingZoo" section)."""
+    import re
 
-    env = FleetEnv("scenarios/grid3")
-    model = PPO("MlpPolicy", env, n_steps=64, batch_size=32, seed=0).learn(total_timesteps=128)
-    obs, info = env.reset(seed=1)
-    total, done = 0.0, False
-    while not done:
-        action, _ = model.predict(obs, deterministic=True)
-        obs, reward, done, truncated, info = env.step(action)
-        total += reward
-    print(f"objective {total:.1f}, served {info['served']:.0f} of {info['requests']:.0f} requests")
-    # --- end of the README example ---
+    monkeypatch.chdir(ROOT)
+    section = (ROOT / "README.md").read_text().split("## Gymnasium and PettingZoo", 1)[1].split("\n## ", 1)[0]
+    code = re.search(r"```python\n(.*?)```", section, re.S).group(1)
+    assert len(code.strip().splitlines()) <= 14
+    ns: dict = {}
+    exec(compile(code, "README.md", "exec"), ns)
+    model, env, action, total, info = (ns[k] for k in ("model", "env", "action", "total", "info"))
     assert model.num_timesteps == 128
     assert action in env.action_space and np.isfinite(total)
     assert env.t == env.domain.horizon and env.n_s.sum() == env.domain.fleet_size
     assert 0 <= info["served"] <= info["requests"]
+
+
+class _StayAgent:
+    """A FleetEnv agent that always answers the stay logits (slot 0 high, the others low)."""
+
+    def __init__(self, domain):
+        self.logits = np.full((domain.n_states, domain.n_actions), -LOGIT_BOUND, np.float32)
+        self.logits[:, 0] = LOGIT_BOUND
+
+    def predict(self, obs, deterministic=True):
+        return np.broadcast_to(self.logits, (len(obs),) + self.logits.shape), None
+
+
+def test_a_fleet_agent_runs_as_a_policy_of_the_sampler():
+    from cdec_sumo.envs import FleetAgentPolicy, load_domain
+
+    domain = load_domain(GRID3)
+    ro = sample_episodes(domain, FleetAgentPolicy(_StayAgent(domain)), 3, np.random.default_rng(5))
+    ref = sample_episodes(domain, Stay(), 3, np.random.default_rng(5))
+    np.testing.assert_array_equal(ro.counts.n_sa, ref.counts.n_sa)
+    np.testing.assert_array_equal(ro.counts.n_s, ref.counts.n_s)
