@@ -23,7 +23,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import io
-import math
 import sys
 from pathlib import Path
 
@@ -39,6 +38,7 @@ from cdec_sumo.scenario import load_scenario  # noqa: E402
 from cdec_sumo.sumo.calibrate import DEFAULT_POLICIES, NATIVE_MAX_TAXIS, collect, fit_scenario  # noqa: E402
 from cdec_sumo.sumo.validate import NATIVE  # noqa: E402
 import sumo_validate  # noqa: E402
+from cdec_sumo.stats import mean_ci  # noqa: E402
 from cdec_sumo.parallel import add_parallel_args, run_jobs  # noqa: E402
 
 RULES = ("stay", "greedy", "plus-one", "min-cost-flow")
@@ -66,14 +66,6 @@ def calibrated_scenario(name: str, scen, args, cache: Path) -> Path:
     return out
 
 
-def interval(x: list[float]) -> tuple[float, float]:
-    """Mean and the half-width of its 95% t-interval."""
-    from scipy.stats import t
-
-    a = np.asarray(x, float)
-    if len(a) < 2:
-        return float(a.mean()), math.nan
-    return float(a.mean()), float(t.ppf(0.975, len(a) - 1) * a.std(ddof=1) / math.sqrt(len(a)))
 
 
 def main(argv=None) -> int:
@@ -118,7 +110,7 @@ def main(argv=None) -> int:
     print(f"served passengers in SUMO ({name}, seeds {' '.join(map(str, args.seeds))}):")
     print(f"{'policy':<16}" + "".join(f"{'seed ' + str(s):>10}" for s in args.seeds) + f"{'mean':>10}{'95% CI':>10}")
     for n in names:
-        m, h = interval(served[n])
+        m, h = mean_ci(served[n])
         label = n if not n.endswith("-cal") else n.replace("-cal", " (calibrated)")
         print(f"{label:<16}" + "".join(f"{v:>10.0f}" for v in served[n]) + f"{m:>10.1f}{'±' + format(h, '.1f'):>10}")
     peers = [n for n in names if n in RULES or n == NATIVE]
@@ -128,7 +120,7 @@ def main(argv=None) -> int:
     wins = sum(served[best_cal][k] > max(served[p][k] for p in peers) for k in range(len(args.seeds)))
     over_same = sum(served[best_cal][k] > served[same][k] for k in range(len(args.seeds)))
     diff = [served[best_cal][k] - served[best_rule][k] for k in range(len(args.seeds))]
-    m, h = interval(diff)
+    m, h = mean_ci(diff)
     print(f"best learned on the calibrated model: {best_cal} ({np.mean(served[best_cal]):.1f}); best non-learned: "
           f"{best_rule} ({np.mean(served[best_rule]):.1f}); gain {m:+.1f} ± {h:.1f} passengers (95% CI over seeds)")
     print(f"{best_cal} beats every non-learned policy ({', '.join(peers)}) in {wins}/{len(args.seeds)} seeds, "

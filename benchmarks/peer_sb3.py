@@ -37,6 +37,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
 from cdec_sumo.outputs import write_text  # noqa: E402
+from cdec_sumo.stats import mean_ci  # noqa: E402
 from cdec_sumo.parallel import add_parallel_args, map_jobs, run_jobs  # noqa: E402
 
 SCENARIOS = ("grid4-event", "grid9", "thesis81", "lux")
@@ -123,13 +124,6 @@ def sumo_eval(scenario: str, policy: str, seed: int, spec: str) -> dict:
                 requests=tot["requests"], revenue=tot["revenue"])
 
 
-def interval(x) -> tuple[float, float]:
-    from scipy.stats import t
-
-    a = np.asarray(x, float)
-    if len(a) < 2:
-        return float(a.mean()), math.nan
-    return float(a.mean()), float(t.ppf(0.975, len(a) - 1) * a.std(ddof=1) / math.sqrt(len(a)))
 
 
 def main(argv=None) -> int:
@@ -180,7 +174,7 @@ def main(argv=None) -> int:
     say("|---" * (len(POLICIES) + 2) + "|")
     ratios_model = []
     for s in args.scenarios:
-        obj = {r["policy"]: interval(r["objective"]) for r in model if r["scenario"] == s}
+        obj = {r["policy"]: mean_ci(r["objective"]) for r in model if r["scenario"] == s}
         ratio = obj["mcac"][0] / obj["ppo"][0] if obj["ppo"][0] > 0 else math.nan
         ratios_model.append(ratio)
         say(f"| {s} | " + " | ".join(f"{obj[p][0]:.0f} ± {obj[p][1]:.0f}" for p in POLICIES) + f" | {ratio:.3f} |")
@@ -196,7 +190,7 @@ def main(argv=None) -> int:
                           for k in args.seeds] for p in POLICIES}
             per_seed = [m / q for m, q in zip(served["mcac"], served["ppo"])]
             ratios_sumo += per_seed
-            say(f"| {s} | " + " | ".join("{:.0f} ± {:.0f}".format(*interval(served[p])) for p in POLICIES)
+            say(f"| {s} | " + " | ".join("{:.0f} ± {:.0f}".format(*mean_ci(served[p])) for p in POLICIES)
                 + " | " + ", ".join(f"{x:.3f}" for x in per_seed) + " |")
         say()
     last = (f"mcac_vs_ppo_model={np.nanmean(ratios_model):.3f} "

@@ -21,6 +21,7 @@ from .counts import CountTable
 from .domains.taxi import TaxiDomain
 from .outputs import BatchTables, sigint_deferred
 from .sampler import Rollout, sample_episodes
+from .stats import t_halfwidth
 
 KPI_COLUMNS = ("requests", "served", "unserved", "revenue", "move_cost", "qos_penalty", "objective")
 TABLES = ("counts_sas.parquet", "counts_s.parquet", "kpis.parquet")
@@ -43,12 +44,12 @@ def kpi_table(domain: TaxiDomain, rollout: Rollout, episode_offset: int = 0) -> 
 
 
 def summarise(kpis: pd.DataFrame) -> pd.DataFrame:
-    """Per-episode totals -> mean, 95% CI half-width (normal approximation) per KPI."""
+    """Per-episode totals -> mean, 95% CI half-width (t quantile) per KPI."""
     per_ep = kpis.groupby("episode")[list(KPI_COLUMNS)].sum()
     per_ep["served_rate"] = per_ep["served"] / per_ep["requests"].where(per_ep["requests"] > 0)
     n = len(per_ep)
     mean = per_ep.mean()
-    ci = 1.96 * per_ep.std(ddof=1) / np.sqrt(n) if n > 1 else per_ep.mean() * np.nan
+    ci = pd.Series(t_halfwidth(per_ep.to_numpy(float)), index=per_ep.columns) if n > 1 else per_ep.mean() * np.nan
     return pd.DataFrame({"mean": mean, "ci95": ci})
 
 

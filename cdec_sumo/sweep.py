@@ -70,13 +70,11 @@ def parse_axes(items: list[str]) -> dict[str, list]:
 def cell(scenario: str, overrides_json: str, policy: str, seed: int, minutes: float, iters: int | None,
          episodes: int, ckpt_dir: str) -> dict:
     """One cell: train ``policy`` if it is a learner, then evaluate it; a row of the table."""
-    import numpy as np
-    from scipy.stats import t as student
-
     from .domains.taxi import TaxiDomain
     from .registry import make_policy
     from .scenario import load_scenario
     from .simulate import run_simulation
+    from .stats import mean_ci
 
     overrides = json.loads(overrides_json)
     scen = load_scenario(scenario, **overrides)
@@ -108,11 +106,8 @@ def cell(scenario: str, overrides_json: str, policy: str, seed: int, minutes: fl
     kpis = run_simulation(domain, pol, episodes, seed, progress=False).kpis
     per_ep = kpis.groupby("episode")[["objective", "served", "requests", "revenue", "move_cost"]].sum()
     per_ep["served_share"] = per_ep["served"] / per_ep["requests"].where(per_ep["requests"] > 0)
-    q = float(student.ppf(0.975, len(per_ep) - 1)) if len(per_ep) > 1 else math.nan
     for col in ("objective", "served_share", "revenue", "move_cost"):
-        v = per_ep[col].to_numpy(float)
-        row[col] = float(np.mean(v))
-        row[f"{col}_ci95"] = float(q * v.std(ddof=1) / math.sqrt(len(v))) if len(v) > 1 else math.nan
+        row[col], row[f"{col}_ci95"] = mean_ci(per_ep[col])
     return row
 
 

@@ -28,6 +28,7 @@ import pandas as pd
 
 from ..errors import InputError
 from ..outputs import atomic_write, make_out_dir, sigint_deferred, write_json, write_table
+from ..stats import t_halfwidth
 
 DEFAULT_ITERS = 100
 # The names of .algorithms.ALGORITHMS, repeated so that building the CLI does not import torch
@@ -273,11 +274,10 @@ def run_evaluate(args) -> int:
 
 
 def format_ci(per_ep: pd.DataFrame) -> str:
-    """``name  mean ± half-width`` lines (95% CI, normal approximation) of per-episode KPIs."""
-    n = len(per_ep)
+    """``name  mean ± half-width`` lines (95% t-interval) of per-episode KPIs."""
     lines = [f"{'per episode':<14}{'mean':>14}   {'95% CI':<10}"]
     for name in SUMMARY_KPIS:
         col = per_ep[name].astype(float)
-        half = 1.96 * col.std(ddof=1) / np.sqrt(n) if n > 1 else float("nan")
+        half = t_halfwidth(col.to_numpy())
         lines.append(f"{name:<14}{col.mean():>14.6g} ± {half:<10.3g}")
     return "\n".join(lines)

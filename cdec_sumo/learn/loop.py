@@ -33,6 +33,7 @@ import numpy as np
 import torch
 
 from ..sampler import Rollout, sample_episodes
+from ..stats import t_halfwidth
 from .critics import FactoredCritic, TaxiGlobalCritic
 from .hparams import HyperParams
 from .policy import PolicyNet, TorchPolicy, obs_layout
@@ -153,7 +154,7 @@ class Learner:
         self.iteration += 1
 
         total = rollout.reward.sum(1)  # [B] objective of each sampled episode
-        ci95 = float(1.96 * total.std(ddof=1) / np.sqrt(len(total))) if len(total) > 1 else 0.0
+        ci95 = float(t_halfwidth(total)) if len(total) > 1 else 0.0
         with torch.no_grad():
             logp = self.policy(batch.obs, batch.t)
             ent = -(logp.exp() * logp).sum(-1)  # per state
