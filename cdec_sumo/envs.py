@@ -324,3 +324,88 @@ class ZoneParallelEnv(ParallelEnv):
 
 
 __all__ = ["ENV_ID", "LOGIT_BOUND", "FleetEnv", "ZoneParallelEnv", "load_domain", "masked_softmax"]
+
+
+class SumoFleetEnv(FleetEnv):
+    """:class:`FleetEnv`'s agent car by car in SUMO: one step is one period of a bridged SUMO run.
+
+    The same observation and action as :class:`FleetEnv` (so an agent trained on the count
+    model acts here unchanged); every free taxi draws its move from the action's policy and
+    drives it, passengers are dispatched as in ``cdec-sumo validate`` (:class:`~cdec_sumo.sumo.
+    bridge.Bridge`). ``reset(seed=s)`` starts SUMO on the passengers, fleet and background cars of
+    seed ``s`` (the same run as ``validate --seed s``); the reward of a step is the objective
+    booked during it (fares of delivered passengers, by their request period, less the period's
+    empty driving), so an episode's rewards add up to the run's objective; the last step also
+    lets the passengers under way finish (``drain_s``). ``info``: the period's KPIs as in
+    ``validate``'s ``kpis.parquet`` (without wall time and waiting times, known after the run). SUMO runs in this process (libsumo: one simulation per
+    process, so one such env per process); a step SUMO cannot finish (gridlock, crash) ends the
+    episode as truncated with ``info["status"]``. Needs a scenario with a ``[network]``.
+    """
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, scenario: Domain | Scenario | str | Path, *, out_dir: str | Path | None = None,
+                 use_traci: bool = False, **overrides: Any):
+        super().__init__(scenario, **overrides)
+        if not self.domain.scenario.network:
+            raise InputError(self.domain.scenario.source, "network", "SumoFleetEnv needs a scenario with a [network]")
+        import tempfile
+
+        self._out = Path(out_dir) if out_dir is not None else Path(tempfile.mkdtemp(prefix="cdec-sumo-env-"))
+        self._use_traci = use_traci
+        self._runner = self._bridge = None
+        self._booked = 0.0
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        """A new SUMO run (``options`` unused); ``info["sumo_seed"]``: its seed."""
+        from .sumo.bridge import Bridge
+        from .sumo.validate import make_runner, prepare
+
+        gymnasium.Env.reset(self, seed=seed)
+        self._close_sumo()
+        sumo_seed = int(self.np_random.integers(2**31 - 1)) if seed is None else int(seed)
+        setup = prepare(self.domain.scenario, sumo_seed)
+        self._out.mkdir(parents=True, exist_ok=True)
+        runner, rng = make_runner(setup, self._out, use_traci=self._use_traci)
+        self._runner = runner.__enter__()
+        self._bridge = Bridge(runner, setup.domain, _Given(np.zeros((self.domain.n_states, self.domain.n_actions))),
+                              setup.zmap, setup.taxis, setup.passengers, setup.demand, rng)
+        self._bridge.start()
+        self.demand, self.t, self._booked = setup.demand, 0, 0.0
+        self.n_s = self._bridge.table.n_s[0, 0].copy()
+        self._episode += 1
+        return self._obs(), {"sumo_seed": sumo_seed}
+
+    def _step(self, pi: np.ndarray):
+        from .sumo.runner import SumoTrouble
+
+        bridge, t, H = self._bridge, self.t, self.domain.horizon
+        bridge.policy = _Given(pi)
+        truncated, status = False, "ok"
+        try:
+            bridge.step_period(t)
+            if t + 1 == H:
+                bridge.finish()
+        except SumoTrouble as err:
+            truncated, status = True, f"{err.kind}: {err}"
+        kpis = bridge.kpis()
+        total = float(kpis["objective"].sum())
+        reward, self._booked = total - self._booked, total
+        row = kpis.iloc[t].drop(["wall_s", "mean_wait_s"]) if len(kpis) > t else {}  # wall time; pickups come at the end
+        info: dict[str, Any] = {k: float(v) for k, v in dict(row).items()}
+        info.update(status=status, teleports=self._runner.stats.teleports)
+        self.n_s, self.t = bridge.table.n_s[0, t + 1].copy(), t + 1
+        terminated = self.t == H and not truncated
+        if terminated or truncated:
+            self.t = H
+            self._close_sumo()
+        return self._obs(), reward, terminated, truncated, info
+
+    def close(self) -> None:
+        self._close_sumo()
+        super().close()
+
+    def _close_sumo(self) -> None:
+        if self._runner is not None:
+            runner, self._runner, self._bridge = self._runner, None, None
+            runner.__exit__(None, None, None)

@@ -215,3 +215,39 @@ def test_a_fleet_agent_runs_as_a_policy_of_the_sampler():
     ref = sample_episodes(domain, Stay(), 3, np.random.default_rng(5))
     np.testing.assert_array_equal(ro.counts.n_sa, ref.counts.n_sa)
     np.testing.assert_array_equal(ro.counts.n_s, ref.counts.n_s)
+
+
+def _stay_logits(domain) -> np.ndarray:
+    logits = np.full((domain.n_states, domain.n_actions), -LOGIT_BOUND, np.float32)
+    logits[:, 0] = LOGIT_BOUND
+    return logits
+
+
+def test_sumo_env_passes_check_env_and_replays_validate(tmp_path):
+    """The SUMO env (real libsumo on grid3): the checker, and stay's episode of seed 3 serves
+    what ``validate --policy stay --seed 3`` serves, with rewards that add up to its objective."""
+    from cdec_sumo.envs import SumoFleetEnv
+    from cdec_sumo.sumo.validate import prepare, run_in_sumo
+
+    env = SumoFleetEnv(GRID3, out_dir=tmp_path / "env")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        check_env(env, skip_render_check=True)
+    assert not [w for w in caught if "cdec" in str(w.filename) or "env_checker" in str(w.filename)], \
+        [str(w.message) for w in caught]
+    stay = _stay_logits(env.domain)
+    episodes = []
+    for _ in range(2):
+        obs, info = env.reset(seed=3)
+        assert info["sumo_seed"] == 3 and obs in env.observation_space
+        rewards, served, done = [], 0.0, False
+        while not done:
+            obs, reward, done, truncated, info = env.step(stay)
+            assert not truncated and info["status"] == "ok"
+            rewards.append(reward)
+        episodes.append(rewards)
+    env.close()
+    assert episodes[0] == episodes[1]  # the same seed and actions: the same run
+    scen = load_scenario(GRID3)
+    out = run_in_sumo(prepare(scen, 3), "stay", tmp_path / "validate", policy=Stay(), write=False)
+    assert sum(episodes[0]) == pytest.approx(float(out.result.kpis["objective"].sum()), rel=1e-9)

@@ -159,20 +159,12 @@ class Bridge:
         """All periods, then the drain; SUMO trouble ends the run early (see ``status``)."""
         self._wall0 = time.perf_counter()
         try:
-            self._insert_fleet()
-            self._read_states(0)
+            self.start()
             for t in range(self.H):
-                w0 = time.perf_counter()
-                self.sim_start[t] = self.runner.time_s
-                self._decide(t)
-                self._simulate_until((t + 1) * self.period_s)
-                self._read_states(t + 1)
-                self.wall[t] = time.perf_counter() - w0
-                self.periods_done = t + 1
-                self._period_done(t)
+                self.step_period(t)
                 if on_period_end is not None:
                     on_period_end(self)
-            self._drain()
+            self.finish()
         except SumoTrouble as err:
             self.status, self.message = err.kind, str(err)
             self.runner.status, self.runner.message = err.kind, str(err)
@@ -183,6 +175,27 @@ class Bridge:
             else:
                 raise
         return self.result()
+
+    def start(self) -> None:
+        """Put the fleet on the road and read ``n_s[0]`` (the first step of :meth:`run`)."""
+        self._insert_fleet()
+        self._read_states(0)
+
+    def step_period(self, t: int) -> None:
+        """Period ``t`` of :meth:`run`: decide, simulate to its end, read ``n_s[t + 1]``.
+        SUMO trouble raises :class:`SumoTrouble` (``run`` turns it into the status)."""
+        w0 = time.perf_counter()
+        self.sim_start[t] = self.runner.time_s
+        self._decide(t)
+        self._simulate_until((t + 1) * self.period_s)
+        self._read_states(t + 1)
+        self.wall[t] = time.perf_counter() - w0
+        self.periods_done = t + 1
+        self._period_done(t)
+
+    def finish(self) -> None:
+        """After the last period: let waiting and riding passengers finish (``drain_s``)."""
+        self._drain()
 
     def _insert_fleet(self) -> None:
         """Step until every taxi is on the road (all depart at t = 0; a blocked one a little later)."""

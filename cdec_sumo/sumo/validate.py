@@ -102,6 +102,24 @@ class SumoOutcome:
         return tot
 
 
+def make_runner(setup: Setup, out: Path, *, native: bool = False, use_traci: bool = False):
+    """The SUMO run of ``setup`` (route files written to ``out``: taxis, passengers, background
+    cars) not yet started, and the generator of the taxis' action draws."""
+    policy_rng = np.random.default_rng(np.random.SeedSequence(setup.seed).spawn(3)[2])
+    routes = write_routes(out / "routes.xml", setup.taxis, setup.passengers, setup.settings.taxi_speed_factor,
+                          setup.settings.pickup_s, setup.settings.dropoff_s)
+    route_files = [routes]
+    bg = setup.settings.background
+    if bg is not None:  # the same cars for every policy of this seed
+        end_s = setup.domain.horizon * setup.scenario.period_s + setup.settings.drain_s
+        route_files.append(make_background_routes(bg, setup.zmap.net_path, out, begin_s=0.0, end_s=end_s,
+                                                  seed=setup.seed, period_s=setup.scenario.period_s,
+                                                  cache_dir=cache_dir()))
+    runner = SumoRunner(setup.zmap.net_path, route_files, out, "sumo", seed=setup.seed, settings=setup.settings,
+                        native=native, use_traci=use_traci)
+    return runner, policy_rng
+
+
 def run_in_sumo(setup: Setup, policy_spec: str | None, out_dir: str | Path, *, native: bool = False,
                 use_traci: bool = False, observer: Observer | None = None, policy=None,
                 write: bool = True, isolate: bool = True) -> SumoOutcome:
@@ -122,19 +140,8 @@ def run_in_sumo(setup: Setup, policy_spec: str | None, out_dir: str | Path, *, n
     name = NATIVE if native else str(policy_spec)
     if not native and policy is None:
         policy = make_policy(policy_spec, setup.scenario, dom)
-    policy_rng = np.random.default_rng(np.random.SeedSequence(setup.seed).spawn(3)[2])
-    routes = write_routes(out / "routes.xml", setup.taxis, setup.passengers, setup.settings.taxi_speed_factor,
-                          setup.settings.pickup_s, setup.settings.dropoff_s)
-    route_files = [routes]
-    bg = setup.settings.background
-    if bg is not None:  # the same cars for every policy of this seed
-        end_s = setup.domain.horizon * setup.scenario.period_s + setup.settings.drain_s
-        route_files.append(make_background_routes(bg, setup.zmap.net_path, out, begin_s=0.0, end_s=end_s,
-                                                  seed=setup.seed, period_s=setup.scenario.period_s,
-                                                  cache_dir=cache_dir()))
     t0 = time.perf_counter()
-    runner = SumoRunner(setup.zmap.net_path, route_files, out, "sumo", seed=setup.seed, settings=setup.settings,
-                        native=native, use_traci=use_traci)
+    runner, policy_rng = make_runner(setup, out, native=native, use_traci=use_traci)
 
     def work(watch: Observer | None, report) -> BridgeResult:
         def period_end(bridge: Bridge) -> None:
@@ -263,5 +270,5 @@ def format_comparison(cmp: pd.DataFrame) -> str:
     return "\n".join(lines)
 
 
-__all__ = ["Setup", "SumoOutcome", "prepare", "run_in_sumo", "model_rollout", "compare", "total_errors",
+__all__ = ["Setup", "SumoOutcome", "prepare", "make_runner", "run_in_sumo", "model_rollout", "compare", "total_errors",
            "format_comparison", "NATIVE", "EXIT_OK", "EXIT_TELEPORTS", "EXIT_CRASHED", "EXIT_GRIDLOCK"]
