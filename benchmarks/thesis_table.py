@@ -11,6 +11,10 @@ file (and a checkpoint) under ``--cells``; a rerun skips finished cells, so the 
 in the background and resume after an interruption (an interrupted cell restarts).
 
     python benchmarks/thesis_table.py [--minutes 10] [--clock wall|cpu] [--episodes 96] [--cells results/thesis81_cells]
+                                      [--workers N] [--address RAY]
+
+``--workers N`` trains and evaluates N cells at once on Ray (``--clock cpu`` then keeps the
+budgets fair).
 
 Prints the table and one line per qualitative thesis result (SPEC §3, end) saying whether it
 holds here; the last line, also the last line of the file, is
@@ -35,7 +39,9 @@ from cdec_sumo.domains.taxi import TaxiDomain  # noqa: E402
 from cdec_sumo.registry import make_policy  # noqa: E402
 from cdec_sumo.sampler import sample_episodes  # noqa: E402
 from cdec_sumo.scenario import load_scenario  # noqa: E402
+from cdec_sumo.parallel import add_parallel_args, map_jobs  # noqa: E402
 from cdec_sumo.simulate import kpi_table  # noqa: E402
+from cdec_sumo.stats import t_halfwidth  # noqa: E402
 
 SETTINGS = {  # name: (MaxVar, QoS weight w)
     "mv1_w0": (1.0, 0.0),
@@ -76,7 +82,7 @@ def evaluate(domain, policy, episodes: int, seed: int, batch: int = 48) -> dict:
     for key in rows[0]:
         v = np.array([r[key] for r in rows], float)
         out[key] = float(v.mean())
-        out[key + "_ci95"] = float(1.96 * v.std(ddof=1) / np.sqrt(len(v))) if len(v) > 1 else 0.0
+        out[key + "_ci95"] = float(t_halfwidth(v)) if len(v) > 1 else 0.0
     out["episodes"] = len(rows)
     return out
 
@@ -101,6 +107,9 @@ def cell(cells: Path, setting: str, policy: str, args) -> dict:
     path = cells / f"{setting}__{policy}.json"
     if path.exists():
         return json.loads(path.read_text())
+    import torch
+
+    torch.set_num_threads(1)  # the networks are small; a second thread only contends with the sampler
     max_var, w = SETTINGS[setting]
     scen = load_scenario(ROOT / "scenarios/thesis81", max_var=max_var, qos_weight=w)
     domain = TaxiDomain(scen)
@@ -222,24 +231,22 @@ def main() -> None:
                     help="compute only these cells and stop, e.g. to warm the cache from a second process")
     ap.add_argument("--settings", nargs="*", default=None, choices=list(SETTINGS),
                     help="with --policies: only these settings")
+    add_parallel_args(ap)
     args = ap.parse_args()
-    import torch
-
-    torch.set_num_threads(1)  # the networks are small; a second thread only contends with the sampler
     cells = Path(args.cells)
     cells.mkdir(parents=True, exist_ok=True)
+    wanted = [(s, p) for s in (args.settings or SETTINGS)
+              for p in (args.policies or FIXED + LEARNERS + CONVERGENCE) if not (p in CONVERGENCE and s != "mv1_w0")]
+    # The w = 1 cells of local-reward learners evaluate the w = 0 policy: those run after it.
+    later = [(s, p) for s, p in wanted if s == "mv1_w1" and p in LOCAL]
+    for wave in ([c for c in wanted if c not in later], later):
+        todo = [(cells, s, p, args) for s, p in wave if not (cells / f"{s}__{p}.json").exists()]
+        for _ in map_jobs(cell, todo, workers=args.workers, address=args.address, label="cells"):
+            pass
     if args.policies:
-        for s in args.settings or SETTINGS:
-            for p in args.policies:
-                if p in CONVERGENCE and s != "mv1_w0":
-                    continue
-                cell(cells, s, p, args)
         return
-    res: dict = {}
-    for s in SETTINGS:
-        res[s] = {}
-        for p in FIXED + LEARNERS + (CONVERGENCE if s == "mv1_w0" else []):
-            res[s][p] = cell(cells, s, p, args)
+    res: dict = {s: {p: cell(cells, s, p, args) for p in FIXED + LEARNERS + (CONVERGENCE if s == "mv1_w0" else [])}
+                 for s in SETTINGS}
     claim_rows = claims(res)
     held = sum(ok for _, ok, _ in claim_rows)
     ratio = max(res["mv1_w0"]["mcac"]["objective"], res["mv1_w0"]["ccac"]["objective"]) / \
