@@ -17,7 +17,7 @@ as in this process. :func:`run_jobs` adds a cache of one JSON file per finished 
 interrupted run resumes where it stopped. Arguments and results travel pickled (cloudpickle);
 a function defined in a script is shipped by value.
 
-Imports nothing of the package; Ray only when it is used.
+Imports only the package's errors; Ray only when it is used.
 """
 
 from __future__ import annotations
@@ -58,10 +58,31 @@ def start_ray(workers: int, address: str | None = None) -> bool:
     kwargs: dict[str, Any] = dict(include_dashboard=False, configure_logging=False, log_to_driver=True,
                                   runtime_env={"env_vars": {"PYTHONPATH": path, "OMP_NUM_THREADS": "1"}})
     if address:
-        ray.init(address=address, **kwargs)
+        _reachable(address)
+        try:
+            ray.init(address=address, **kwargs)
+        except (ConnectionError, RuntimeError, ValueError) as err:
+            from .errors import InputError
+
+            raise InputError("--address", None, f"no Ray cluster at {address!r}: {str(err).splitlines()[0]}") from None
     else:
         ray.init(num_cpus=max(1, workers), **kwargs)
     return True
+
+
+def _reachable(address: str, timeout_s: float = 5.0) -> None:
+    """Refuse at once a cluster ``host:port`` nobody answers at (Ray itself retries for minutes)."""
+    host, sep, port = address.removeprefix("ray://").rpartition(":")
+    if address in ("auto", "local") or not sep or not port.isdigit():
+        return
+    import socket
+
+    try:
+        socket.create_connection((host, int(port)), timeout=timeout_s).close()
+    except OSError as err:
+        from .errors import InputError
+
+        raise InputError("--address", None, f"no Ray cluster answers at {address!r} ({err})") from None
 
 
 def map_jobs(fn: Callable[..., Any], jobs: list[tuple], *, workers: int = 1, address: str | None = None,

@@ -37,7 +37,7 @@ def test_sweep_resumes_from_its_cells_and_refuses_bad_axes(tmp_path, capsys):
     again = sweep(tmp_path, "s")
     assert "11 from" in capsys.readouterr().out
     pd.testing.assert_frame_equal(first.drop(columns="train_cpu_s"), again.drop(columns="train_cpu_s"))
-    for bad in (["--set", "speed=1"], ["--set", "max_var=a"], ["--policies", "nonsense"]):
+    for bad in (["--set", "speed=1"], ["--set", "max_var=a"], ["--policies", "nonsense"], ["--address", "127.0.0.1:1"]):
         args = ["sweep", "builtin:tiny", "--policies", "stay", "--out", str(tmp_path / "x"), *bad]
         assert main(args) == 2
         assert "cdec-sumo" in capsys.readouterr().err
