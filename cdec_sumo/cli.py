@@ -1,7 +1,7 @@
-"""The `cdec-sumo` command line: simulate, train, evaluate, validate, check, calibrate, view.
+"""The `cdec-sumo` command line: simulate, train, evaluate, validate, check, calibrate, sweep, view.
 
 Each subcommand's work lives in its own module (``simulate``, ``learn.commands``,
-``sumo.commands``, ``viz.commands``), imported only when that subcommand runs so that
+``sumo.commands``, ``sweep``, ``viz.commands``), imported only when that subcommand runs so that
 ``simulate`` never loads torch or SUMO. Before a command starts, :func:`check_flags` reads
 every flag it has (the one table :data:`FLAGS`: integer ranges, finite numbers) and the
 output paths (``--out``, ``--rerun``) are checked. User errors
