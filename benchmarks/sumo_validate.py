@@ -131,6 +131,14 @@ def run_one(scenario_path: str, seed: int, name: str, spec: str, episodes: int, 
     return row
 
 
+def same_row(a: dict, b: dict, timing=("wall_s", "sumo_s", "rtf")) -> bool:
+    """Whether two runs' rows agree in all but their timings (nan equal to nan)."""
+    def same(x, y) -> bool:
+        return x == y or (isinstance(x, float) and isinstance(y, float) and math.isnan(x) and math.isnan(y))
+
+    return a.keys() == b.keys() and all(same(a[k], b[k]) for k in a if k not in timing)
+
+
 def run_name(job: tuple) -> str:
     """The cache file name of a :func:`run_one` job (what its policy is made from left out)."""
     return job_name(job[:3] + job[4:6])
@@ -203,9 +211,7 @@ def main(argv=None) -> int:
         rows_all = run_jobs(run_one, jobs, workers=max(2, args.workers), address=args.address,
                             describe=describe, label="Ray runs")
         t_ray = time.perf_counter() - t0
-        timing = ("wall_s", "sumo_s", "rtf")
-        same = all({k: v for k, v in a.items() if k not in timing} == {k: v for k, v in b.items() if k not in timing}
-                   for a, b in zip(serial, rows_all))
+        same = all(same_row(a, b) for a, b in zip(serial, rows_all))
     else:
         cache = Path(args.cache) if args.cache else None
         rows_all = run_jobs(run_one, jobs, cache, workers=args.workers, address=args.address, describe=describe,
