@@ -241,16 +241,24 @@ class ZoneParallelEnv(ParallelEnv):
     ``sum_j n_sa[z, j] r_t(z, j)``; these sum to the team reward less its global (QoS) part, the
     objective of the thesis's local-reward learners (fAfC). :meth:`state` is the
     :class:`FleetEnv` observation (for centralised critics). Other arguments as :class:`FleetEnv`.
+    ``sumo=True``: the zones dispatch car by car in SUMO, each step a period of
+    :class:`SumoFleetEnv` (team reward only).
     """
 
     metadata = {"name": "cdec_sumo_zones_v0", "render_modes": ["rerun"], "render_fps": 4}
 
     def __init__(self, scenario: Domain | Scenario | str | Path = "builtin:tiny", *, rewards: str = "team",
-                 render_mode: str | None = None, rrd_path: str | Path | None = None, **overrides: Any):
+                 render_mode: str | None = None, rrd_path: str | Path | None = None, sumo: bool = False,
+                 **overrides: Any):
         domain = load_domain(scenario, **overrides)
         if rewards not in ("team", "local"):
             raise InputError("environment", "rewards", f"must be 'team' or 'local' (got {rewards!r})")
-        self.fleet = FleetEnv(domain, render_mode=render_mode, rrd_path=rrd_path)
+        if sumo:
+            if rewards != "team" or render_mode is not None:
+                raise InputError("environment", "sumo", "the zones in SUMO share the team reward and do not render")
+            self.fleet: FleetEnv = SumoFleetEnv(domain)
+        else:
+            self.fleet = FleetEnv(domain, render_mode=render_mode, rrd_path=rrd_path)
         self.domain, self.rewards, self.render_mode = domain, rewards, render_mode
         self.possible_agents = [f"zone_{z}" for z in domain.scenario.zone_ids]
         self.agents: list[str] = []
@@ -286,7 +294,7 @@ class ZoneParallelEnv(ParallelEnv):
                 raise InputError("environment", f"actions[{agent!r}]",
                                  f"must be finite logits of shape ({A},) (got shape {row.shape})")
             logits[z] = row
-        _, reward, done, _, info = self.fleet._step(masked_softmax(logits, self.domain.valid))
+        _, reward, done, truncated, info = self.fleet._step(masked_softmax(logits, self.domain.valid))
         if self.rewards == "team":
             rewards = dict.fromkeys(self.agents, reward)
         else:
@@ -296,8 +304,8 @@ class ZoneParallelEnv(ParallelEnv):
             rewards = {a: float(per_zone[z]) for z, a in enumerate(self.possible_agents)}
         obs, infos = self._observations(), self._infos(info)
         terminations = dict.fromkeys(self.agents, done)
-        truncations = dict.fromkeys(self.agents, False)
-        if done:
+        truncations = dict.fromkeys(self.agents, truncated)
+        if done or truncated:
             self.agents = []
         return obs, rewards, terminations, truncations, infos
 
@@ -323,9 +331,6 @@ class ZoneParallelEnv(ParallelEnv):
         return {a: {"move_mask": self.domain.valid[z].copy(), **kpis} for z, a in enumerate(self.possible_agents)}
 
 
-__all__ = ["ENV_ID", "LOGIT_BOUND", "FleetEnv", "ZoneParallelEnv", "load_domain", "masked_softmax"]
-
-
 class SumoFleetEnv(FleetEnv):
     """:class:`FleetEnv`'s agent car by car in SUMO: one step is one period of a bridged SUMO run.
 
@@ -337,9 +342,10 @@ class SumoFleetEnv(FleetEnv):
     booked during it (fares of delivered passengers, by their request period, less the period's
     empty driving), so an episode's rewards add up to the run's objective; the last step also
     lets the passengers under way finish (``drain_s``). ``info``: the period's KPIs as in
-    ``validate``'s ``kpis.parquet`` (without wall time and waiting times, known after the run). SUMO runs in this process (libsumo: one simulation per
-    process, so one such env per process); a step SUMO cannot finish (gridlock, crash) ends the
-    episode as truncated with ``info["status"]``. Needs a scenario with a ``[network]``.
+    ``validate``'s ``kpis.parquet`` (without wall time and waiting times, known after the run).
+    SUMO runs in this process (libsumo: one simulation per process, so one such env per
+    process); a step SUMO cannot finish (gridlock, crash) ends the episode as truncated with
+    ``info["status"]``. Needs a scenario with a ``[network]``.
     """
 
     metadata = {"render_modes": []}
@@ -409,3 +415,7 @@ class SumoFleetEnv(FleetEnv):
         if self._runner is not None:
             runner, self._runner, self._bridge = self._runner, None, None
             runner.__exit__(None, None, None)
+
+
+__all__ = ["ENV_ID", "LOGIT_BOUND", "FleetEnv", "ZoneParallelEnv", "SumoFleetEnv", "FleetAgentPolicy",
+           "fleet_observation", "load_domain", "masked_softmax"]

@@ -251,3 +251,19 @@ def test_sumo_env_passes_check_env_and_replays_validate(tmp_path):
     scen = load_scenario(GRID3)
     out = run_in_sumo(prepare(scen, 3), "stay", tmp_path / "validate", policy=Stay(), write=False)
     assert sum(episodes[0]) == pytest.approx(float(out.result.kpis["objective"].sum()), rel=1e-9)
+
+
+def test_zone_env_in_sumo_passes_the_parallel_api_test():
+    env = ZoneParallelEnv(GRID3, sumo=True)
+    parallel_api_test(env, num_cycles=8)
+    obs, infos = env.reset(seed=2)
+    steps = 0
+    while env.agents:
+        obs, rewards, terms, truncs, infos = env.step({a: np.zeros(env.domain.n_actions) for a in env.agents})
+        steps += 1
+        assert len(set(rewards.values())) == 1  # the team reward
+        assert not any(truncs.values())
+    assert steps == env.domain.horizon
+    env.close()
+    with pytest.raises(InputError, match="team reward"):
+        ZoneParallelEnv(GRID3, sumo=True, rewards="local")
