@@ -50,15 +50,16 @@ def start_ray(workers: int, address: str | None = None) -> bool:
     ``workers`` CPUs started here. False if Ray was up already (the caller's to stop)."""
     import ray
 
+    address = address or os.environ.get("RAY_ADDRESS") or None
+    if address:
+        _reachable(address)
     if ray.is_initialized():
         return False
-    address = address or os.environ.get("RAY_ADDRESS") or None
     # Workers of a local Ray import what this process can: the scripts' own folders included.
     path = os.pathsep.join(p for p in sys.path if p and Path(p).is_dir())
     kwargs: dict[str, Any] = dict(include_dashboard=False, configure_logging=False, log_to_driver=True,
                                   runtime_env={"env_vars": {"PYTHONPATH": path, "OMP_NUM_THREADS": "1"}})
     if address:
-        _reachable(address)
         try:
             ray.init(address=address, **kwargs)
         except (ConnectionError, RuntimeError, ValueError) as err:
