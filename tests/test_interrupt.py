@@ -20,8 +20,11 @@ from conftest import ROOT
 
 def _start(*argv: str) -> subprocess.Popen:
     env = {**os.environ, "PYTHONPATH": str(ROOT), "TQDM_DISABLE": "1"}
+    # SIGINT back to its default in the child: a suite started in the background by a
+    # non-interactive shell (`bash .ci/run &`) inherits it ignored, and so would the command.
     return subprocess.Popen([sys.executable, "-m", "cdec_sumo.cli", *argv], cwd=ROOT, env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
 
 
 def _interrupt_when(proc: subprocess.Popen, ready, timeout_s: float = 60.0) -> tuple[int, str]:
