@@ -47,6 +47,7 @@ GENERATOR_KEYS = ("generator", "trips_per_period", "business_zones", "residentia
                   "night_factor")
 DEMAND_KEYS = ("file", "max_var", "sampling", "distance_decay_km", "events") + GENERATOR_KEYS
 DEMAND_COLUMNS = ("period", "origin", "destination", "count")
+PAIR_COLUMNS = ("origin", "destination", "fare", "time_s")  # a zone-pair table ([fares] / [busy] file)
 CALIBRATION_SUFFIXES = (".toml",)  # what cdec-sumo calibrate writes
 
 
@@ -81,6 +82,7 @@ class Scenario:
     sumo: dict[str, Any] = field(default_factory=dict)  # SUMO-side settings, passed through
     learning: dict[str, Any] = field(default_factory=dict)  # learning hyper-parameters
     calibration: Path | None = None  # [calibration] file (Parquet or TOML), resolved; None: none
+    trip_time_s: np.ndarray | None = None  # [Z, Z] a passenger trip's duration ([busy] file); None: time_s
 
     @property
     def n_zones(self) -> int:
@@ -204,7 +206,7 @@ def _build(r: Table, base: Path) -> Scenario:
     start_hour = r.number("start_hour", 0.0, lo=0.0, hi=24.0)
     if start_hour == 24.0:
         raise r.error("start_hour", "must be in [0, 24) (got 24.0)")
-    busy = r.sub("busy", ("max_periods", "speed_kmh"))
+    busy = r.sub("busy", ("max_periods", "speed_kmh", "file"))
     max_busy = busy.integer("max_periods", 0, lo=0)
     speed_kmh = busy.number("speed_kmh", 25.0, lo=1.0, hi=1000.0)
 
@@ -224,11 +226,19 @@ def _build(r: Table, base: Path) -> Scenario:
 
     initial = _initial(r.sub("initial", ("distribution",)), index, demand_mean)
 
-    fares = r.sub("fares", ("base", "per_km"))
+    fares = r.sub("fares", ("base", "per_km", "file"))
     fare = (fares.number("base", 3.0, lo=0.0, hi=MAX_MONEY)
             + fares.number("per_km", 1.5, lo=0.0, hi=MAX_MONEY) * dist_km)
-    costs = r.sub("costs", ("move_per_km",))
-    move_cost = costs.number("move_per_km", 0.3, lo=0.0, hi=MAX_MONEY) * dist_km * (1.0 - np.eye(n_z))
+    if fares.has("file"):  # per-pair fares (e.g. from trip records); the formula for the others
+        table_fare, given = _pair_file(fares, "file", base, index, "fare", MAX_MONEY)
+        fare = np.where(given, table_fare, fare)
+    costs = r.sub("costs", ("move_per_km", "move_per_min"))
+    move_cost = (costs.number("move_per_km", 0.3, lo=0.0, hi=MAX_MONEY) * dist_km
+                 + costs.number("move_per_min", 0.0, lo=0.0, hi=MAX_MONEY) * time_s / 60.0) * (1.0 - np.eye(n_z))
+    trip_time_s = None
+    if busy.has("file"):  # trip durations per pair (busy periods); free-flow time for the others
+        table_time, given = _pair_file(busy, "file", base, index, "time_s", 7 * 86400.0)
+        trip_time_s = np.where(given, table_time, time_s)
     for arr, table, key in ((fare, fares, "per_km"), (move_cost, costs, "move_per_km")):
         if not np.isfinite(arr).all():  # a large rate times a large distance
             raise table.error(key, "gives non-finite amounts with these distances")
@@ -257,6 +267,7 @@ def _build(r: Table, base: Path) -> Scenario:
         demand_sampling=sampling, sigma=_sigma(seed, n_z, max_var), fare=fare, move_cost=move_cost,
         qos_alpha=alpha, qos_weight=weight, qos_zones=qos_zones, max_busy_periods=max_busy,
         network=network, sumo=dict(sumo), learning=dict(learning), calibration=calibration,
+        trip_time_s=trip_time_s,
     )
 
 
@@ -549,48 +560,84 @@ def daily_profile_demand(n_z, hours, trips, business, residential, dist_km,
 
 def _demand_file(path: Path, index, horizon) -> np.ndarray:
     src = str(path)
-    try:
-        if path.suffix == ".parquet":
-            df = pd.read_parquet(path)
-        else:
-            df = pd.read_csv(path)
-    except FileNotFoundError:
-        raise InputError(src, None, "demand file not found") from None
-    except pd.errors.EmptyDataError:
-        raise InputError(src, None, f"empty demand table (need the columns {', '.join(DEMAND_COLUMNS)})") from None
-    except Exception as err:  # pandas/pyarrow raise many types for a broken file
-        raise InputError(src, None, f"unreadable demand table: {str(err).splitlines()[0]}") from None
-    for col in df.columns:
-        if col not in DEMAND_COLUMNS:
-            raise InputError(src, str(col), f"unknown column{did_you_mean(str(col), DEMAND_COLUMNS)} "
-                                            f"(have: {', '.join(DEMAND_COLUMNS)})")
+    df = _read_table(path, "demand", DEMAND_COLUMNS)
     for col in DEMAND_COLUMNS:
         if col not in df.columns:
             raise InputError(src, col, f"missing column (need {', '.join(DEMAND_COLUMNS)})")
-    if len(df) == 0:
-        raise InputError(src, None, "the table has a header and no rows")
-    row = lambda mask: int(np.argmax(np.asarray(mask))) + 2  # noqa: E731 (1-based, after the header)
-    zones = {}
-    for col in ("origin", "destination"):
-        names = pd.Series(["" if pd.isna(v) else str(v) for v in df[col]], dtype=object)
-        unknown = ~names.isin(list(index))
-        if unknown.any():
-            bad = names[unknown].iloc[0]
-            raise InputError(src, col, f"unknown zone {bad!r}{did_you_mean(bad, index)} in row {row(unknown)}")
-        zones[col] = names.map(index).to_numpy(int)
-    count = pd.to_numeric(df["count"], errors="coerce").astype(float)
-    if not np.isfinite(count).all():
-        raise InputError(src, "count", f"not a finite number in row {row(~np.isfinite(count))}")
-    if ((count < 0) | (count > MAX_TRIPS)).any():
-        raise InputError(src, "count", f"must be in [0, {MAX_TRIPS:g}] in row {row((count < 0) | (count > MAX_TRIPS))}")
+    zones = {col: _zone_column(df, src, col, index) for col in ("origin", "destination")}
+    count = _number_column(df, src, "count", MAX_TRIPS)
     period = pd.to_numeric(df["period"], errors="coerce").astype(float)
     bad = ~np.isfinite(period) | (period != period.round()) | (period < 0) | (period >= horizon)
     if bad.any():
         raise InputError(src, "period", f"must be integers in [0, {horizon}) "
-                                        f"(row {row(bad)}: {str(df['period'].iloc[row(bad) - 2])!r})")
+                                        f"(row {_row(bad)}: {str(df['period'].iloc[_row(bad) - 2])!r})")
     out = np.zeros((horizon, len(index), len(index)))
-    np.add.at(out, (period.to_numpy(int), zones["origin"], zones["destination"]), count.to_numpy(float))
+    np.add.at(out, (period.to_numpy(int), zones["origin"], zones["destination"]), count)
     return out
+
+
+def _read_table(path: Path, what: str, columns: tuple[str, ...]) -> pd.DataFrame:
+    """A CSV or Parquet table, every column known (the nearest known one suggested)."""
+    src = str(path)
+    try:
+        df = pd.read_parquet(path) if path.suffix == ".parquet" else pd.read_csv(path)
+    except FileNotFoundError:
+        raise InputError(src, None, f"{what} file not found") from None
+    except pd.errors.EmptyDataError:
+        raise InputError(src, None, f"empty {what} table (need the columns {', '.join(columns)})") from None
+    except Exception as err:  # pandas/pyarrow raise many types for a broken file
+        raise InputError(src, None, f"unreadable {what} table: {str(err).splitlines()[0]}") from None
+    for col in df.columns:
+        if col not in columns:
+            raise InputError(src, str(col), f"unknown column{did_you_mean(str(col), columns)} "
+                                            f"(have: {', '.join(columns)})")
+    if len(df) == 0:
+        raise InputError(src, None, "the table has a header and no rows")
+    return df
+
+
+def _row(mask) -> int:
+    """The 1-based file row (after the header) of the first True in ``mask``."""
+    return int(np.argmax(np.asarray(mask))) + 2
+
+
+def _zone_column(df: pd.DataFrame, src: str, col: str, index) -> np.ndarray:
+    names = pd.Series(["" if pd.isna(v) else str(v) for v in df[col]], dtype=object)
+    unknown = ~names.isin(list(index))
+    if unknown.any():
+        bad = names[unknown].iloc[0]
+        raise InputError(src, col, f"unknown zone {bad!r}{did_you_mean(bad, index)} in row {_row(unknown)}")
+    return names.map(index).to_numpy(int)
+
+
+def _number_column(df: pd.DataFrame, src: str, col: str, hi: float) -> np.ndarray:
+    value = pd.to_numeric(df[col], errors="coerce").astype(float).to_numpy()
+    if not np.isfinite(value).all():
+        raise InputError(src, col, f"not a finite number in row {_row(~np.isfinite(value))}")
+    if ((value < 0) | (value > hi)).any():
+        raise InputError(src, col, f"must be in [0, {hi:g}] in row {_row((value < 0) | (value > hi))}")
+    return value
+
+
+def _pair_file(t: Table, key: str, base: Path, index, column: str, hi: float) -> tuple[np.ndarray, np.ndarray]:
+    """(value [Z, Z], given [Z, Z] bool) of ``column`` from the zone-pair table ``t[key]``
+    (columns origin, destination and any of fare, time_s; one row per pair)."""
+    path = base / t.text(key)
+    src = str(path)
+    df = _read_table(path, "zone-pair", PAIR_COLUMNS)
+    for col in ("origin", "destination", column):
+        if col not in df.columns:
+            raise InputError(src, col, f"missing column (named by {t.prefix}{key}; need origin, destination, {column})")
+    o, d = (_zone_column(df, src, c, index) for c in ("origin", "destination"))
+    dup = pd.Series(o * len(index) + d).duplicated().to_numpy()
+    if dup.any():
+        raise InputError(src, None, f"pair {df['origin'].iloc[_row(dup) - 2]!r} -> "
+                                    f"{df['destination'].iloc[_row(dup) - 2]!r} given twice (row {_row(dup)})")
+    value = np.zeros((len(index), len(index)))
+    given = np.zeros_like(value, bool)
+    value[o, d] = _number_column(df, src, column, hi)
+    given[o, d] = True
+    return value, given
 
 
 def _initial(init: Table, index, demand_mean) -> np.ndarray:
@@ -632,7 +679,8 @@ def qos_weights(scen: Scenario) -> np.ndarray:
 
 def busy_periods(scen: Scenario) -> np.ndarray:
     """Extra periods a trip z -> z'' keeps a taxi busy, clipped to [0, C]: [Z, Z] int."""
-    periods = np.ceil(scen.time_s / scen.period_s - 1e-9).astype(int) - 1
+    time_s = scen.time_s if scen.trip_time_s is None else scen.trip_time_s
+    periods = np.ceil(time_s / scen.period_s - 1e-9).astype(int) - 1
     return np.clip(periods, 0, scen.max_busy_periods) if scen.max_busy_periods else np.zeros_like(periods)
 
 
