@@ -254,9 +254,9 @@ class ZoneParallelEnv(ParallelEnv):
         if rewards not in ("team", "local"):
             raise InputError("environment", "rewards", f"must be 'team' or 'local' (got {rewards!r})")
         if sumo:
-            if rewards != "team" or render_mode is not None:
-                raise InputError("environment", "sumo", "the zones in SUMO share the team reward and do not render")
-            self.fleet: FleetEnv = SumoFleetEnv(domain)
+            if rewards != "team":
+                raise InputError("environment", "sumo", "the zones in SUMO share the team reward")
+            self.fleet: FleetEnv = SumoFleetEnv(domain, render_mode=render_mode, rrd_path=rrd_path)
         else:
             self.fleet = FleetEnv(domain, render_mode=render_mode, rrd_path=rrd_path)
         self.domain, self.rewards, self.render_mode = domain, rewards, render_mode
@@ -345,16 +345,29 @@ class SumoFleetEnv(FleetEnv):
     ``validate``'s ``kpis.parquet`` (without wall time and waiting times, known after the run).
     SUMO runs in this process (libsumo: one simulation per process, so one such env per
     process); a step SUMO cannot finish (gridlock, crash) ends the episode as truncated with
-    ``info["status"]``. Needs a scenario with a ``[network]``.
+    ``info["status"]``. Needs a scenario with a ``[network]``. ``render_mode="rerun"`` records
+    each episode's SUMO run to ``rrd_path`` as ``validate --rerun`` does (the taxis car by car,
+    the zones' counts and the KPIs; episode e's period t at e * H + t).
     """
 
-    metadata = {"render_modes": []}
+    metadata = {"render_modes": ["rerun"], "render_fps": 4}
 
     def __init__(self, scenario: Domain | Scenario | str | Path, *, out_dir: str | Path | None = None,
-                 use_traci: bool = False, **overrides: Any):
+                 use_traci: bool = False, render_mode: str | None = None, rrd_path: str | Path | None = None,
+                 **overrides: Any):
         super().__init__(scenario, **overrides)
         if not self.domain.scenario.network:
             raise InputError(self.domain.scenario.source, "network", "SumoFleetEnv needs a scenario with a [network]")
+        if render_mode not in (None, *self.metadata["render_modes"]):
+            raise InputError("environment", "render_mode", f"must be None or 'rerun' (got {render_mode!r})")
+        self.render_mode = render_mode
+        self._recording = self._observer = None
+        if render_mode == "rerun":
+            if rrd_path is None:
+                raise InputError("environment", "rrd_path", "render_mode='rerun' needs the path of the .rrd to write")
+            from .viz.record import FleetRecording
+
+            self._recording = FleetRecording(rrd_path, self.domain.scenario, self.domain, "env", sides=("sumo",))
         import tempfile
 
         self._out = Path(out_dir) if out_dir is not None else Path(tempfile.mkdtemp(prefix="cdec-sumo-env-"))
@@ -374,8 +387,12 @@ class SumoFleetEnv(FleetEnv):
         self._out.mkdir(parents=True, exist_ok=True)
         runner, rng = make_runner(setup, self._out, use_traci=self._use_traci)
         self._runner = runner.__enter__()
+        if self._recording is not None:
+            from .viz.record import SumoRecorder
+
+            self._observer = SumoRecorder(self._recording, episode=self._episode + 1)
         self._bridge = Bridge(runner, setup.domain, _Given(np.zeros((self.domain.n_states, self.domain.n_actions))),
-                              setup.zmap, setup.taxis, setup.passengers, setup.demand, rng)
+                              setup.zmap, setup.taxis, setup.passengers, setup.demand, rng, observer=self._observer)
         self._bridge.start()
         self.demand, self.t, self._booked = setup.demand, 0, 0.0
         self.n_s = self._bridge.table.n_s[0, 0].copy()
@@ -408,10 +425,17 @@ class SumoFleetEnv(FleetEnv):
         return self._obs(), reward, terminated, truncated, info
 
     def close(self) -> None:
+        """End the SUMO run and complete the recording, if any (may be called more than once)."""
         self._close_sumo()
+        if self._recording is not None:
+            self._recording.close()
+            self._recording = None
         super().close()
 
     def _close_sumo(self) -> None:
+        if self._observer is not None:
+            self._observer.flush()
+            self._observer = None
         if self._runner is not None:
             runner, self._runner, self._bridge = self._runner, None, None
             runner.__exit__(None, None, None)

@@ -240,7 +240,7 @@ def test_sumo_env_passes_check_env_and_replays_validate(tmp_path):
     for _ in range(2):
         obs, info = env.reset(seed=3)
         assert info["sumo_seed"] == 3 and obs in env.observation_space
-        rewards, served, done = [], 0.0, False
+        rewards, done = [], False
         while not done:
             obs, reward, done, truncated, info = env.step(stay)
             assert not truncated and info["status"] == "ok"
@@ -267,3 +267,30 @@ def test_zone_env_in_sumo_passes_the_parallel_api_test():
     env.close()
     with pytest.raises(InputError, match="team reward"):
         ZoneParallelEnv(GRID3, sumo=True, rewards="local")
+
+
+def test_sumo_env_renders_each_episode_to_rerun(tmp_path):
+    """The SUMO env's recording read back: every period of two episodes, the free taxis per zone
+    as the env saw them at each period start, and the taxis car by car."""
+    from cdec_sumo.envs import SumoFleetEnv
+    from cdec_sumo.viz.readback import entity_paths, read_component
+
+    rrd = tmp_path / "sumo-env.rrd"
+    env = SumoFleetEnv(GRID3, out_dir=tmp_path / "env", render_mode="rerun", rrd_path=rrd)
+    H, Z = env.domain.horizon, env.domain.n_zones
+    stay, free = _stay_logits(env.domain), []
+    for seed in (3, 4):
+        env.reset(seed=seed)
+        done = False
+        while not done:
+            free.append(env.n_s[:Z].copy())
+            _, _, done, truncated, _ = env.step(stay)
+            assert not truncated
+    env.close()
+    env.close()
+    df = read_component(rrd, "sumo/zones/free", "Scalars:scalars")
+    assert df["period"].tolist() == list(range(2 * H))
+    np.testing.assert_array_equal(np.stack(df["value"].to_numpy()), np.array(free))
+    assert "/sumo/vehicles" in entity_paths(rrd)
+    with pytest.raises(InputError, match="rrd_path"):
+        SumoFleetEnv(GRID3, render_mode="rerun")
