@@ -7,9 +7,15 @@ city: demand multiplier, start hour, rebalancing cost, minutes per step). Fields
 the files: ``shared/data/rl4amod/NOTICE.md``, copied next to the data in ``scenarios/_sources``.
 
 :func:`import_city` writes one scenario folder per city, modelling the window the peer
-evaluates on (its ``setup_macro``/``AMoD``): ``steps`` periods of the city's step (3 minutes,
-4 for Brooklyn; 20 steps) from its start hour, so that both simulators see the same demand per
-period and can be compared count for count. Within that window:
+evaluates on (its ``setup_macro``/``AMoD``: 20 steps of the city's step, 3 minutes, 4 for
+Brooklyn, from its start hour), in periods of two of its steps (6 min; 8 for Brooklyn). Why
+two: the count tables grow as the period's inverse cube (periods H, and busy states C per
+zone squared in n_sas), and at the peer's own 3 min MCAC ran 18 iterations in 30 CPU s on
+shenzhen_north (23 zones, C = 20); at 6 min the median trip of the short-trip cities
+(Manhattan, Porto: 6-8 min) still lasts about one period, so the model's one trip per free
+taxi and period does not cap their service. Busy states cover trips up to the 99th
+percentile of trip duration (a longer trip frees its taxi at that length: < 1% of trips).
+Within that window:
 
 - demand: the per-minute rates times ``demand_ratio``, summed over each period (the peer's
   ``demand_input``; both draw Poisson counts with these means);
@@ -47,6 +53,8 @@ from .errors import InputError
 NOMINAL_KMH = 25.0  # distances from times, for the layout only (the files have no distances)
 PEER_STEPS = 20  # the peer's episode (src/config/simulator/macro.yaml: max_steps)
 PEER_STEP_MIN = 3  # its minutes per step where calibrated_parameters.json names none
+STEPS_PER_PERIOD = 2  # our period: two of the peer's steps (6 min; 8 for Brooklyn), see below
+BUSY_QUANTILE = 0.99  # C covers the trips up to this quantile of trip duration (demand-weighted)
 
 
 def read_json(path: str | Path) -> dict:
@@ -70,7 +78,8 @@ class City:
 
     name: str
     source: str
-    step_min: int
+    step_min: int  # our period
+    peer_step_min: int  # the peer's step (its demand window and fleet rule use it)
     start_min: int  # minute of the day the window starts
     steps: int
     demand_ratio: float
@@ -105,17 +114,21 @@ def _rows(doc: dict, src: str, key: str, fields: tuple[str, ...]) -> pd.DataFram
     return df
 
 
-def read_city(scenario_json: str | Path, params: dict, name: str, steps: int = PEER_STEPS,
-              step_min: int | None = None) -> City:
-    """Read ``scenario_<name>.json`` with ``params`` (its entry of calibrated_parameters.json)."""
+def read_city(scenario_json: str | Path, params: dict, name: str, peer_steps: int = PEER_STEPS,
+              steps_per_period: int = STEPS_PER_PERIOD) -> City:
+    """Read ``scenario_<name>.json`` with ``params`` (its entry of calibrated_parameters.json):
+    the peer's window of ``peer_steps`` steps, in periods of ``steps_per_period`` steps."""
     src = str(scenario_json)
     doc = read_json(scenario_json)
     for key in ("demand_ratio", "json_hr", "beta"):
         if not isinstance(params.get(key), (int, float)) or not math.isfinite(params[key]) or params[key] < 0:
             raise InputError("calibrated_parameters.json", f"{name}.{key}", f"missing or not a number >= 0 (got {params.get(key)!r})")
-    step = int(step_min or params.get("test_tstep", PEER_STEP_MIN))
-    if step < 1 or steps < 1:
-        raise InputError(src, None, f"need steps >= 1 and minutes per step >= 1 (got {steps}, {step})")
+    step = int(params.get("test_tstep", PEER_STEP_MIN))
+    if step < 1 or peer_steps < 1 or steps_per_period < 1 or peer_steps % steps_per_period:
+        raise InputError(src, None, f"need steps >= 1 in whole periods and minutes per step >= 1 "
+                                    f"(got {peer_steps} steps of {step} min, {steps_per_period} per period)")
+    period_min = step * steps_per_period
+    steps = peer_steps // steps_per_period
     try:
         n = int(doc["nlat"]) * int(doc["nlon"])
     except (KeyError, TypeError, ValueError):
@@ -137,10 +150,10 @@ def read_city(scenario_json: str | Path, params: dict, name: str, steps: int = P
     hour = int(params["json_hr"])
     start = hour * 60
     ratio = float(params["demand_ratio"])
-    win = dem[(dem.time_stamp >= start) & (dem.time_stamp < start + steps * step)]
+    win = dem[(dem.time_stamp >= start) & (dem.time_stamp < start + peer_steps * step)]
     if win.empty:
-        raise InputError(src, "demand", f"no trips in the window {hour}:00 + {steps * step} min")
-    period = ((win.time_stamp - start) // step).astype(int).to_numpy()
+        raise InputError(src, "demand", f"no trips in the window {hour}:00 + {peer_steps * step} min")
+    period = ((win.time_stamp - start) // period_min).astype(int).to_numpy()
     o, d = win.origin.to_numpy(), win.destination.to_numpy()
     w = win.demand.to_numpy() * ratio
     demand = np.zeros((steps, n, n))
@@ -161,7 +174,7 @@ def read_city(scenario_json: str | Path, params: dict, name: str, steps: int = P
         i, j = map(int, np.argwhere(np.isnan(reb_min))[0])
         raise InputError(src, "rebTime", f"no time from region {i} to {j} at hour {hour}")
 
-    mid = hour + int(round(step / 2 * steps / 60))  # the peer's rule (macro_env.Scenario)
+    mid = hour + int(round(step / 2 * peer_steps / 60))  # the peer's rule (macro_env.Scenario)
     row = acc[acc.hour == mid]
     if row.empty:
         raise InputError(src, "totalAcc", f"no fleet size for hour {mid}")
@@ -172,7 +185,7 @@ def read_city(scenario_json: str | Path, params: dict, name: str, steps: int = P
         if i != j:
             nb[i].add(j)
             nb[j].add(i)
-    return City(name=name, source=src, step_min=step, start_min=start, steps=steps, demand_ratio=ratio,
+    return City(name=name, source=src, step_min=period_min, peer_step_min=step, start_min=start, steps=steps, demand_ratio=ratio,
                 beta=float(params["beta"]), fleet=fleet, zone_ids=[f"r{k}" for k in range(n)],
                 adjacency=[sorted(s) for s in nb], reb_min=reb_min, demand=demand, price=price, trip_min=trip)
 
@@ -213,14 +226,17 @@ def write_city(city: City, out: str | Path) -> Path:
                   "time_s": np.round(city.trip_min[o, d] * 60.0, 1)}).to_csv(out / "pairs.csv", index=False)
 
     period_s = city.step_min * 60
-    longest = float(city.trip_min.max()) * 60.0
+    w = city.demand.sum(0)[city.trip_min > 0]
+    tt = city.trip_min[city.trip_min > 0]
+    order = np.argsort(tt, kind="stable")
+    longest = float(tt[order][np.searchsorted(np.cumsum(w[order]) / w.sum(), BUSY_QUANTILE)]) * 60.0
     max_busy = max(0, int(math.ceil(longest / period_s - 1e-9)) - 1)
     h, m = divmod(city.start_min, 60)
     trips = city.demand.sum()
     toml = f"""# {city.name}: RL4AMOD's zonal demand (real trip records; MIT, see ../_sources/rl4amod/NOTICE.md),
 # imported by `python scenarios/build.py` from {Path(city.source).name}; do not edit by hand.
-# The peer's evaluation window: {city.steps} periods of {city.step_min} min from {h:02d}:{m:02d}, its step, so
-# that demand per period, trip durations and the fleet are the peer's (see cdec_sumo/rl4amod.py).
+# The peer's evaluation window ({city.steps * city.step_min // city.peer_step_min} steps of {city.peer_step_min} min from {h:02d}:{m:02d}) in {city.steps} periods of two steps:
+# its demand, trip durations, fleet and costs (why two steps: see cdec_sumo/rl4amod.py).
 # {Z} regions, {city.fleet} vehicles ({city.fleet // Z} per region, the peer's split), {trips:.0f} expected trips
 # (demand_ratio {city.demand_ratio:g}); fares are prices net of {city.beta:g} per driving minute.
 name = "{city.name}"
@@ -254,19 +270,18 @@ weight = 0.0
 
 [busy]
 file = "pairs.csv"            # time_s: mean trip duration per pair
-max_periods = {max_busy}             # the longest trip, {longest / 60:.0f} min, in {city.step_min}-min periods
+max_periods = {max_busy}             # trips up to {longest / 60:.0f} min ({BUSY_QUANTILE:.0%} of them) in {city.step_min}-min periods
 """
     (out / "scenario.toml").write_text(toml)
     return out / "scenario.toml"
 
 
-def import_city(scenario_json: str | Path, params_json: str | Path, name: str, out: str | Path,
-                steps: int = PEER_STEPS, step_min: int | None = None) -> Path:
+def import_city(scenario_json: str | Path, params_json: str | Path, name: str, out: str | Path) -> Path:
     """Read one city and write its scenario folder; returns the scenario file."""
     params = read_json(params_json)
     if name not in params or not isinstance(params[name], dict):
         raise InputError(params_json, name, f"no parameters for this city (have: {', '.join(sorted(params))})")
-    return write_city(read_city(scenario_json, params[name], name, steps, step_min), out)
+    return write_city(read_city(scenario_json, params[name], name), out)
 
 
 __all__ = ["City", "read_city", "write_city", "import_city", "read_json", "mds_layout"]

@@ -37,11 +37,11 @@ def test_totals_match_the_source_files(city):
     mid_hour = par["json_hr"] + round(step / 2 * 20 / 60)
     acc = next(a["acc"] for a in doc["totalAcc"] if a["hour"] == mid_hour)
     scen = load_scenario(ROOT / "scenarios" / city)
-    assert scen.horizon == 20 and scen.period_s == 60 * step and scen.start_hour == par["json_hr"]
+    assert scen.horizon == 10 and scen.period_s == 2 * 60 * step and scen.start_hour == par["json_hr"]
     assert scen.n_zones == regions and scen.fleet_size == acc // regions * regions
     assert np.isclose(scen.demand_mean.sum(), trips * par["demand_ratio"], rtol=1e-6)
     # Each minute's trips land in the period of that minute, from the right origin.
-    first = [r for r in doc["demand"] if start <= r["time_stamp"] < start + step]
+    first = [r for r in doc["demand"] if start <= r["time_stamp"] < start + 2 * step]  # two steps a period
     by_origin = np.zeros(regions)
     for r in first:
         by_origin[r["origin"]] += r["demand"] * par["demand_ratio"]
@@ -72,7 +72,8 @@ def test_fares_are_prices_net_of_operating_cost_and_trips_keep_taxis_busy():
     price = (w * [r["price"] for r in rows]).sum() / w.sum()
     minutes = (w * [r["travel_time"] for r in rows]).sum() / w.sum()
     assert np.isclose(scen.fare[o, d], price - par["beta"] * minutes, atol=1e-3)
-    assert busy_periods(scen)[o, d] == int(np.ceil(minutes * 60 / scen.period_s - 1e-9)) - 1
+    assert busy_periods(scen)[o, d] == min(int(np.ceil(minutes * 60 / scen.period_s - 1e-9)) - 1, scen.max_busy_periods)
+    assert scen.max_busy_periods >= 2  # Brooklyn's trips last 19 min at the median: 8-min periods
     reb = next(r["reb_time"] for r in doc["rebTime"] if r["time_stamp"] == par["json_hr"] and r["origin"] == 3
                and r["destination"] == 4)
     assert np.isclose(scen.move_cost[3, 4], par["beta"] * reb, rtol=1e-4)
