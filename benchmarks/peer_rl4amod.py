@@ -1,0 +1,214 @@
+"""RL4AMOD's own baselines in RL4AMOD's own macro simulator, over its 13 calibrated cities.
+
+The peer (StanfordASL/RL4AMOD, MIT) is imported from its checkout at run time (``--peer``), never
+copied here; see ``benchmarks/_peer_adapter.py`` for how the cities are built (as its
+``testing.py::setup_macro``) and run (as its ``BaseAlgorithm.test``: episode k seeded
+``10 + k`` before reset, the same demand draws for every controller), with the free PuLP/CBC
+solver. ``mpc`` is the peer's ``MPC.mod`` solved with PuLP (its ``MPC`` class needs CPLEX).
+
+    python benchmarks/peer_rl4amod.py --peer PATH [--cities ...] [--controllers ...]
+                                      [--episodes 10] [--out results/peer_rl4amod_peer.md]
+    python benchmarks/peer_rl4amod.py --peer PATH --self-check
+
+One job per (city, controller), cached as JSON under ``--cache`` (a rerun resumes). Writes a
+Markdown table, first line the command: per city and controller, mean ± 95% t-interval over
+episodes of the reward, served demand (the peer's profit of served trips), served trips and
+rebalancing cost, and wall seconds per episode.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import shlex
+import sys
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+from scipy import stats
+from tqdm import tqdm
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+import _peer_adapter as peer_adapter  # noqa: E402
+
+CACHE = ROOT / "benchmarks" / "_cache" / "peer_rl4amod"
+DATA_FALLBACK = ROOT.parent / "shared" / "data" / "rl4amod"  # gzipped copies of the city files
+METRICS = (  # field, column, scale, decimals
+    ("reward", "reward (k$)", 1e-3, 2),
+    ("served_demand", "served demand (k$)", 1e-3, 2),
+    ("served_trips", "served trips", 1.0, 0),
+    ("rebalancing_cost", "rebalancing cost (k$)", 1e-3, 2),
+)
+CACHE_VERSION = 1  # bump when the adapter's numbers change meaning
+
+
+def mean_ci(values) -> tuple[float, float]:
+    """Mean and half-width of the 95% t-interval (nan for a single value)."""
+    x = np.asarray(values, dtype=float)
+    if len(x) < 2:
+        return float(x.mean()), math.nan
+    half = stats.t.ppf(0.975, len(x) - 1) * x.std(ddof=1) / math.sqrt(len(x))
+    return float(x.mean()), float(half)
+
+
+def fmt(values, scale: float, decimals: int) -> str:
+    """``mean ± half`` of ``values * scale``."""
+    m, h = mean_ci(np.asarray(values, dtype=float) * scale)
+    return f"{m:.{decimals}f}" + ("" if math.isnan(h) else f" ± {h:.{decimals}f}")
+
+
+def write_atomic(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` through a temporary file, so a crash leaves the old one."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def job_key(peer, city: str, controller: str, episodes: int) -> dict:
+    """What a cached job's numbers depend on."""
+    return dict(version=CACHE_VERSION, peer_commit=peer.commit, city=city, controller=controller,
+                episodes=episodes, seed=peer.sim_cfg["seed"], max_steps=peer.sim_cfg["max_steps"],
+                time_horizon=peer.sim_cfg["time_horizon"], params=peer_adapter.city_params(peer, city))
+
+
+def run_job(peer, city: str, controller: str, episodes: int, cache: Path, bar) -> list[dict]:
+    """The job's per-episode results, from ``cache`` when its key matches, else run and cached."""
+    key = job_key(peer, city, controller, episodes)
+    path = cache / f"{city}__{controller}.json"
+    if path.is_file():
+        with open(path) as f:
+            cached = json.load(f)
+        if cached.get("key") == key:
+            return cached["episodes"]
+    done = []
+
+    def progress(result):
+        done.append(result)
+        bar.set_postfix_str(f"{city}/{controller} episode {len(done)}/{episodes} "
+                            f"{result.wall_s:.1f}s")
+
+    results = [asdict(r) for r in peer_adapter.run_controller(peer, city, controller, episodes,
+                                                              on_episode=progress)]
+    write_atomic(path, json.dumps(dict(key=key, episodes=results), indent=1) + "\n")
+    return results
+
+
+def reference_note(peer, rows: dict) -> list[str]:
+    """Our Brooklyn numbers beside the peer's ``nyc_brooklyn_no_control_performance.json``."""
+    perf = peer_adapter.no_control_performance(peer, "nyc_brooklyn")
+    if perf is None:
+        return []
+    fields = ("reward", "served_demand", "rebalancing_cost")
+    lines = ["", "Peer's reference, `src/envs/data/macro/nyc_brooklyn_no_control_performance.json` "
+             "(k$, means rounded as `testing.py` rounds them): "
+             + ", ".join(f"{f} {perf[f]}" for f in fields) + "."]
+    for controller in ("no_rebalancing", "random"):
+        eps = rows.get(("nyc_brooklyn", controller))
+        if eps:
+            ours = {f: round(float(np.mean([e[f] for e in eps])) / 1000, 2) for f in fields}
+            lines.append(f"Ours, `{controller}`: " + ", ".join(f"{f} {ours[f]}" for f in fields) + ".")
+    lines.append("That file was written by `testing.py`'s no-control branch, which calls "
+                 "`setup_model(cfg, ...)` (not `cfg_copy`) and so re-tests the model under test; "
+                 "the peer's `tutorial.ipynb` shows its `random` baseline on Brooklyn at 26.52, "
+                 "48.55, 22.03 k$: the file holds a `random` run, not no rebalancing (which "
+                 "costs 0).")
+    return lines
+
+
+def table(peer, rows: dict, args, skipped: dict) -> str:
+    """The Markdown report."""
+    cmd = "python " + " ".join(shlex.quote(a) for a in [os.path.relpath(sys.argv[0], ROOT)] + sys.argv[1:])
+    lines = [
+        f"# {cmd}",
+        "",
+        f"RL4AMOD (StanfordASL, MIT) at commit `{peer.commit}`, its macro simulator and baselines, "
+        f"imported from its checkout; PuLP/CBC solvers (`cplexpath='None'`); "
+        f"{peer.sim_cfg['max_steps']} steps per episode; episode k seeded {peer.sim_cfg['seed']} + k "
+        "before `env.reset()` for every controller (common random numbers). Per city "
+        "`demand_ratio`, `json_hr`, `beta`, `test_tstep` (minutes per step, 3 where none is given) "
+        "from `calibrated_parameters.json`. Mean ± 95% t-interval over episodes; served demand is "
+        "the peer's profit of served trips (price − beta · trip time); reward = served demand − "
+        "rebalancing cost. `mpc`: the peer's `src/cplex_mod/MPC.mod` (oracle demand, horizon "
+        f"{peer.sim_cfg['time_horizon']}) solved with PuLP here, since its `MPC` class calls CPLEX; "
+        "its episodes follow `MPC.test` (19 matchings, no matching at reset, where the others have 20).",
+        "",
+        "| city | tstep | controller | episodes | " + " | ".join(c for _, c, _, _ in METRICS)
+        + " | s/episode |",
+        "|---|---:|---|---:|" + "---:|" * (len(METRICS) + 1),
+    ]
+    for city in args.cities:
+        tstep = peer_adapter.city_params(peer, city)["test_tstep"]
+        for controller in args.controllers:
+            eps = rows.get((city, controller))
+            if eps is None:
+                reason = skipped.get((city, controller), "not run")
+                lines.append(f"| {city} | {tstep} | {controller} | 0 | " + " | ".join(["—"] * len(METRICS))
+                             + f" | skipped: {reason} |")
+                continue
+            cells = [fmt([e[f] for e in eps], scale, dec) for f, _, scale, dec in METRICS]
+            wall = float(np.mean([e["wall_s"] for e in eps]))
+            lines.append(f"| {city} | {tstep} | {controller} | {len(eps)} | " + " | ".join(cells)
+                         + f" | {wall:.2f} |")
+    if "nyc_brooklyn" in args.cities:
+        lines += reference_note(peer, rows)
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--peer", required=True, help="RL4AMOD checkout (work tree)")
+    ap.add_argument("--cities", nargs="+", default=list(peer_adapter.CITIES),
+                    choices=peer_adapter.CITIES, metavar="CITY")
+    ap.add_argument("--controllers", nargs="+", default=list(peer_adapter.PEER_CONTROLLERS),
+                    choices=peer_adapter.PEER_CONTROLLERS + peer_adapter.EXTRA_CONTROLLERS)
+    ap.add_argument("--episodes", type=int, default=10)
+    ap.add_argument("--out", default=str(ROOT / "results" / "peer_rl4amod_peer.md"))
+    ap.add_argument("--cache", default=str(CACHE), help="per-job JSON results (resume)")
+    ap.add_argument("--data-fallback", default=str(DATA_FALLBACK),
+                    help="gzipped city files used where the checkout's are missing or LFS pointers")
+    ap.add_argument("--self-check", action="store_true",
+                    help="check the adapter (identity target == no_rebalancing) and exit")
+    args = ap.parse_args(argv)
+    if args.episodes < 1:
+        ap.error("--episodes must be at least 1")
+    cache = Path(args.cache)
+    try:
+        peer = peer_adapter.load_peer(args.peer, args.cities, args.data_fallback, cache / "data")
+    except peer_adapter.PeerError as e:
+        print(f"peer_rl4amod: error: {e}", file=sys.stderr)
+        return 2
+    if args.self_check:
+        t0 = time.perf_counter()
+        try:
+            lines = peer_adapter.self_check(peer)
+        except AssertionError as e:
+            print(f"peer_rl4amod: self-check FAILED: {e}", file=sys.stderr)
+            return 1
+        print("\n".join(lines))
+        print(f"self-check passed in {time.perf_counter() - t0:.1f}s")
+        return 0
+    jobs = [(c, k) for c in args.cities for k in args.controllers]
+    rows, skipped = {}, {}
+    with tqdm(jobs, desc="peer_rl4amod", unit="job", file=sys.stderr) as bar:
+        for city, controller in bar:
+            bar.set_postfix_str(f"{city}/{controller}")
+            try:
+                rows[city, controller] = run_job(peer, city, controller, args.episodes, cache, bar)
+            except RuntimeError as e:  # a solver that found no solution
+                skipped[city, controller] = str(e).splitlines()[0]
+    text = table(peer, rows, args, skipped)
+    print(text, end="")
+    write_atomic(Path(args.out), text)
+    print(f"wrote {args.out}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
