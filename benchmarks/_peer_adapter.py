@@ -276,6 +276,52 @@ class DesiredController:
         return action
 
 
+class PeerSAC:
+    """The peer's trained SAC (its GNN actor; ``ckpt/SAC_<city>_best.pth``) as a ``desired(env)``.
+
+    The checkpoint is read with ``torch.load(..., weights_only=True)`` (its state dicts only,
+    nothing unpickled) into the peer's own ``SAC`` built from ``src/config/model/sac.yaml``; the
+    action is its deterministic actor's distribution over regions times the idle vehicles, as
+    its ``SAC.test`` turns it into a target (``int(a_i * sum acc)``).
+    """
+
+    def __init__(self, peer: Peer, city: str, path: str | os.PathLike):
+        import torch
+        import yaml
+
+        raw = yaml.safe_load((peer.root / "src/config/model/sac.yaml").read_text())
+
+        def number(v):  # PyYAML reads "1e-3" as a string (YAML 1.1); omegaconf, which the peer uses, does not
+            try:
+                return float(v) if isinstance(v, str) else v
+            except ValueError:
+                return v
+
+        cfg = SimpleNamespace(**{k: number(v) for k, v in raw.items()})
+        cfg.cplexpath, cfg.directory = CPLEXPATH, f"sac/{city}"
+        try:
+            state = torch.load(path, map_location="cpu", weights_only=True)
+        except (OSError, RuntimeError, ValueError) as err:
+            raise PeerError(f"{path}: not a loadable SAC checkpoint ({str(err).splitlines()[0]})") from None
+        sac = importlib.import_module("src.algos.sac")
+        torch.manual_seed(0)
+        self.model = sac.SAC(env=make_env(peer, city, "sac"), input_size=cfg.input_size, cfg=cfg, parser=None,
+                             device=torch.device("cpu"))
+        self.model.load_state_dict(state["model"])
+        self.model.eval()
+        self.peer, self.city = peer, city
+        self._env = self._parser = None
+
+    def __call__(self, env) -> dict[int, int]:
+        if env is not self._env:
+            self._env = env
+            self._parser = self.peer.macro_env.GNNParser(env, T=self.peer.sim_cfg["time_horizon"],
+                                                         json_file=str(self.peer.data_files[f"scenario_{self.city}.json"]))
+        a = self.model.select_action(self._parser.parse_obs(env.obs), deterministic=True)
+        idle = sum(available(env).values())
+        return {n: int(a[i] * idle) for i, n in enumerate(env.region)}
+
+
 def desired_controller(peer: Peer, desired: Desired, directory: str = "desired") -> DesiredController:
     """Wrap ``desired(env) -> {region: int}`` as a controller for :func:`run_episode`."""
     return DesiredController(peer, desired, directory)
