@@ -33,7 +33,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
 from cdec_sumo.calibration import neighbour_shares, save_calibration  # noqa: E402
-from cdec_sumo.domains.taxi import TaxiDomain  # noqa: E402
+from cdec_sumo.domains import make_domain  # noqa: E402
 from cdec_sumo.scenario import load_scenario  # noqa: E402
 from cdec_sumo.sumo.calibrate import DEFAULT_POLICIES, NATIVE_MAX_TAXIS, collect, fit_scenario  # noqa: E402
 from cdec_sumo.sumo.validate import NATIVE  # noqa: E402
@@ -86,7 +86,7 @@ def main(argv=None) -> int:
     plain = load_scenario(ROOT / "scenarios" / name)
     cal_toml = calibrated_scenario(name, plain, args, cache)
     cal = load_scenario(cal_toml)
-    dom_plain, dom_cal = TaxiDomain(plain), TaxiDomain(cal)
+    dom_plain, dom_cal = make_domain(plain), make_domain(cal)
     c = dom_cal.calibration
     print(f"{name}: {plain.fleet_size} taxis, {plain.horizon} periods; calibration {cal.calibration} "
           f"(kappa {c.kappa.min():.2f}..{c.kappa.max():.2f}, beta {c.beta.min():.2f}..{c.beta.max():.2f})")

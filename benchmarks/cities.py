@@ -49,7 +49,7 @@ def train(city: str, algo: str, seed: int, minutes: float, path: str) -> tuple[i
     import torch
 
     torch.set_num_threads(1)
-    from cdec_sumo.domains.taxi import TaxiDomain
+    from cdec_sumo.domains import make_domain
     from cdec_sumo.learn.algorithms import make_learner
     from cdec_sumo.learn.checkpoint import save_checkpoint
     from cdec_sumo.learn.hparams import from_scenario
@@ -58,7 +58,7 @@ def train(city: str, algo: str, seed: int, minutes: float, path: str) -> tuple[i
 
     scen = load_scenario(ROOT / "scenarios" / city)
     t0 = time.process_time()
-    learner = make_learner(algo, TaxiDomain(scen), from_scenario(scen), seed)
+    learner = make_learner(algo, make_domain(scen), from_scenario(scen), seed)
     for _ in run(learner, minutes=minutes, clock="cpu"):
         pass
     save_checkpoint(path, learner, scen)
@@ -70,13 +70,13 @@ def evaluate(city: str, policy: str, spec: str, episodes: int) -> dict:
     import torch
 
     torch.set_num_threads(1)
-    from cdec_sumo.domains.taxi import TaxiDomain
+    from cdec_sumo.domains import make_domain
     from cdec_sumo.learn.commands import evaluate_policy
     from cdec_sumo.registry import make_policy
     from cdec_sumo.scenario import load_scenario
 
     scen = load_scenario(ROOT / "scenarios" / city)
-    domain = TaxiDomain(scen)
+    domain = make_domain(scen)
     # Empty driving: the free-flow time of every move a free taxi makes (slot 0 stays).
     slot_h = np.where(domain._free_valid, scen.time_s[domain.zone_of_state[:, None], domain.slot_zone], 0.0) / 3600
     empty: list[float] = []

@@ -55,10 +55,10 @@ def train(scenario: str, algo: str, minutes: float, path: str) -> tuple[str, int
     scen = load_scenario(ROOT / "scenarios" / scenario)
     t0 = time.process_time()
     if algo == "mcac":
-        from cdec_sumo.domains.taxi import TaxiDomain
+        from cdec_sumo.domains import make_domain
         from sumo_validate import learned_policy
 
-        _, how = learned_policy("mcac", scen, TaxiDomain(scen), None, minutes, 0, Path(path))
+        _, how = learned_policy("mcac", scen, make_domain(scen), None, minutes, 0, Path(path))
         steps = int(how.split()[1])
     else:
         from stable_baselines3 import PPO
@@ -95,12 +95,12 @@ def model_eval(scenario: str, policy: str, spec: str, episodes: int) -> dict:
     import torch
 
     torch.set_num_threads(1)
-    from cdec_sumo.domains.taxi import TaxiDomain
+    from cdec_sumo.domains import make_domain
     from cdec_sumo.scenario import load_scenario
     from cdec_sumo.simulate import run_simulation
 
     scen = load_scenario(ROOT / "scenarios" / scenario)
-    domain = TaxiDomain(scen)
+    domain = make_domain(scen)
     kpis = run_simulation(domain, load(spec, scen, domain), episodes, 0, progress=False).kpis
     per_ep = kpis.groupby("episode")[["objective", "served", "requests"]].sum()
     return dict(scenario=scenario, policy=policy, objective=per_ep["objective"].tolist(),

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from cdec_sumo.agent_based import simulate_agents
-from cdec_sumo.domains.taxi import TaxiDomain
+from cdec_sumo.domains import make_domain
 from cdec_sumo.policies import heuristic
 from cdec_sumo.sampler import sample_episodes
 from cdec_sumo.scenario import load_scenario
@@ -58,13 +58,13 @@ def main() -> None:
     args = ap.parse_args()
     base = load_scenario(ROOT / "scenarios/thesis81")
     policy = heuristic(args.policy)
-    demand = TaxiDomain(base).sample_global(np.random.default_rng(0), args.batch)
+    demand = make_domain(base).sample_global(np.random.default_rng(0), args.batch)
 
     print(f"thesis81: {base.n_zones} zones, H = {base.horizon}, batch {args.batch}, policy {args.policy}")
     print(f"{'M':>9} {'collective ep/s':>16} {'agent-based ep/s':>17} {'speedup':>8}")
     speedup = {}
     for M, agent_eps in ((8000, args.batch), (1_000_000, 1)):
-        dom = TaxiDomain(base.with_overrides(fleet_size=M))
+        dom = make_domain(base.with_overrides(fleet_size=M))
         t_coll = time_per_episode(sample_episodes, dom, policy, demand, args.repeats)
         t_agent = time_per_episode(simulate_agents, dom, policy, demand[:agent_eps],
                                    1 if M > 10_000 else args.repeats)
@@ -75,7 +75,7 @@ def main() -> None:
     print(f"{'M':>9} {'collective s/episode':>21}")
     per_ep = {}
     for M in (100, 10_000, 1_000_000):
-        dom = TaxiDomain(base.with_overrides(fleet_size=M))
+        dom = make_domain(base.with_overrides(fleet_size=M))
         per_ep[M] = time_per_episode(sample_episodes, dom, policy, demand, args.repeats)
         print(f"{M:>9} {per_ep[M]:>21.4f}")
     print(f"speedup_m8000={speedup[8000]:.2f} speedup_m1e6={speedup[1_000_000]:.1f} "

@@ -35,7 +35,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from cdec_sumo.outputs import write_text  # noqa: E402
-from cdec_sumo.domains.taxi import TaxiDomain  # noqa: E402
+from cdec_sumo.domains import make_domain  # noqa: E402
 from cdec_sumo.registry import make_policy  # noqa: E402
 from cdec_sumo.sampler import sample_episodes  # noqa: E402
 from cdec_sumo.scenario import load_scenario  # noqa: E402
@@ -112,7 +112,7 @@ def cell(cells: Path, setting: str, policy: str, args) -> dict:
     torch.set_num_threads(1)  # the networks are small; a second thread only contends with the sampler
     max_var, w = SETTINGS[setting]
     scen = load_scenario(ROOT / "scenarios/thesis81", max_var=max_var, qos_weight=w)
-    domain = TaxiDomain(scen)
+    domain = make_domain(scen)
     result: dict = {"setting": setting, "policy": policy, "max_var": max_var, "w": w}
     t0 = time.perf_counter()
     if policy in FIXED:

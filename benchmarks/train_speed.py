@@ -18,7 +18,7 @@ from pathlib import Path
 
 import torch
 
-from cdec_sumo.domains.taxi import TaxiDomain
+from cdec_sumo.domains import make_domain
 from cdec_sumo.learn.algorithms import make_learner
 from cdec_sumo.learn.hparams import HyperParams
 from cdec_sumo.scenario import load_scenario
@@ -49,7 +49,7 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     scen = load_scenario(args.scenario)
-    domain = TaxiDomain(scen)
+    domain = make_domain(scen)
     hp = HyperParams() if args.batch is None else HyperParams(batch=args.batch)
     steps = hp.batch * scen.horizon * scen.fleet_size
     print(f"{scen.name}: {scen.n_zones} zones, {domain.n_states} states x {domain.n_actions} slots, "

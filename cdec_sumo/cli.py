@@ -86,14 +86,14 @@ def load_with_overrides(args):
 
 
 def _simulate(args) -> int:
-    from .domains.taxi import TaxiDomain
+    from .domains import make_domain
     from .outputs import make_out_dir, sigint_deferred, write_json
     from .registry import make_policy
     from .simulate import SUMMARY, format_summary, open_outputs, run_simulation, summarise
 
     scen, seed = load_with_overrides(args)
     scen.check_memory(args.batch)
-    domain = TaxiDomain(scen)
+    domain = make_domain(scen)
     policy = make_policy(args.policy, scen, domain)
     out = make_out_dir(args.out or Path("runs") / f"simulate-{scen.name}-{args.policy.replace('/', '_')}")
     recorder = None

@@ -56,3 +56,73 @@ class Domain(ABC):
         """(local, global) total rewards of one period, each [B]: ``sum n_sa r`` and the global part."""
         local = (n_sa * self.local_reward(n_sa, d_t, t)).sum((1, 2))
         return local, self.global_reward(n_sa, d_t, t)
+
+    # ------------------------------------------------------------------ with defaults
+    def transition_groups(self, n_sa: np.ndarray, d_t: np.ndarray, t: int) -> tuple[np.ndarray, np.ndarray]:
+        """``P_l`` in shared form ``(L [B, G, S], key [S, A])``: ``P_l[b, i, j] = L[b, key[i, j]]``.
+
+        Rows that share a distribution (all taxis driving to one zone) share a group, so the
+        sampler draws them together; the default gives every (i, j) its own group.
+        """
+        P = self.transition(n_sa, d_t, t)
+        B, S, A, _ = P.shape
+        return P.reshape(B, S * A, S), np.arange(S * A).reshape(S, A)
+
+    def obs_layout(self) -> dict:
+        """Where the parts of an observation lie: ``dim`` and the ``[start, end)`` slices of the
+        agent's own ``state`` code, the ``counts`` (scaled), the ``period`` one-hot; the policy
+        network embeds each. Default: all of it counts."""
+        D = self.obs_dim
+        return {"dim": D, "state": (0, 0), "counts": (0, D), "period": (D, D)}
+
+    def expected_global(self, samples: int = 256, seed: int = 0) -> np.ndarray:
+        """``E[d]`` [1, H, ...] (average-flow learners and planners); default: a Monte-Carlo mean."""
+        return self.sample_global(np.random.default_rng(seed), samples).mean(0, keepdims=True)
+
+
+def check_domain(domain: Domain, batch: int = 4, seed: int = 0) -> None:
+    """Check ``domain`` against the interface on random counts (Gymnasium's ``env_checker`` for a
+    collective domain): shapes, probability rows, masks, the noop slot, and Omega (counts are
+    conserved through a period). Raises ``AssertionError`` naming what is wrong."""
+    from .sampler import sample_policy_counts, sample_transitions
+
+    S, A, H, M = domain.n_states, domain.n_actions, domain.horizon, domain.fleet_size
+    valid = np.asarray(domain.valid)
+    assert valid.shape == (S, A) and valid.dtype == bool, f"valid must be bool [S, A] = [{S}, {A}]"
+    assert valid.any(1).all(), f"states with no valid action: {np.flatnonzero(~valid.any(1))[:5].tolist()}"
+    if domain.noop_action is not None:
+        assert valid[:, domain.noop_action].all(), "the noop slot must be valid in every state"
+    assert len(domain.state_labels) == S and len(domain.action_labels) == S, "one label per state and slot"
+    b0 = domain.initial_distribution()
+    assert b0.shape == (S,) and np.isclose(b0.sum(), 1.0) and (b0 >= 0).all(), "b0 must be a distribution over S"
+    lay = domain.obs_layout()
+    assert lay["dim"] == domain.obs_dim and all(0 <= a <= b <= lay["dim"] for a, b in
+                                                (lay["state"], lay["counts"], lay["period"])), "bad obs_layout"
+    rng = np.random.default_rng(seed)
+    d = domain.sample_global(rng, batch)
+    assert d.shape[:2] == (batch, H) and np.isfinite(d).all(), f"d must be [B, H, ...] finite (got {d.shape})"
+    n_s = rng.multinomial(M, b0, size=batch)
+
+    class _Random:  # uniform over the valid slots
+        def probs(self, domain, obs, n_s, d_t, t):
+            return np.broadcast_to(valid / valid.sum(1, keepdims=True), (n_s.shape[0], S, A))
+
+    for t in range(H):
+        d_t = d[:, t]
+        obs = domain.observation(n_s, d_t, t)
+        assert obs.shape == (batch, S, domain.obs_dim) and np.isfinite(obs).all(), f"observation at t={t}"
+        n_sa = sample_policy_counts(rng, domain, _Random(), n_s, d_t, t)
+        assert (n_sa[:, ~valid] == 0).all(), "agents in invalid slots"
+        L, key = domain.transition_groups(n_sa, d_t, t)
+        assert L.ndim == 3 and L.shape[0] == batch and L.shape[2] == S and key.shape == (S, A), "transition_groups"
+        rows = L[:, key][:, valid]  # [B, valid, S]
+        assert (rows >= -1e-12).all() and np.allclose(rows.sum(-1), 1.0), f"P_l rows are not distributions at t={t}"
+        P = domain.transition(n_sa, d_t, t)
+        assert np.allclose(P[:, valid], rows), "transition and transition_groups disagree"
+        r = domain.local_reward(n_sa, d_t, t)
+        assert r.shape == (batch, S, A) and np.isfinite(r[:, valid]).all(), f"local_reward at t={t}"
+        g = domain.global_reward(n_sa, d_t, t)
+        assert g.shape == (batch,) and np.isfinite(g).all(), f"global_reward at t={t}"
+        _, n_next = sample_transitions(rng, domain, n_sa, d_t, t)
+        assert (n_next.sum(1) == M).all() and (n_next >= 0).all(), f"counts not conserved (Omega) at t={t}"
+        n_s = n_next

@@ -54,7 +54,7 @@ OVERRIDES = ("max_var", "qos_weight", "fleet_size")  # as the CLI's --max-var, -
 def load_domain(scenario: Domain | Scenario | str | Path, **overrides: Any) -> TaxiDomain:
     """The domain an environment runs: a :class:`TaxiDomain` as it is; a :class:`Scenario` or a
     scenario spec (a ``.toml``, a folder with ``scenario.toml``, ``builtin:NAME``) as the CLI
-    builds it, ``TaxiDomain(load_scenario(spec, **overrides))``."""
+    builds it, ``make_domain(load_scenario(spec, **overrides))``."""
     for key, value in overrides.items():
         if key not in OVERRIDES:
             raise InputError("environment", key, f"not a scenario override (have: {', '.join(OVERRIDES)})")
@@ -70,9 +70,13 @@ def load_domain(scenario: Domain | Scenario | str | Path, **overrides: Any) -> T
         if not isinstance(scenario, TaxiDomain):
             raise InputError("environment", "scenario", "the environments need a taxi domain (zones and demand)")
         return scenario
-    if isinstance(scenario, Scenario):
-        return TaxiDomain(scenario.with_overrides(**overrides) if overrides else scenario)
-    return TaxiDomain(load_scenario(scenario, **overrides))
+    from .domains import make_domain
+
+    domain = make_domain(scenario.with_overrides(**overrides) if overrides else scenario) \
+        if isinstance(scenario, Scenario) else make_domain(load_scenario(scenario, **overrides))
+    if not isinstance(domain, TaxiDomain):
+        raise InputError("environment", "scenario", "the environments need a taxi domain (zones and demand)")
+    return domain
 
 
 def masked_softmax(logits: np.ndarray, valid: np.ndarray) -> np.ndarray:

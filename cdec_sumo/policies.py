@@ -28,13 +28,15 @@ class Policy:
 
 
 class Stay(Policy):
-    """Every taxi stays in its zone (slot 0)."""
+    """Every agent takes the domain's noop slot (a taxi stays in its zone)."""
 
     name = "stay"
 
     def probs(self, domain, obs, n_s, d_t, t):
+        if domain.noop_action is None:
+            raise ValueError(f"{type(domain).__name__} has no noop action to stay with")
         pi = np.zeros((n_s.shape[0], domain.n_states, domain.n_actions))
-        pi[..., 0] = 1.0
+        pi[..., domain.noop_action] = 1.0
         return pi
 
 

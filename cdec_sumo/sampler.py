@@ -167,15 +167,11 @@ def sample_transitions(rng: np.random.Generator, domain: Domain, n_sa: np.ndarra
     out = np.zeros((B, S, A, S), COUNT_DTYPE) if out is None else out
     flat_n = n_sa.reshape(-1)
     rows = np.flatnonzero(flat_n)
-    if hasattr(domain, "transition_groups"):
-        # Rows that share a distribution (e.g. all taxis driving to one zone) are drawn from it.
-        L, key = domain.transition_groups(n_sa, d_t, t)  # [B, G, S], [S, A]
-        G = L.shape[1]
-        index = (np.arange(B)[:, None] * G + key.reshape(1, -1)).reshape(-1)
-        r, k, x = multinomial_rows_sparse(rng, flat_n[rows], L.reshape(-1, S), index[rows])
-    else:
-        P = domain.transition(n_sa, d_t, t)
-        r, k, x = multinomial_rows_sparse(rng, flat_n[rows], P.reshape(-1, S)[rows], np.arange(len(rows)))
+    # Rows that share a distribution (e.g. all taxis driving to one zone) are drawn from it.
+    L, key = domain.transition_groups(n_sa, d_t, t)  # [B, G, S], [S, A]
+    G = L.shape[1]
+    index = (np.arange(B)[:, None] * G + key.reshape(1, -1)).reshape(-1)
+    r, k, x = multinomial_rows_sparse(rng, flat_n[rows], L.reshape(-1, S), index[rows])
     cell = rows[r]
     episode, i, j = np.unravel_index(cell, (B, S, A))
     out[episode, i, j, k] = x  # index tuples, so a strided view of the caller's table works too

@@ -41,7 +41,7 @@ MAX_TRIPS = 1e9  # passengers per period or table row (the Poisson sampler's lim
 MAX_KM = 1e4  # a zone size or spacing beyond this is a typo (a city is not wider than a continent)
 MEMORY_ENV = "CDEC_SUMO_MEMORY_GB"
 
-TOP_KEYS = ("name", "seed", "fleet_size", "horizon", "period_s", "start_hour", "zones", "network",
+TOP_KEYS = ("name", "domain", "seed", "fleet_size", "horizon", "period_s", "start_hour", "zones", "network",
             "initial", "demand", "fares", "costs", "qos", "busy", "learning", "sumo", "calibration")
 GENERATOR_KEYS = ("generator", "trips_per_period", "business_zones", "residential_zones", "peak_factor",
                   "night_factor")
@@ -83,6 +83,7 @@ class Scenario:
     learning: dict[str, Any] = field(default_factory=dict)  # learning hyper-parameters
     calibration: Path | None = None  # [calibration] file (Parquet or TOML), resolved; None: none
     trip_time_s: np.ndarray | None = None  # [Z, Z] a passenger trip's duration ([busy] file); None: time_s
+    domain: str = "taxi"  # the registered domain this scenario builds (cdec_sumo.domains)
 
     @property
     def n_zones(self) -> int:
@@ -199,6 +200,9 @@ def load_scenario(spec: str | Path, **overrides: Any) -> Scenario:
 
 def _build(r: Table, base: Path) -> Scenario:
     name = r.text("name", Path(r.source).parent.name)
+    from .domains import DOMAINS
+
+    domain = r.text("domain", "taxi", choices=tuple(DOMAINS))
     seed = r.integer("seed", 0, lo=0, hi=MAX_SEED)
     fleet = r.integer("fleet_size", lo=1, hi=MAX_FLEET)
     horizon = r.integer("horizon", lo=1)
@@ -267,7 +271,7 @@ def _build(r: Table, base: Path) -> Scenario:
         demand_sampling=sampling, sigma=_sigma(seed, n_z, max_var), fare=fare, move_cost=move_cost,
         qos_alpha=alpha, qos_weight=weight, qos_zones=qos_zones, max_busy_periods=max_busy,
         network=network, sumo=dict(sumo), learning=dict(learning), calibration=calibration,
-        trip_time_s=trip_time_s,
+        trip_time_s=trip_time_s, domain=domain,
     )
 
 

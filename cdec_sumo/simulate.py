@@ -18,7 +18,7 @@ import numpy as np
 import pandas as pd
 
 from .counts import CountTable
-from .domains.taxi import TaxiDomain
+from .domain import Domain
 from .outputs import BatchTables, sigint_deferred
 from .sampler import Rollout, sample_episodes
 from .stats import t_halfwidth
@@ -29,7 +29,7 @@ CSV = {"kpis.csv": "kpis.parquet"}
 SUMMARY = "summary.json"
 
 
-def kpi_table(domain: TaxiDomain, rollout: Rollout, episode_offset: int = 0) -> pd.DataFrame:
+def kpi_table(domain: Domain, rollout: Rollout, episode_offset: int = 0) -> pd.DataFrame:
     """Per-(episode, period) KPIs of a rollout as a DataFrame."""
     B, H = rollout.counts.batch, rollout.counts.horizon
     cols: dict[str, list] = {k: [] for k in KPI_COLUMNS}
@@ -78,7 +78,7 @@ def open_outputs(out: Path, meta: dict) -> BatchTables:
     return BatchTables(out, TABLES, CSV, {"command": "simulate", **meta, "episodes": 0}, extra_files=(SUMMARY,))
 
 
-def run_simulation(domain: TaxiDomain, policy, episodes: int, seed: int, out: BatchTables | None = None,
+def run_simulation(domain: Domain, policy, episodes: int, seed: int, out: BatchTables | None = None,
                    batch: int = 16, progress: bool = True, on_batch=None) -> SimulationResult:
     """Sample ``episodes`` episodes in batches; commit every batch to ``out`` when it is set.
 

@@ -70,7 +70,7 @@ def parse_axes(items: list[str]) -> dict[str, list]:
 def cell(scenario: str, overrides_json: str, policy: str, seed: int, minutes: float, iters: int | None,
          episodes: int, ckpt_dir: str) -> dict:
     """One cell: train ``policy`` if it is a learner, then evaluate it; a row of the table."""
-    from .domains.taxi import TaxiDomain
+    from .domains import make_domain
     from .registry import make_policy
     from .scenario import load_scenario
     from .simulate import run_simulation
@@ -78,7 +78,7 @@ def cell(scenario: str, overrides_json: str, policy: str, seed: int, minutes: fl
 
     overrides = json.loads(overrides_json)
     scen = load_scenario(scenario, **overrides)
-    domain = TaxiDomain(scen)
+    domain = make_domain(scen)
     row: dict = {**overrides, "policy": policy, "seed": seed, "episodes": episodes,
                  "train_iterations": 0, "train_cpu_s": 0.0}
     from .learn.algorithms import ALGORITHMS

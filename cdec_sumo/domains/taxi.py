@@ -130,6 +130,16 @@ class TaxiDomain(Domain):
             return np.where(dz > 0, (d_t * self.fare).sum(-1) / dz, 0.0)
 
     # ------------------------------------------------------------------ Domain
+    def obs_layout(self) -> dict:
+        """Own zone (and busy level) one-hot, then the slots' free taxis and demand, then the period."""
+        code = self.n_zones + (self.max_busy + 1 if self.max_busy else 0)
+        counts = code + 2 * self.n_actions
+        return {"dim": self.obs_dim, "state": (0, code), "counts": (code, counts), "period": (counts, self.obs_dim)}
+
+    def expected_global(self, samples: int = 256, seed: int = 0) -> np.ndarray:
+        """The scenario's expected OD demand [1, H, Z, Z] (E[v_z] = 1: the truncation is symmetric)."""
+        return np.asarray(self.scenario.demand_mean, float)[None]
+
     def initial_distribution(self) -> np.ndarray:
         b0 = np.zeros(self.n_states)
         b0[: self.n_zones] = self.scenario.initial

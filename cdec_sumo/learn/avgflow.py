@@ -37,11 +37,8 @@ class Flow:
 
 
 def expected_global(domain, samples: int = 256, seed: int = 0) -> np.ndarray:
-    """``E[d]`` [1, H, ...]: the taxi domain's expected OD demand, else a Monte-Carlo mean."""
-    scen = getattr(domain, "scenario", None)
-    if scen is not None and hasattr(scen, "demand_mean"):
-        return np.asarray(scen.demand_mean, float)[None]  # E[v_z] = 1: the truncation is symmetric
-    return domain.sample_global(np.random.default_rng(seed), samples).mean(0, keepdims=True)
+    """``E[d]`` [1, H, ...] (:meth:`cdec_sumo.domain.Domain.expected_global`)."""
+    return domain.expected_global(samples, seed)
 
 
 def average_flow(domain, policy, demand: np.ndarray, x0: np.ndarray | None = None) -> Flow:

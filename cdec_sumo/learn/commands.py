@@ -87,7 +87,7 @@ def run_train(args) -> int:
     from tqdm import tqdm
 
     from ..cli import load_with_overrides
-    from ..domains.taxi import TaxiDomain
+    from ..domains import make_domain
     from .algorithms import canonical_name, make_learner
     from .checkpoint import load_learner, save_checkpoint
     from .hparams import from_scenario
@@ -96,7 +96,7 @@ def run_train(args) -> int:
     algo = canonical_name(args.algo)
     _set_threads(args.threads)
     scen, seed = load_with_overrides(args)
-    domain = TaxiDomain(scen)
+    domain = make_domain(scen)
     out = Path(args.out) if args.out else Path("runs") / f"train-{scen.name}-{algo}-s{seed}"
     ckpt = out / "checkpoint.pt"
     cli_hp = _cli_hparams(args)
@@ -248,13 +248,13 @@ def evaluate_policy(domain, policy, episodes: int, seed: int, batch: int = 48,
 
 def run_evaluate(args) -> int:
     from ..cli import load_with_overrides
-    from ..domains.taxi import TaxiDomain
+    from ..domains import make_domain
     from ..registry import make_policy
 
     _set_threads(args.threads)
     scen, seed = load_with_overrides(args)
     scen.check_memory(args.batch)
-    domain = TaxiDomain(scen)
+    domain = make_domain(scen)
     policy = make_policy(args.policy, scen, domain)
     recorder = None
     if args.rerun:

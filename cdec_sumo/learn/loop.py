@@ -104,7 +104,7 @@ class Learner:
         self.layout = obs_layout(domain)
         noop_logit = hp.init_noop_logit if self.noop_start else 0.0
         self.policy = PolicyNet(self.layout, domain.valid, domain.horizon, hp.hidden, self.open_loop,
-                                getattr(domain, "noop_action", None), noop_logit)
+                                domain.noop_action, noop_logit)
         S, A = domain.n_states, domain.n_actions
         if self.critic_update in ("fC", "C"):
             self.critic = FactoredCritic(self.layout, S, A, hp.critic_hidden, hp.critic_kind, hp.popart_beta)

@@ -44,20 +44,8 @@ class ObsLayout:
 
 
 def obs_layout(domain) -> ObsLayout:
-    """The observation layout of ``domain``.
-
-    A domain may describe its own (``domain.obs_layout()``); the taxi domain's layout is read
-    off its zone and busy-level counts; any other domain's observation is treated as counts.
-    """
-    own = getattr(domain, "obs_layout", None)
-    if callable(own):
-        return own()
-    D = domain.obs_dim
-    if hasattr(domain, "n_zones") and hasattr(domain, "max_busy"):
-        code = domain.n_zones + (domain.max_busy + 1 if domain.max_busy else 0)
-        counts = code + 2 * domain.n_actions
-        return ObsLayout(D, (0, code), (code, counts), (counts, D))
-    return ObsLayout(D, (0, 0), (0, D), (D, D))
+    """The observation layout of ``domain`` (:meth:`cdec_sumo.domain.Domain.obs_layout`)."""
+    return ObsLayout.from_dict(domain.obs_layout())
 
 
 def mlp(n_in: int, hidden: tuple[int, ...], n_out: int) -> nn.Sequential:
