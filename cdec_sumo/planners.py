@@ -37,7 +37,6 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 from scipy.optimize import linprog
-from scipy.stats import truncnorm
 
 from .scenario import busy_periods, qos_weights
 
@@ -290,12 +289,7 @@ class OAA:
         lam = scen.demand_mean[t + 1 : t + 1 + periods]  # [P, Z, Z]
         if not self.config.sample:
             return lam.sum(-1)[None]
-        v = np.ones((K, periods, self.Z))
-        sigma = np.broadcast_to(scen.sigma, v.shape)
-        noisy = sigma > 1e-9
-        if noisy.any():
-            s = sigma[noisy]
-            v[noisy] = truncnorm.rvs(-1.0 / s, 1.0 / s, loc=1.0, scale=s, random_state=rng)
+        v = domain.demand_multiplier(rng, (K, periods, self.Z))  # the domain's noise model
         if scen.demand_sampling == "poisson":
             # The sum of an origin's Poisson OD counts is Poisson with the summed mean.
             return rng.poisson(lam.sum(-1)[None] * v).astype(float)

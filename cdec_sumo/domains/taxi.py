@@ -145,16 +145,22 @@ class TaxiDomain(Domain):
         b0[: self.n_zones] = self.scenario.initial
         return b0
 
-    def sample_global(self, rng: np.random.Generator, batch: int) -> np.ndarray:
-        """Demand ``d`` [B, H, Z, Z] (int): expected OD demand times ``v_z ~ N^(1, sigma_z)`` on [0, 2]."""
-        scen = self.scenario
-        H, Z = self.horizon, self.n_zones
-        sigma = np.broadcast_to(scen.sigma, (batch, H, Z))
-        v = np.ones((batch, H, Z))
+    def demand_multiplier(self, rng: np.random.Generator, shape: tuple[int, ...]) -> np.ndarray:
+        """The demand noise model (thesis §5.6.1): ``v_z ~ N(1, sigma_z)`` truncated to [0, 2], of
+        ``shape`` [..., Z] (1 where sigma_z = 0). The one place it is defined: the samplers and
+        OAA's scenarios draw from it."""
+        sigma = np.broadcast_to(self.scenario.sigma, shape)
+        v = np.ones(shape)
         noisy = sigma > 1e-9
         if noisy.any():
             s = sigma[noisy]
             v[noisy] = truncnorm.rvs(-1.0 / s, 1.0 / s, loc=1.0, scale=s, random_state=rng)
+        return v
+
+    def sample_global(self, rng: np.random.Generator, batch: int) -> np.ndarray:
+        """Demand ``d`` [B, H, Z, Z] (int): expected OD demand times ``v_z ~ N^(1, sigma_z)`` on [0, 2]."""
+        scen = self.scenario
+        v = self.demand_multiplier(rng, (batch, self.horizon, self.n_zones))
         lam = scen.demand_mean[None] * v[..., None]
         if scen.demand_sampling == "poisson":
             return rng.poisson(lam).astype(np.int32)
