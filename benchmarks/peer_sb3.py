@@ -97,12 +97,12 @@ def model_eval(scenario: str, policy: str, spec: str, episodes: int) -> dict:
     torch.set_num_threads(1)
     from cdec_sumo.domains import make_domain
     from cdec_sumo.scenario import load_scenario
-    from cdec_sumo.simulate import run_simulation
+    from cdec_sumo.simulate import episode_totals, run_simulation
 
     scen = load_scenario(ROOT / "scenarios" / scenario)
     domain = make_domain(scen)
     kpis = run_simulation(domain, load(spec, scen, domain), episodes, 0, progress=False).kpis
-    per_ep = kpis.groupby("episode")[["objective", "served", "requests"]].sum()
+    per_ep = episode_totals(kpis)
     return dict(scenario=scenario, policy=policy, objective=per_ep["objective"].tolist(),
                 served=per_ep["served"].tolist(), requests=per_ep["requests"].tolist())
 

@@ -37,10 +37,9 @@ sys.path.insert(0, str(ROOT))
 from cdec_sumo.outputs import write_text  # noqa: E402
 from cdec_sumo.domains import make_domain  # noqa: E402
 from cdec_sumo.registry import make_policy  # noqa: E402
-from cdec_sumo.sampler import sample_episodes  # noqa: E402
+from cdec_sumo.learn.commands import evaluate_policy  # noqa: E402
 from cdec_sumo.scenario import load_scenario  # noqa: E402
 from cdec_sumo.parallel import add_parallel_args, map_jobs  # noqa: E402
-from cdec_sumo.simulate import kpi_table  # noqa: E402
 from cdec_sumo.stats import t_halfwidth  # noqa: E402
 
 SETTINGS = {  # name: (MaxVar, QoS weight w)
@@ -62,28 +61,23 @@ LABEL = {"stay": "stay", "greedy": "greedy", "plus-one": "plus-one", "min-cost-f
 def evaluate(domain, policy, episodes: int, seed: int, batch: int = 48) -> dict:
     """Per-episode totals -> mean and 95% CI of objective, profit, served rate, QoS shortfall."""
     scen = domain.scenario
-    rng = np.random.default_rng(seed)
-    rows, done = [], 0
-    while done < episodes:
-        b = min(batch, episodes - done)
-        ro = sample_episodes(domain, policy, b, rng)
-        k = kpi_table(domain, ro, done).groupby("episode").sum()
-        # Unweighted QoS shortfall sum_z max(0, alpha d - nhat) over the QoS zones (thesis Fig. 6.3c).
+    short: list[float] = []
+
+    def shortfall(ro, _):  # unweighted QoS shortfall sum_z max(0, alpha d - nhat) over the QoS zones (Fig. 6.3c)
         nhat = np.stack([domain.incoming(ro.counts.n_sa[:, t]) for t in range(scen.horizon)], 1)
         dz = domain.zone_demand(ro.demand)
-        short = (np.maximum(0.0, scen.qos_alpha * dz - nhat) * scen.qos_zones).sum((1, 2))
-        for e in range(b):
-            r = k.iloc[e]
-            rows.append({"objective": r["objective"], "profit": r["revenue"] - r["move_cost"],
-                         "served_rate": r["served"] / max(r["requests"], 1e-9), "qos_shortfall": short[e],
-                         "unserved": r["unserved"]})
-        done += b
+        short.extend((np.maximum(0.0, scen.qos_alpha * dz - nhat) * scen.qos_zones).sum((1, 2)))
+
+    per_ep = evaluate_policy(domain, policy, episodes, seed, batch=batch, on_batch=shortfall)
+    cols = {"objective": per_ep["objective"], "profit": per_ep["revenue"] - per_ep["move_cost"],
+            "served_rate": per_ep["served"] / per_ep["requests"].clip(lower=1e-9), "qos_shortfall": short,
+            "unserved": per_ep["unserved"]}
     out = {}
-    for key in rows[0]:
-        v = np.array([r[key] for r in rows], float)
+    for key, col in cols.items():
+        v = np.asarray(col, float)
         out[key] = float(v.mean())
         out[key + "_ci95"] = float(t_halfwidth(v)) if len(v) > 1 else 0.0
-    out["episodes"] = len(rows)
+    out["episodes"] = len(per_ep)
     return out
 
 

@@ -45,8 +45,7 @@ def kpi_table(domain: Domain, rollout: Rollout, episode_offset: int = 0) -> pd.D
 
 def summarise(kpis: pd.DataFrame) -> pd.DataFrame:
     """Per-episode totals -> mean, 95% CI half-width (t quantile) per KPI."""
-    per_ep = kpis.groupby("episode")[list(KPI_COLUMNS)].sum()
-    per_ep["served_rate"] = per_ep["served"] / per_ep["requests"].where(per_ep["requests"] > 0)
+    per_ep = episode_totals(kpis)
     n = len(per_ep)
     mean = per_ep.mean()
     ci = pd.Series(t_halfwidth(per_ep.to_numpy(float)), index=per_ep.columns) if n > 1 else per_ep.mean() * np.nan
@@ -79,9 +78,13 @@ def open_outputs(out: Path, meta: dict) -> BatchTables:
 
 
 def run_simulation(domain: Domain, policy, episodes: int, seed: int, out: BatchTables | None = None,
-                   batch: int = 16, progress: bool = True, on_batch=None) -> SimulationResult:
+                   batch: int = 16, progress: bool = True, on_batch=None, keep: bool = True,
+                   label: str = "simulate") -> SimulationResult:
     """Sample ``episodes`` episodes in batches; commit every batch to ``out`` when it is set.
 
+    The one per-episode loop of the project (``simulate``, ``evaluate``, the learners' and the
+    benchmarks' evaluations). ``keep=False`` keeps only the KPIs (the count tables of a batch
+    are reused for the next, and ``on_batch(rollout, episode_offset)`` sees each before that).
     Ctrl-C stops after the batch being committed; the result then holds the finished batches.
     """
     from tqdm import tqdm
@@ -91,12 +94,14 @@ def run_simulation(domain: Domain, policy, episodes: int, seed: int, out: BatchT
     kpis: list[pd.DataFrame] = []
     done = 0
     interrupted = False
-    bar = tqdm(total=episodes, unit="ep", desc=f"simulate {getattr(policy, 'name', 'policy')}",
+    table = None
+    bar = tqdm(total=episodes, unit="ep", desc=f"{label} {getattr(policy, 'name', 'policy')}",
                disable=not progress, leave=False)
     try:
         while done < episodes:
             b = min(batch, episodes - done)
-            ro = sample_episodes(domain, policy, b, rng)
+            ro = sample_episodes(domain, policy, b, rng, out=None if keep or b != batch else table)
+            table = ro.counts
             k = kpi_table(domain, ro, done)
             frames = {"kpis.parquet": k}
             if out is not None:
@@ -107,7 +112,8 @@ def run_simulation(domain: Domain, policy, episodes: int, seed: int, out: BatchT
             with sigint_deferred():  # a batch is in the result exactly when it is in the files
                 if out is not None:
                     out.append(frames, episodes=b)
-                rollouts.append(ro)
+                if keep:
+                    rollouts.append(ro)
                 kpis.append(k)
             if on_batch is not None:
                 on_batch(ro, done)
@@ -117,5 +123,12 @@ def run_simulation(domain: Domain, policy, episodes: int, seed: int, out: BatchT
         interrupted = True
     finally:
         bar.close()
-    table = pd.concat(kpis, ignore_index=True) if kpis else pd.DataFrame(columns=["episode", "period", *KPI_COLUMNS])
-    return SimulationResult(table, [r.counts for r in rollouts], rollouts, interrupted)
+    frame = pd.concat(kpis, ignore_index=True) if kpis else pd.DataFrame(columns=["episode", "period", *KPI_COLUMNS])
+    return SimulationResult(frame, [r.counts for r in rollouts], rollouts, interrupted)
+
+
+def episode_totals(kpis: pd.DataFrame) -> pd.DataFrame:
+    """Per-episode sums of the period KPIs, and ``served_rate`` (served / requests)."""
+    per_ep = kpis.groupby("episode")[list(KPI_COLUMNS)].sum()
+    per_ep["served_rate"] = per_ep["served"] / per_ep["requests"].where(per_ep["requests"] > 0)
+    return per_ep

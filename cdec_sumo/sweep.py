@@ -73,7 +73,7 @@ def cell(scenario: str, overrides_json: str, policy: str, seed: int, minutes: fl
     from .domains import make_domain
     from .registry import make_policy
     from .scenario import load_scenario
-    from .simulate import run_simulation
+    from .simulate import episode_totals, run_simulation
     from .stats import mean_ci
 
     overrides = json.loads(overrides_json)
@@ -103,9 +103,8 @@ def cell(scenario: str, overrides_json: str, policy: str, seed: int, minutes: fl
         pol = learner.as_policy()
     else:
         pol = make_policy(policy, scen, domain)
-    kpis = run_simulation(domain, pol, episodes, seed, progress=False).kpis
-    per_ep = kpis.groupby("episode")[["objective", "served", "requests", "revenue", "move_cost"]].sum()
-    per_ep["served_share"] = per_ep["served"] / per_ep["requests"].where(per_ep["requests"] > 0)
+    per_ep = episode_totals(run_simulation(domain, pol, episodes, seed, progress=False).kpis)
+    per_ep["served_share"] = per_ep["served_rate"]
     for col in ("objective", "served_share", "revenue", "move_cost"):
         row[col], row[f"{col}_ci95"] = mean_ci(per_ep[col])
     return row

@@ -219,31 +219,18 @@ def add_evaluate_args(p: argparse.ArgumentParser) -> None:
 
 def evaluate_policy(domain, policy, episodes: int, seed: int, batch: int = 48,
                     progress: bool = False, on_batch=None) -> pd.DataFrame:
-    """Per-episode KPI totals of ``episodes`` sampled episodes (columns: the period KPIs, served_rate).
+    """Per-episode KPI totals of ``episodes`` sampled episodes (columns: the period KPIs, served_rate):
+    :func:`~cdec_sumo.simulate.run_simulation` keeping the KPIs only (Ctrl-C is raised on).
 
     ``on_batch(rollout, episode_offset)`` sees every batch before its tables are reused.
     """
-    from tqdm import tqdm
+    from ..simulate import episode_totals, run_simulation
 
-    from ..sampler import sample_episodes
-    from ..simulate import KPI_COLUMNS, kpi_table
-
-    rng = np.random.default_rng(seed)
-    frames, table, done = [], None, 0
-    with tqdm(total=episodes, unit="ep", desc=f"evaluate {getattr(policy, 'name', 'policy')}",
-              disable=not progress, leave=False) as bar:
-        while done < episodes:
-            b = min(batch, episodes - done)
-            ro = sample_episodes(domain, policy, b, rng, out=table if b == batch else None)
-            table = ro.counts
-            frames.append(kpi_table(domain, ro, done))
-            if on_batch is not None:
-                on_batch(ro, done)
-            done += b
-            bar.update(b)
-    per_ep = pd.concat(frames, ignore_index=True).groupby("episode")[list(KPI_COLUMNS)].sum()
-    per_ep["served_rate"] = per_ep["served"] / per_ep["requests"].where(per_ep["requests"] > 0)
-    return per_ep
+    res = run_simulation(domain, policy, episodes, seed, batch=batch, progress=progress, on_batch=on_batch,
+                         keep=False, label="evaluate")
+    if res.interrupted:
+        raise KeyboardInterrupt
+    return episode_totals(res.kpis)
 
 
 def run_evaluate(args) -> int:
