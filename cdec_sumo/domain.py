@@ -75,6 +75,11 @@ class Domain(ABC):
         D = self.obs_dim
         return {"dim": D, "state": (0, 0), "counts": (0, D), "period": (D, D)}
 
+    def fingerprint(self) -> dict:
+        """What a trained policy depends on (checkpoints store it and refuse another); default: the sizes."""
+        return {"domain": type(self).__name__, "n_states": int(self.n_states), "n_actions": int(self.n_actions),
+                "horizon": int(self.horizon)}
+
     def expected_global(self, samples: int = 256, seed: int = 0) -> np.ndarray:
         """``E[d]`` [1, H, ...] (average-flow learners and planners); default: a Monte-Carlo mean."""
         return self.sample_global(np.random.default_rng(seed), samples).mean(0, keepdims=True)

@@ -136,6 +136,10 @@ class TaxiDomain(Domain):
         counts = code + 2 * self.n_actions
         return {"dim": self.obs_dim, "state": (0, code), "counts": (code, counts), "period": (counts, self.obs_dim)}
 
+    def fingerprint(self) -> dict:
+        """The scenario's (zones, adjacency, horizon, busy states, calibration file)."""
+        return self.scenario.fingerprint()
+
     def expected_global(self, samples: int = 256, seed: int = 0) -> np.ndarray:
         """The scenario's expected OD demand [1, H, Z, Z] (E[v_z] = 1: the truncation is symmetric)."""
         return np.asarray(self.scenario.demand_mean, float)[None]

@@ -49,7 +49,7 @@ def save_checkpoint(path: str | os.PathLike, learner: Learner, scenario, state: 
         "hparams": learner.hp.to_dict(),
         "seed": learner.seed,
         "scenario_name": scenario.name,
-        "scenario": scenario.fingerprint(),
+        "scenario": domain.fingerprint(),
         "obs_layout": learner.layout.to_dict(),
         "n_states": domain.n_states,
         "n_actions": domain.n_actions,
@@ -113,7 +113,7 @@ def _brief(value: Any) -> str:
 
 def check_compatible(meta: dict, scenario, domain, path: str | os.PathLike) -> None:
     """Raise an InputError naming the first field where the checkpoint and scenario differ."""
-    want = scenario.fingerprint()
+    want = domain.fingerprint()
     have = meta.get("scenario", {})
     for key, value in want.items():
         if have.get(key) != value:
