@@ -6,7 +6,7 @@ import torch
 
 from cdec_sumo.domains.taxi import TaxiDomain
 from cdec_sumo.learn.algorithms import make_learner
-from cdec_sumo.learn.fafc import FactoredActorCritic
+from cdec_sumo.learn.fafc import FactoredActor, FactoredActorCritic, GradientAscent, Replicator, UnfactoredActor
 from cdec_sumo.learn.hparams import HyperParams
 from cdec_sumo.learn.loop import Batch, run
 from cdec_sumo.policies import Stay, Uniform
@@ -32,12 +32,15 @@ def test_fafc_on_tiny_beats_stay_and_uniform_by_a_clear_margin():
     assert learned > 1.15 * baseline, (learned, baseline)
 
 
-@pytest.mark.parametrize("actor", ["fA", "A", "gA", "rA"])
+ACTORS = {a.label: a for a in (FactoredActor(), UnfactoredActor(), GradientAscent(), Replicator())}
+
+
+@pytest.mark.parametrize("actor", list(ACTORS))
 def test_every_actor_gradient_is_zero_for_a_constant_critic(actor):
     # With f_w the same for every action, no action is better: fA, gA and rA give no gradient
     # (their baselines cancel it); the unfactored A is the exception and still pushes.
     domain = TaxiDomain(load_scenario(ROOT / "scenarios" / "tiny"))
-    learner = type("L", (FactoredActorCritic,), {"name": "x", "actor": actor})(domain, HyperParams(batch=2))
+    learner = type("L", (FactoredActorCritic,), {"name": "x", "actor": ACTORS[actor]})(domain, HyperParams(batch=2))
     batch = Batch(domain, sample_episodes(domain, learner.as_policy(), 2, np.random.default_rng(0)))
     with torch.no_grad():
         last = learner.critic.net[-1]

@@ -22,14 +22,14 @@ import numpy as np
 import torch
 
 from .avgflow import average_flow, expected_global, flow_values
-from .loop import Batch, Learner
+from .loop import Batch, GlobalReturn, Learner
 from .policy import MASKED_LOGIT
 
 
 class VanillaAC(Learner):
     """Vanilla actor-critic with the global critic."""
 
-    name, critic_update = "vanilla-ac", "Q"
+    name, critic_update = "vanilla-ac", GlobalReturn()
 
     def actor_loss(self, batch: Batch) -> torch.Tensor:
         logp = self.policy(batch.obs, batch.t)

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import torch
 
-from .loop import Batch, Learner, count_gradient
+from .loop import Batch, GlobalReturn, Learner, count_gradient
 
 
 def counterfactual_advantage(pi: torch.Tensor, grad_q: torch.Tensor) -> torch.Tensor:
@@ -26,7 +26,7 @@ def counterfactual_advantage(pi: torch.Tensor, grad_q: torch.Tensor) -> torch.Te
 class CCAC(Learner):
     """Collective counterfactual actor-critic."""
 
-    name, critic_update = "ccac", "Q"
+    name, critic_update = "ccac", GlobalReturn()
 
     def actor_loss(self, batch: Batch) -> torch.Tensor:
         logp = self.policy(batch.obs, batch.t)  # [B, H, S, A]

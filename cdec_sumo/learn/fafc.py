@@ -19,69 +19,105 @@ from __future__ import annotations
 
 import torch
 
-from .loop import Batch, Learner
+from .loop import Batch, IndividualValues, Learner, PeriodTotals
+
+
+class Actor:
+    """One of Algorithm 3's actor updates (lines 10-13): the policy-gradient gain to ascend."""
+
+    label = ""
+
+    def gain(self, batch: Batch, logp: torch.Tensor, f: torch.Tensor, adv: torch.Tensor) -> torch.Tensor:
+        """From ``log pi`` [B, H, S, A], the normalised critic ``f`` and ``adv = f - b(i)``."""
+        raise NotImplementedError
+
+
+class FactoredActor(Actor):
+    """``fA`` (eq. 4.47): ``sum_t sum_ij n_sa[i,j] log pi(j|i,o) [f(i,j,o) - b(i)]``."""
+
+    label = "fA"
+
+    def gain(self, batch, logp, f, adv):
+        return (batch.n_sa * logp * adv).sum()
+
+
+class UnfactoredActor(Actor):
+    """``A`` (line 10): ``sum_t [sum_ij n_sa log pi] [sum_ij n_sa f]``."""
+
+    label = "A"
+
+    def gain(self, batch, logp, f, adv):
+        n_sa = batch.n_sa
+        log_p_counts = (n_sa * logp).sum((-2, -1))  # log P(n_sa | n_s) up to a constant (eq. 6.4)
+        return (log_p_counts * (n_sa * f).sum((-2, -1)) / batch.M).sum()
+
+
+class GradientAscent(Actor):
+    """``gA`` (line 12, eq. 5.54, gradient-ascent dynamics): ``sum_t sum_ij n_s[i] pi(j|i,o) f``."""
+
+    label = "gA"
+
+    def gain(self, batch, logp, f, adv):
+        return (batch.n_s.unsqueeze(-1) * logp.exp() * f).sum()
+
+
+class Replicator(Actor):
+    """``rA`` (line 13, eq. 5.55, replicator dynamics): ``theta += sum n_s pi [f - b] grad pi``."""
+
+    label = "rA"
+
+    def gain(self, batch, logp, f, adv):
+        pi = logp.exp()
+        return (batch.n_s.unsqueeze(-1) * pi.detach() * adv * pi).sum()  # with the baseline
 
 
 class FactoredActorCritic(Learner):
     """Algorithm 3; ``actor`` picks the update of lines 10-13, ``critic_update`` that of 7-8."""
 
-    actor = "fA"
+    actor: Actor = FactoredActor()
 
     def actor_loss(self, batch: Batch) -> torch.Tensor:
         logp = self.policy(batch.obs, batch.t)  # log pi(j | i, o), [B, H, S, A]
-        pi = logp.exp()
         with torch.no_grad():
             f = self.f_w(batch)  # f_w rescaled by PopArt: advantages in units of sigma
-            adv = f - (pi * f).sum(-1, keepdim=True)  # f_w - b(i, n_s, d) (eq. 4.47)
-        n_sa, n_s = batch.n_sa, batch.n_s.unsqueeze(-1)
-        if self.actor == "fA":
-            gain = (n_sa * logp * adv).sum()  # eq. 4.47
-        elif self.actor == "A":
-            log_p_counts = (n_sa * logp).sum((-2, -1))  # log P(n_sa | n_s) up to a constant (eq. 6.4)
-            gain = (log_p_counts * (n_sa * f).sum((-2, -1)) / batch.M).sum()  # Alg. 3 line 10
-        elif self.actor == "gA":
-            gain = (n_s * pi * f).sum()  # Alg. 3 line 12, eq. 5.54
-        elif self.actor == "rA":
-            gain = (n_s * pi.detach() * adv * pi).sum()  # eq. 5.55 (line 13 with the baseline)
-        else:
-            raise ValueError(f"unknown actor {self.actor!r}")
-        return -gain / (batch.B * batch.M)
+            adv = f - (logp.exp() * f).sum(-1, keepdim=True)  # f_w - b(i, n_s, d) (eq. 4.47)
+        return -self.actor.gain(batch, logp, f, adv) / (batch.B * batch.M)
 
 
 class FAfC(FactoredActorCritic):
     """fAfC: factored actor, factored critic (the chapter 5 algorithm)."""
 
-    name, actor, critic_update = "fafc", "fA", "fC"
+    name, actor, critic_update = "fafc", FactoredActor(), IndividualValues()
 
 
 class FAfC0(FactoredActorCritic):
     """fAfC-0: fAfC with the open-loop policy ``pi(j | i, t)`` (no count observation)."""
 
-    name, actor, critic_update, open_loop = "fafc-0", "fA", "fC", True
+    name, actor, critic_update, open_loop = "fafc-0", FactoredActor(), IndividualValues(), True
 
 
 class AC(FactoredActorCritic):
     """AC: unfactored actor, critic trained on period totals."""
 
-    name, actor, critic_update = "ac", "A", "C"
+    name, actor, critic_update = "ac", UnfactoredActor(), PeriodTotals()
 
 
 class AfC(FactoredActorCritic):
     """AfC: unfactored actor, factored critic."""
 
-    name, actor, critic_update = "afc", "A", "fC"
+    name, actor, critic_update = "afc", UnfactoredActor(), IndividualValues()
 
 
 class FAC(FactoredActorCritic):
     """fAC: factored actor, critic trained on period totals."""
 
-    name, actor, critic_update = "fac", "fA", "C"
+    name, actor, critic_update = "fac", FactoredActor(), PeriodTotals()
 
 
 class GA(FactoredActorCritic):
     """gA: gradient-ascent dynamics with the factored critic."""
 
-    name, actor, critic_update = "ga", "gA", "fC"
+    name, actor, critic_update = "ga", GradientAscent(), IndividualValues()
 
 
 class RA(FactoredActorCritic):
@@ -94,5 +130,5 @@ class RA(FactoredActorCritic):
     after 2.2 minutes from the uniform start.
     """
 
-    name, actor, critic_update = "ra", "rA", "fC"
+    name, actor, critic_update = "ra", Replicator(), IndividualValues()
     noop_start = False

@@ -6,12 +6,14 @@ Each iteration of :meth:`Learner.step` is::
     update the critic on them                                       (Alg. 3 lines 6-8, Alg. 4 line 6)
     update the actor with the algorithm's policy gradient           (Alg. 3 lines 9-13, Alg. 4 lines 7-10)
 
-The critic update is one of three, chosen by the class attribute ``critic_update``:
+The critic update is one of three small classes, the class attribute ``critic_update``:
 
-- ``"fC"`` factored critic on individual values (eq. 5.35):
+- :class:`IndividualValues` (``fC``): the factored critic on individual values (eq. 5.35),
   ``sum_{t,i,j} n_sa[i,j] (f_w(i,j,o) - Q_t(i,j))^2`` with Q_t from Thm 5.2 (local rewards);
-- ``"C"`` the same critic on the period totals (Alg. 3 line 7): ``sum_t (sum n_sa f_w - R_t)^2``;
-- ``"Q"`` the global taxi critic ``Q_w(n_sa, d)`` on the global return ``R_t`` (chapter 6);
+- :class:`PeriodTotals` (``C``): the same critic on the period totals (Alg. 3 line 7),
+  ``sum_t (sum n_sa f_w - R_t)^2``;
+- :class:`GlobalReturn` (``Q``): the global taxi critic ``Q_w(n_sa, d)`` on the global return
+  ``R_t`` (chapter 6);
 
 or ``None`` (the average-flow baselines, whose values come from the flow). An algorithm
 (``fafc.py``, ``mcac.py``, ``ccac.py``, ``baselines.py``) then only writes :meth:`actor_loss`.
@@ -89,11 +91,83 @@ def count_gradient(critic: TaxiGlobalCritic, n_sa: torch.Tensor, dz: torch.Tenso
     return g
 
 
+class CriticUpdate:
+    """How a learner's critic is built, given its targets and trained (Alg. 3 lines 6-8, Alg. 4 line 6)."""
+
+    label = ""  # the thesis's name for it
+
+    def build(self, learner) -> torch.nn.Module:
+        raise NotImplementedError
+
+    def track_targets(self, learner, batch: Batch) -> None:
+        """Update the target statistics (PopArt) from this batch before the critic steps."""
+        raise NotImplementedError
+
+    def loss(self, learner, batch: Batch) -> torch.Tensor:
+        raise NotImplementedError
+
+    def value_scale(self, learner) -> torch.Tensor:
+        """sigma of one agent's return: advantages are divided by it (B.1)."""
+        return learner.critic.popart.sigma
+
+
+class IndividualValues(CriticUpdate):
+    """``fC``: the factored critic ``f_w(i, j, o)`` on individual values (eq. 5.35)."""
+
+    label = "fC"
+
+    def build(self, learner) -> torch.nn.Module:
+        hp, d = learner.hp, learner.domain
+        return FactoredCritic(learner.layout, d.n_states, d.n_actions, hp.critic_hidden, hp.critic_kind, hp.popart_beta)
+
+    def track_targets(self, learner, batch: Batch) -> None:
+        learner.critic.update_targets(batch.q_individual, batch.n_sa)
+
+    def loss(self, learner, batch: Batch) -> torch.Tensor:
+        f = learner.f_w(batch)  # normalised f_w [B, H, S, A]
+        q = learner.critic.popart.normalise(batch.q_individual)
+        return self.fit(batch, f, q)
+
+    def fit(self, batch: Batch, f: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
+        return (batch.n_sa * (f - q) ** 2).sum() / batch.n_sa.sum()  # eq. 5.35
+
+
+class PeriodTotals(IndividualValues):
+    """``C``: the same critic fitted to the period totals (Alg. 3 line 7)."""
+
+    label = "C"
+
+    def fit(self, batch: Batch, f: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
+        return (((batch.n_sa * (f - q)).sum((-2, -1)) / batch.M) ** 2).mean()
+
+
+class GlobalReturn(CriticUpdate):
+    """``Q``: the global critic ``Q_w(n_sa, d)`` on the global return ``R_t`` (chapter 6)."""
+
+    label = "Q"
+
+    def build(self, learner) -> torch.nn.Module:
+        return TaxiGlobalCritic(learner.domain, learner.hp.critic_hidden, learner.hp.popart_beta)
+
+    def track_targets(self, learner, batch: Batch) -> None:
+        critic = learner.critic
+        if critic.popart.count == 0:
+            critic.calibrate(batch.n_sa, batch.zone_demand, torch.from_numpy(batch.rollout.reward.astype(np.float32)))
+        critic.popart.update(batch.returns_total)
+
+    def loss(self, learner, batch: Batch) -> torch.Tensor:
+        q = learner.critic(batch.n_sa, batch.zone_demand, batch.t)
+        return (((q - batch.returns_total) / learner.critic.popart.sigma) ** 2).mean()
+
+    def value_scale(self, learner) -> torch.Tensor:
+        return learner.critic.popart.sigma / learner.domain.fleet_size  # the critic values the whole fleet
+
+
 class Learner:
     """The shared loop; subclasses set the class attributes and write :meth:`actor_loss`."""
 
     name = ""
-    critic_update: str | None = "fC"  # "fC" (eq. 5.35), "C" (Alg. 3 line 7), "Q" (global), None
+    critic_update: CriticUpdate | None = IndividualValues()  # None: no critic (average-flow baselines)
     open_loop = False  # pi(j | i, t) instead of pi(j | i, o, t)
     noop_start = True  # start near the no-op action (HyperParams.init_noop_logit); False: uniform
 
@@ -105,13 +179,7 @@ class Learner:
         noop_logit = hp.init_noop_logit if self.noop_start else 0.0
         self.policy = PolicyNet(self.layout, domain.valid, domain.horizon, hp.hidden, self.open_loop,
                                 domain.noop_action, noop_logit)
-        S, A = domain.n_states, domain.n_actions
-        if self.critic_update in ("fC", "C"):
-            self.critic = FactoredCritic(self.layout, S, A, hp.critic_hidden, hp.critic_kind, hp.popart_beta)
-        elif self.critic_update == "Q":
-            self.critic = TaxiGlobalCritic(domain, hp.critic_hidden, hp.popart_beta)
-        else:
-            self.critic = None
+        self.critic = self.critic_update.build(self) if self.critic_update is not None else None
         self.actor_opt = torch.optim.Adam(self.policy.parameters(), lr=hp.lr_actor)
         self.critic_opt = (torch.optim.Adam(self.critic.parameters(), lr=hp.lr_critic)
                            if self.critic is not None else None)
@@ -141,9 +209,9 @@ class Learner:
 
         critic_loss = float("nan")
         if self.critic is not None:
-            self._track_targets(batch)
+            self.critic_update.track_targets(self, batch)
             for _ in range(hp.critic_steps):
-                loss = self.critic_loss(batch)
+                loss = self.critic_update.loss(self, batch)
                 self._apply(self.critic_opt, self.critic, loss)
                 critic_loss = float(loss.detach())
         self.extra = {}
@@ -182,25 +250,6 @@ class Learner:
         opt.step()
 
     # ------------------------------------------------------------------ critics
-    def _track_targets(self, batch: Batch) -> None:
-        if self.critic_update == "Q":
-            if self.critic.popart.count == 0:
-                self.critic.calibrate(batch.n_sa, batch.zone_demand, torch.from_numpy(
-                    batch.rollout.reward.astype(np.float32)))
-            self.critic.popart.update(batch.returns_total)
-        else:
-            self.critic.update_targets(batch.q_individual, batch.n_sa)
-
-    def critic_loss(self, batch: Batch) -> torch.Tensor:
-        if self.critic_update == "Q":
-            q = self.critic(batch.n_sa, batch.zone_demand, batch.t)
-            return (((q - batch.returns_total) / self.critic.popart.sigma) ** 2).mean()
-        f = self.f_w(batch)  # normalised f_w [B, H, S, A]
-        q = self.critic.popart.normalise(batch.q_individual)
-        if self.critic_update == "fC":
-            return (batch.n_sa * (f - q) ** 2).sum() / batch.n_sa.sum()  # eq. 5.35
-        return (((batch.n_sa * (f - q)).sum((-2, -1)) / batch.M) ** 2).mean()  # Alg. 3 line 7
-
     def f_w(self, batch: Batch) -> torch.Tensor:
         """The factored critic on the batch, normalised by PopArt: [B, H, S, A]."""
         if batch.critic_features is None:
@@ -209,8 +258,7 @@ class Learner:
 
     def value_scale(self) -> torch.Tensor:
         """sigma of one agent's return: advantages are divided by it (B.1)."""
-        sigma = self.critic.popart.sigma
-        return sigma / self.domain.fleet_size if self.critic_update == "Q" else sigma
+        return self.critic_update.value_scale(self)
 
     # ------------------------------------------------------------------ state
     def state_dict(self) -> dict:

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import torch
 
-from .loop import Batch, Learner, count_gradient
+from .loop import Batch, GlobalReturn, Learner, count_gradient
 
 
 def mcac_surrogate(pi: torch.Tensor, n_s: torch.Tensor, grad_q: torch.Tensor) -> torch.Tensor:
@@ -28,7 +28,7 @@ def mcac_surrogate(pi: torch.Tensor, n_s: torch.Tensor, grad_q: torch.Tensor) ->
 class MCAC(Learner):
     """Mean collective actor-critic."""
 
-    name, critic_update = "mcac", "Q"
+    name, critic_update = "mcac", GlobalReturn()
 
     def actor_loss(self, batch: Batch) -> torch.Tensor:
         pi = self.policy(batch.obs, batch.t).exp()  # [B, H, S, A]
