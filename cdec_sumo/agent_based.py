@@ -50,6 +50,7 @@ def simulate_agents(domain: Domain, policy, episodes: int, rng: np.random.Genera
             cell = state * A + action
             nxt = _draw(rng, _cdf(P), cell)
             table.n_sas[b, t] = np.bincount(cell * S + nxt, minlength=S * A * S).reshape(S, A, S)
+            domain.advance_global(rng, d[b : b + 1], n_sa, t)
             state = nxt
         table.n_s[b, H] = np.bincount(state, minlength=S)
     return Rollout(table, d, r_loc, r_glob)

@@ -27,6 +27,8 @@ class Domain(ABC):
     state_labels: list[str]
     action_labels: list[list[str]]  # [S][A]
     noop_action: int | None = None  # the slot that leaves an agent where it is, if there is one
+    global_critic = "generic"  # the global critic of MCAC / CCAC / vanilla AC (cdec_sumo.learn.critics)
+    slot_target: np.ndarray  # [S, A] the state each slot heads for (-1: invalid), for the generic critic
 
     @abstractmethod
     def initial_distribution(self) -> np.ndarray:
@@ -74,6 +76,14 @@ class Domain(ABC):
         network embeds each. Default: all of it counts."""
         D = self.obs_dim
         return {"dim": D, "state": (0, 0), "counts": (0, D), "period": (D, D)}
+
+    def advance_global(self, rng: np.random.Generator, d: np.ndarray, n_sa: np.ndarray, t: int) -> None:
+        """``P_g`` where it depends on the agents: rewrite ``d[:, t + 1:]`` in place after period t
+        (``n_sa`` [B, S, A]). Default: ``d`` is exogenous, drawn whole by :meth:`sample_global`."""
+
+    def global_input(self, d: np.ndarray) -> np.ndarray:
+        """What the global critic sees of ``d`` [B, H, ...]: [B, H, F] float (default: d itself)."""
+        return d.reshape(d.shape[0], d.shape[1], -1).astype(np.float32)
 
     def fingerprint(self) -> dict:
         """What a trained policy depends on (checkpoints store it and refuse another); default: the sizes."""

@@ -199,4 +199,5 @@ def sample_episodes(domain: Domain, policy, batch: int, rng: np.random.Generator
         table.n_sa[:, t] = n_sa
         r_loc[:, t], r_glob[:, t] = domain.reward(n_sa, d_t, t)
         _, table.n_s[:, t + 1] = sample_transitions(rng, domain, n_sa, d_t, t, out=table.n_sas[:, t])
+        domain.advance_global(rng, d, n_sa, t)  # P_g where it depends on the agents (in place)
     return Rollout(table, d, r_loc, r_glob)

@@ -203,6 +203,9 @@ def _build(r: Table, base: Path) -> Scenario:
     from .domains import DOMAINS
 
     domain = r.text("domain", "taxi", choices=tuple(DOMAINS))
+    if domain != "taxi":  # the others take their few parameters in Python (cdec_sumo.domains.grid)
+        raise r.error("domain", f"{domain!r} is made in Python (cdec_sumo.domains.{DOMAINS[domain].split(':')[0].rsplit('.', 1)[1]}), "
+                                "not from a scenario file; a scenario file is a taxi city")
     seed = r.integer("seed", 0, lo=0, hi=MAX_SEED)
     fleet = r.integer("fleet_size", lo=1, hi=MAX_FLEET)
     horizon = r.integer("horizon", lo=1)

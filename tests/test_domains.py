@@ -16,8 +16,9 @@ VARIANTS = {
 }
 
 
-def test_every_registered_domain_has_variants_here():
-    assert set(VARIANTS) == set(DOMAINS)
+def test_every_registered_domain_is_checked_here():
+    assert set(VARIANTS) | {"grid_navigation", "grid_patrol"} == set(DOMAINS)
+    assert {domain_class(n).__name__ for n in ("grid_navigation", "grid_patrol")} == {"GridNavigation", "GridPatrol"}
 
 
 @pytest.mark.parametrize("name,k", [(n, k) for n, v in VARIANTS.items() for k in range(len(v))])
@@ -58,4 +59,83 @@ def test_an_unknown_domain_is_refused_in_one_line(write_scenario, capsys, tmp_pa
     path = write_scenario('domain = "robots"\n' + scenario_toml())
     assert main(["simulate", str(path), "--episodes", "1", "--out", str(tmp_path / "o")]) == 2
     line = capsys.readouterr().err.strip().splitlines()[-1]
-    assert str(path) in line and "domain: must be one of 'taxi' (got 'robots')" in line
+    assert str(path) in line and "domain: must be one of 'taxi', " in line and "(got 'robots')" in line
+    path = write_scenario('domain = "grid_patrol"\n' + scenario_toml())
+    assert main(["simulate", str(path), "--episodes", "1", "--out", str(tmp_path / "o")]) == 2
+    assert "made in Python (cdec_sumo.domains.grid)" in capsys.readouterr().err
+
+
+# ---------------------------------------------------------------- the grid domains (§5.6.2, §6.4.3)
+from cdec_sumo.domains.grid import GridNavigation, GridPatrol  # noqa: E402
+from cdec_sumo.learn.algorithms import ALGORITHMS, make_learner  # noqa: E402
+from cdec_sumo.learn.hparams import HyperParams  # noqa: E402
+from cdec_sumo.learn.loop import run  # noqa: E402
+from cdec_sumo.policies import Stay, Uniform  # noqa: E402
+from cdec_sumo.sampler import sample_episodes  # noqa: E402
+
+GRIDS = {"navigation": lambda: GridNavigation(size=4, agents=10, horizon=10),
+         "patrol": lambda: GridPatrol(size=4, agents=3, horizon=10)}
+
+
+@pytest.mark.parametrize("name", list(GRIDS))
+def test_check_domain_passes_on_the_grid_domains(name):
+    check_domain(GRIDS[name]())
+
+
+def test_navigation_congestion_and_goal_follow_a8_a9():
+    dom = GridNavigation(size=3, agents=6, horizon=4)
+    n_sa = np.zeros((1, dom.n_states, dom.n_actions), int)
+    n_sa[0, 0, 2] = 4  # four agents move right out of (0, 0): over capacity 2
+    n_sa[0, 3, 2] = 2  # two move right out of (0, 1): at capacity
+    P, r = dom.transition(n_sa, None, 0), dom.local_reward(n_sa, None, 0)
+    assert P[0, 0, 2, 1] == pytest.approx(0.8 * 2 / 4) and P[0, 0, 2, 0] == pytest.approx(1 - 0.4)
+    assert P[0, 3, 2, 4] == pytest.approx(0.8) and r[0, 0, 2] == -1 and r[0, 3, 2] == 0
+    assert r[0, dom.goal].max() == 1 and P[0, dom.goal, 0, dom.entries].sum() == pytest.approx(1)
+
+
+def test_patrol_target_stays_until_reached_and_pays_the_team_once():
+    dom = GridPatrol(size=3, agents=2, horizon=3)
+    d = np.array([[[4], [7], [2]]], np.int32)  # the target starts at the centre, where both robots are
+    n_sa = np.zeros((1, dom.n_states, dom.n_actions), int)
+    n_sa[0, 4, 0] = 2  # both stay on it: reached, one reward for the team
+    assert dom.global_reward(n_sa, d[:, 0], 0)[0] == 1
+    dom.advance_global(None, d, n_sa, 0)
+    assert d[0, 1, 0] == 7  # reached: the next candidate becomes the target
+    dom.advance_global(None, d, n_sa, 1)  # nobody heads for cell 7
+    assert d[0, 2, 0] == 7 and dom.global_reward(n_sa, d[:, 1], 1)[0] == 0
+
+
+def test_patrol_rollouts_are_the_same_in_the_collective_sampler_and_the_oracle():
+    """Endogenous d (P_g): the agent-based oracle moves the target as the sampler does; with
+    deterministic moves and the stay policy both give the same counts and rewards."""
+    from cdec_sumo.agent_based import simulate_agents
+
+    dom = GridPatrol(size=3, agents=2, horizon=6)
+    a = sample_episodes(dom, Stay(), 8, np.random.default_rng(1))
+    b = simulate_agents(dom, Stay(), 8, np.random.default_rng(1))
+    np.testing.assert_array_equal(a.demand, b.demand)
+    np.testing.assert_array_equal(a.reward_global, b.reward_global)
+
+
+@pytest.mark.parametrize("name", list(GRIDS))
+@pytest.mark.parametrize("algo", list(ALGORITHMS))
+def test_every_learner_trains_on_the_grid_domains(name, algo):
+    if name == "patrol" and algo in ("fa-avg-flow", "smfu"):  # a target that moves when reached
+        with pytest.raises(ValueError, match="cannot model a global component that depends on the agents"):
+            make_learner(algo, GRIDS[name](), HyperParams(batch=4), seed=0)
+        return
+    learner = make_learner(algo, GRIDS[name](), HyperParams(batch=4), seed=0)
+    metrics = list(run(learner, iters=2))
+    assert len(metrics) == 2 and all(np.isfinite(m["objective"]) for m in metrics)
+
+
+def test_mcac_learns_to_patrol():
+    """A claim that can fail: MCAC's policy on a 3x3 patrol with 2 robots beats the uniform walk
+    (it starts near "stay", which reaches ~0.1 targets an episode against the walk's ~1.7)."""
+    dom = GridPatrol(size=3, agents=2, horizon=12)
+    learner = make_learner("mcac", dom, HyperParams(batch=32, lr_actor=3e-3), seed=0)
+    for _ in run(learner, iters=150):
+        pass
+    learned = sample_episodes(dom, learner.as_policy(), 256, np.random.default_rng(5)).reward.sum(1)
+    uniform = sample_episodes(dom, Uniform(), 256, np.random.default_rng(5)).reward.sum(1)
+    assert learned.mean() > uniform.mean() + 3 * np.sqrt(learned.var() / 256 + uniform.var() / 256)

@@ -14,6 +14,8 @@ from typing import Any
 # name -> "module:Class" (imported on first use)
 DOMAINS: dict[str, str] = {
     "taxi": "cdec_sumo.domains.taxi:TaxiDomain",
+    "grid_navigation": "cdec_sumo.domains.grid:GridNavigation",
+    "grid_patrol": "cdec_sumo.domains.grid:GridPatrol",
 }
 
 

@@ -33,6 +33,7 @@ class TaxiDomain(Domain):
     """The taxi city of a :class:`~cdec_sumo.scenario.Scenario` as a collective domain."""
 
     noop_action = 0  # slot 0: stay in the zone
+    global_critic = "taxi"  # appendix B.2.2's taxi critic (cdec_sumo.learn.critics.TaxiGlobalCritic)
 
     def __init__(self, scenario: Scenario, native: bool = False):
         """``native``: the model's stand-in for SUMO's own dispatch, i.e. the service fitted to
@@ -135,6 +136,10 @@ class TaxiDomain(Domain):
         code = self.n_zones + (self.max_busy + 1 if self.max_busy else 0)
         counts = code + 2 * self.n_actions
         return {"dim": self.obs_dim, "state": (0, code), "counts": (code, counts), "period": (counts, self.obs_dim)}
+
+    def global_input(self, d: np.ndarray) -> np.ndarray:
+        """Zone demand ``d_t[z]`` [B, H, Z], the taxi critic's input."""
+        return self.zone_demand(d).astype(np.float32)
 
     def fingerprint(self) -> dict:
         """The scenario's (zones, adjacency, horizon, busy states, calibration file)."""

@@ -34,7 +34,7 @@ class VanillaAC(Learner):
     def actor_loss(self, batch: Batch) -> torch.Tensor:
         logp = self.policy(batch.obs, batch.t)
         with torch.no_grad():
-            q = self.critic.popart.normalise(self.critic(batch.n_sa, batch.zone_demand, batch.t))  # [B, H]
+            q = self.critic.popart.normalise(self.critic(batch.n_sa, batch.global_input, batch.t))  # [B, H]
         log_p_counts = (batch.n_sa * logp).sum((-2, -1))  # log P(n_sa | n_s) up to a constant
         return -(q * log_p_counts).sum() / (batch.B * batch.M)  # eq. 4.43
 
@@ -43,6 +43,14 @@ class _AverageFlowLearner(Learner):
     """Open-loop policy whose individual values come from the average flow, not from samples."""
 
     critic_update, open_loop = None, True
+
+    def __init__(self, domain, hp, seed: int = 0):
+        from ..domain import Domain
+
+        if type(domain).advance_global is not Domain.advance_global:  # thesis §6.4: "unable to model"
+            raise ValueError(f"{self.name} propagates a mean flow under E[d]: it cannot model a global "
+                             f"component that depends on the agents ({type(domain).__name__})")
+        super().__init__(domain, hp, seed)
 
     def flow_advantages(self) -> tuple[np.ndarray, np.ndarray]:
         """The flow ``x_sa [1, H, S, A]`` and advantages ``(Q - V) / sigma`` under E[d]."""

@@ -31,6 +31,6 @@ class CCAC(Learner):
     def actor_loss(self, batch: Batch) -> torch.Tensor:
         logp = self.policy(batch.obs, batch.t)  # [B, H, S, A]
         # dQ_w/dn_sa at the sampled counts, in units of one agent's return (B.1)
-        grad_q = count_gradient(self.critic, batch.n_sa, batch.zone_demand, batch.t) / self.value_scale()
+        grad_q = count_gradient(self.critic, batch.n_sa, batch.global_input, batch.t) / self.value_scale()
         adv = counterfactual_advantage(logp.exp().detach(), grad_q)  # eq. 6.18
         return -(batch.n_sa * logp * adv).sum() / (batch.B * batch.M)  # eq. 6.14

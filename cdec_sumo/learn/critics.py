@@ -224,3 +224,63 @@ class TaxiGlobalCritic(nn.Module):
         per_zone = self.value(hidden)[..., 0]
         remaining = (self.H - 1 - t).to(n_sa.dtype)
         return reward + remaining * self.value_scale * per_zone.sum(-1)  # + f_value
+
+
+class CountGlobalCritic(nn.Module):
+    """A domain-generic ``Q_w(n_sa, d_t, t)`` (appendix B.2.2's form without a domain's structure):
+    ``f_reward(nhat, g_t) + (H - 1 - t) f_value(nhat, g_t, t)``, with ``nhat`` the agents heading
+    for each state (``domain.slot_target``) as a share of M and ``g_t = domain.global_input(d)``;
+    both parts are MLPs. Differentiable in ``n_sa`` (MCAC's and CCAC's credit)."""
+
+    def __init__(self, domain, hidden: tuple[int, ...] = (32, 32), popart_beta: float = 0.05):
+        super().__init__()
+        S, A, H = domain.n_states, domain.n_actions, domain.horizon
+        self.S, self.H, self.M = S, H, float(domain.fleet_size)
+        to = np.where(domain.valid, domain.slot_target, np.arange(S)[:, None])
+        heads = np.zeros((S * A, S), np.float32)  # nhat = n_sa @ heads
+        heads[np.arange(S * A), to.ravel()] = 1.0
+        self.register_buffer("heads", torch.as_tensor(heads))
+        n_g = int(np.prod(domain.global_input(domain.sample_global(np.random.default_rng(0), 1)).shape[2:]))
+        self.reward = mlp(S + n_g, hidden, 1)
+        self.value = mlp(S + n_g + H, hidden, 1)
+        self.register_buffer("scale", torch.ones(()))
+        self.popart = PopArt(popart_beta)  # statistics of R_t, for the loss scale only
+
+    @torch.no_grad()
+    def calibrate(self, n_sa: torch.Tensor, g: torch.Tensor, reward: torch.Tensor) -> None:
+        """Set the output scale from a first batch's rewards [B, H]."""
+        self.scale.fill_(float(reward.abs().mean().clamp(min=1e-6)))
+
+    def forward(self, n_sa: torch.Tensor, g: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        """``Q_w`` [...] of counts ``n_sa`` [..., S, A], global input ``g`` [..., F], period ``t`` [...]."""
+        nhat = (n_sa.flatten(-2) @ self.heads) / self.M
+        x = torch.cat([nhat, g], -1)
+        period = torch.nn.functional.one_hot(t, self.H).to(n_sa.dtype)
+        remaining = (self.H - 1 - t).to(n_sa.dtype)
+        return self.scale * (self.immediate(nhat, g, x) + remaining * self.value(torch.cat([x, period], -1))[..., 0])
+
+    def immediate(self, nhat: torch.Tensor, g: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        """``f_reward``: here an MLP of the heading counts and g."""
+        return self.reward(x)[..., 0]
+
+
+class PatrolGlobalCritic(CountGlobalCritic):
+    """Appendix B.2.2's patrol critic: ``f_reward = w sum_i min(nhat(i), v_t(i))`` with ``v_t`` the
+    target's one-hot (the team is paid once however many reach it), plus the generic value MLP."""
+
+    def __init__(self, domain, hidden: tuple[int, ...] = (32, 32), popart_beta: float = 0.05):
+        super().__init__(domain, hidden, popart_beta)
+        self.reward = None  # the structure replaces the generic reward MLP
+        self.weight = nn.Parameter(torch.ones(()))
+
+    def immediate(self, nhat: torch.Tensor, g: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        return self.weight * torch.minimum(nhat * self.M, g).sum(-1)
+
+
+def make_global_critic(domain, hidden: tuple[int, ...], popart_beta: float) -> nn.Module:
+    """The domain's global critic (``domain.global_critic``): B.2.2's taxi or patrol design, or generic."""
+    if domain.global_critic == "taxi":
+        return TaxiGlobalCritic(domain, hidden, popart_beta)
+    if domain.global_critic == "patrol":
+        return PatrolGlobalCritic(domain, hidden, popart_beta)
+    return CountGlobalCritic(domain, hidden, popart_beta)

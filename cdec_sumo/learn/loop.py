@@ -36,7 +36,7 @@ import torch
 
 from ..sampler import Rollout, sample_episodes
 from ..stats import t_halfwidth
-from .critics import FactoredCritic, TaxiGlobalCritic
+from .critics import FactoredCritic, make_global_critic
 from .hparams import HyperParams
 from .policy import PolicyNet, TorchPolicy, obs_layout
 from .values import individual_values, mean_local_rewards, returns_to_go
@@ -77,12 +77,12 @@ class Batch:
         return torch.from_numpy(returns_to_go(self.rollout.reward).astype(np.float32))
 
     @cached_property
-    def zone_demand(self) -> torch.Tensor:
-        """Zone demand ``d_t[z]`` [B, H, Z], the demand input of the global critic."""
-        return torch.from_numpy(self.domain.zone_demand(self.rollout.demand).astype(np.float32))
+    def global_input(self) -> torch.Tensor:
+        """``domain.global_input(d)`` [B, H, F], the global critic's view of d (taxis: zone demand)."""
+        return torch.from_numpy(np.ascontiguousarray(self.domain.global_input(self.rollout.demand), np.float32))
 
 
-def count_gradient(critic: TaxiGlobalCritic, n_sa: torch.Tensor, dz: torch.Tensor,
+def count_gradient(critic: torch.nn.Module, n_sa: torch.Tensor, dz: torch.Tensor,
                    t: torch.Tensor) -> torch.Tensor:
     """``dQ_w / dn_sa`` [..., S, A] at the counts ``n_sa`` (a constant for the actor)."""
     n = n_sa.detach().clone().requires_grad_(True)
@@ -147,16 +147,16 @@ class GlobalReturn(CriticUpdate):
     label = "Q"
 
     def build(self, learner) -> torch.nn.Module:
-        return TaxiGlobalCritic(learner.domain, learner.hp.critic_hidden, learner.hp.popart_beta)
+        return make_global_critic(learner.domain, learner.hp.critic_hidden, learner.hp.popart_beta)
 
     def track_targets(self, learner, batch: Batch) -> None:
         critic = learner.critic
         if critic.popart.count == 0:
-            critic.calibrate(batch.n_sa, batch.zone_demand, torch.from_numpy(batch.rollout.reward.astype(np.float32)))
+            critic.calibrate(batch.n_sa, batch.global_input, torch.from_numpy(batch.rollout.reward.astype(np.float32)))
         critic.popart.update(batch.returns_total)
 
     def loss(self, learner, batch: Batch) -> torch.Tensor:
-        q = learner.critic(batch.n_sa, batch.zone_demand, batch.t)
+        q = learner.critic(batch.n_sa, batch.global_input, batch.t)
         return (((q - batch.returns_total) / learner.critic.popart.sigma) ** 2).mean()
 
     def value_scale(self, learner) -> torch.Tensor:

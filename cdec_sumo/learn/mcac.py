@@ -34,5 +34,5 @@ class MCAC(Learner):
         pi = self.policy(batch.obs, batch.t).exp()  # [B, H, S, A]
         n_star = batch.n_s.unsqueeze(-1) * pi.detach()  # n*_sa = E[n_sa | n_s] (Prop. 6.2)
         # dQ_w/dn_sa at n*, in units of one agent's return (B.1)
-        grad_q = count_gradient(self.critic, n_star, batch.zone_demand, batch.t) / self.value_scale()
+        grad_q = count_gradient(self.critic, n_star, batch.global_input, batch.t) / self.value_scale()
         return -mcac_surrogate(pi, batch.n_s, grad_q) / (batch.B * batch.M)  # Cor. 6.1
