@@ -27,9 +27,8 @@ def simulate_agents(domain: Domain, policy, episodes: int, rng: np.random.Genera
     table = reuse_table(out, episodes, H, S, A)
     r_loc = np.zeros((episodes, H))
     r_glob = np.zeros((episodes, H))
-    b0 = _cdf(domain.initial_distribution()[None])
     for b in range(episodes):
-        state = _draw(rng, b0, np.zeros(M, np.int64))  # [M]
+        state = np.repeat(np.arange(S), domain.initial_counts(rng, 1)[0])  # [M], agents as the domain starts them
         for t in range(H):
             n_s = np.bincount(state, minlength=S)[None].astype(COUNT_DTYPE)
             table.n_s[b, t] = n_s[0]

@@ -33,15 +33,23 @@ class CountTable:
 
     n_s: np.ndarray  # [B, H + 1, S]
     n_sa: np.ndarray  # [B, H, S, A]
-    n_sas: np.ndarray  # [B, H, S, A, S]
+    n_sas: np.ndarray  # [B, H, S, A, S]; [B, H, 0, 0, 0] where not kept (has_transitions)
 
     @classmethod
-    def zeros(cls, batch: int, horizon: int, n_states: int, n_actions: int) -> "CountTable":
+    def zeros(cls, batch: int, horizon: int, n_states: int, n_actions: int,
+              transitions: bool = True) -> "CountTable":
+        """Zero tables; ``transitions=False`` leaves n_sas out (S x A x S per period: the learners
+        on global rewards never read it, and for a large S it is most of the memory)."""
+        shape = (n_states, n_actions, n_states) if transitions else (0, 0, 0)
         return cls(
             n_s=np.zeros((batch, horizon + 1, n_states), COUNT_DTYPE),
             n_sa=np.zeros((batch, horizon, n_states, n_actions), COUNT_DTYPE),
-            n_sas=np.zeros((batch, horizon, n_states, n_actions, n_states), COUNT_DTYPE),
+            n_sas=np.zeros((batch, horizon) + shape, COUNT_DTYPE),
         )
+
+    @property
+    def has_transitions(self) -> bool:
+        return self.n_sas.shape[2:] == (self.n_states, self.n_actions, self.n_states)
 
     @property
     def batch(self) -> int:
@@ -73,9 +81,12 @@ class CountTable:
         checks = (
             ("eq. 2.6: sum_i n_s[i] = M", self.n_s.sum(-1), np.full(self.n_s.shape[:2], fleet_size)),
             ("eq. 2.7: sum_j n_sa[i,j] = n_s[i]", self.n_sa.sum(-1), self.n_s[:, :-1]),
-            ("eq. 2.8: sum_i' n_sas[i,j,i'] = n_sa[i,j]", self.n_sas.sum(-1), self.n_sa),
-            ("eq. 2.8: sum_ij n_sas[i,j,i'] = n_s(t+1)[i']", self.n_sas.sum((2, 3)), self.n_s[:, 1:]),
         )
+        if self.has_transitions:
+            checks += (
+                ("eq. 2.8: sum_i' n_sas[i,j,i'] = n_sa[i,j]", self.n_sas.sum(-1), self.n_sa),
+                ("eq. 2.8: sum_ij n_sas[i,j,i'] = n_s(t+1)[i']", self.n_sas.sum((2, 3)), self.n_s[:, 1:]),
+            )
         for name, got, want in checks:
             bad = np.argwhere(got != want)
             if len(bad):

@@ -34,6 +34,10 @@ class Domain(ABC):
     def initial_distribution(self) -> np.ndarray:
         """``b0`` [S], the distribution of each agent's first state."""
 
+    def initial_counts(self, rng: np.random.Generator, batch: int) -> np.ndarray:
+        """``n_s(0)`` [B, S]: ``Mul(M, b0)`` (Algorithm 1, line 2); a domain may fix the start."""
+        return rng.multinomial(self.fleet_size, self.initial_distribution(), size=batch)
+
     @abstractmethod
     def sample_global(self, rng: np.random.Generator, batch: int) -> np.ndarray:
         """The global component of every period, ``d`` [B, H, ...] (``d_{t+1} ~ P_g``)."""

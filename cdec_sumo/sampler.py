@@ -123,10 +123,12 @@ def draw_rows(rng: np.random.Generator, cdf: np.ndarray, row: np.ndarray) -> np.
     return np.minimum(pos - row * K, K - 1)
 
 
-def reuse_table(out: CountTable | None, batch: int, H: int, S: int, A: int) -> CountTable:
+def reuse_table(out: CountTable | None, batch: int, H: int, S: int, A: int,
+                transitions: bool = True) -> CountTable:
     """``out`` cleared if it has the right shape, else a new zero table."""
-    if out is None or out.n_sas.shape != (batch, H, S, A, S):
-        return CountTable.zeros(batch, H, S, A)
+    if out is None or out.n_sas.shape != (batch, H) + ((S, A, S) if transitions else (0, 0, 0)) \
+            or out.n_sa.shape != (batch, H, S, A):
+        return CountTable.zeros(batch, H, S, A, transitions)
     for arr in (out.n_s, out.n_sa, out.n_sas):
         arr.fill(0)
     return out
@@ -158,13 +160,15 @@ def sample_policy_counts(rng: np.random.Generator, domain: Domain, policy, n_s: 
 
 
 def sample_transitions(rng: np.random.Generator, domain: Domain, n_sa: np.ndarray, d_t: np.ndarray,
-                       t: int, out: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+                       t: int, out: np.ndarray | None = None, store: bool = True) -> tuple[np.ndarray | None, np.ndarray]:
     """``n_sas [B, S, A, S]`` (Algorithm 1, line 6) and ``n_s(t+1) [B, S]``.
 
-    Only rows with agents are drawn; ``out`` (zeros) may be the caller's table slice.
+    Only rows with agents are drawn; ``out`` (zeros) may be the caller's table slice;
+    ``store=False`` draws the same and returns only ``n_s(t+1)`` (None for n_sas).
     """
     B, S, A = n_sa.shape
-    out = np.zeros((B, S, A, S), COUNT_DTYPE) if out is None else out
+    if store:
+        out = np.zeros((B, S, A, S), COUNT_DTYPE) if out is None else out
     flat_n = n_sa.reshape(-1)
     rows = np.flatnonzero(flat_n)
     # Rows that share a distribution (e.g. all taxis driving to one zone) are drawn from it.
@@ -174,23 +178,26 @@ def sample_transitions(rng: np.random.Generator, domain: Domain, n_sa: np.ndarra
     r, k, x = multinomial_rows_sparse(rng, flat_n[rows], L.reshape(-1, S), index[rows])
     cell = rows[r]
     episode, i, j = np.unravel_index(cell, (B, S, A))
-    out[episode, i, j, k] = x  # index tuples, so a strided view of the caller's table works too
+    if store:
+        out[episode, i, j, k] = x  # index tuples, so a strided view of the caller's table works too
+    else:
+        out = None
     n_next = np.bincount(episode * S + k, weights=x, minlength=B * S).reshape(B, S).astype(COUNT_DTYPE)
     return out, n_next
 
 
 def sample_episodes(domain: Domain, policy, batch: int, rng: np.random.Generator,
                     demand: np.ndarray | None = None, n_s0: np.ndarray | None = None,
-                    out: CountTable | None = None) -> Rollout:
+                    out: CountTable | None = None, transitions: bool = True) -> Rollout:
     """Algorithm 1 for ``batch`` episodes. ``demand`` [B, H, ...] fixes d; else it is drawn.
 
     ``out`` reuses the count tables of an earlier rollout of the same shape (a thesis-scale
     ``n_sas`` is half a gigabyte; fresh memory costs more to touch than to clear).
     """
-    H, S, A, M = domain.horizon, domain.n_states, domain.n_actions, domain.fleet_size
+    H, S, A = domain.horizon, domain.n_states, domain.n_actions
     d = domain.sample_global(rng, batch) if demand is None else demand
-    table = reuse_table(out, batch, H, S, A)
-    table.n_s[:, 0] = rng.multinomial(M, domain.initial_distribution(), size=batch) if n_s0 is None else n_s0
+    table = reuse_table(out, batch, H, S, A, transitions)
+    table.n_s[:, 0] = domain.initial_counts(rng, batch) if n_s0 is None else n_s0
     r_loc = np.zeros((batch, H))
     r_glob = np.zeros((batch, H))
     for t in range(H):
@@ -198,6 +205,7 @@ def sample_episodes(domain: Domain, policy, batch: int, rng: np.random.Generator
         n_sa = sample_policy_counts(rng, domain, policy, n_s, d_t, t)
         table.n_sa[:, t] = n_sa
         r_loc[:, t], r_glob[:, t] = domain.reward(n_sa, d_t, t)
-        _, table.n_s[:, t + 1] = sample_transitions(rng, domain, n_sa, d_t, t, out=table.n_sas[:, t])
+        _, table.n_s[:, t + 1] = sample_transitions(rng, domain, n_sa, d_t, t,
+                                                    out=table.n_sas[:, t] if transitions else None, store=transitions)
         domain.advance_global(rng, d, n_sa, t)  # P_g where it depends on the agents (in place)
     return Rollout(table, d, r_loc, r_glob)

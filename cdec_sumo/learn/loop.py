@@ -196,13 +196,18 @@ class Learner:
     def as_policy(self) -> TorchPolicy:
         return TorchPolicy(self.policy, self.name)
 
+    @property
+    def needs_transitions(self) -> bool:
+        """Whether the critic reads n_sas (the individual values of Thm 5.2); else it is not kept."""
+        return isinstance(self.critic_update, IndividualValues)
+
     def step(self) -> dict[str, float]:
         """One iteration; returns its metrics (objective of the sampled episodes, losses, times)."""
         hp = self.hp
         start = time.perf_counter()
         with torch.no_grad():
-            rollout = sample_episodes(self.domain, self.as_policy(), hp.batch, self.rng,
-                                      out=self._table)  # line 5
+            rollout = sample_episodes(self.domain, self.as_policy(), hp.batch, self.rng, out=self._table,
+                                      transitions=self.needs_transitions)  # line 5
         self._table = rollout.counts  # reused next time: the last batch is done with by then
         batch = Batch(self.domain, rollout)
         sampled = time.perf_counter()
