@@ -17,7 +17,7 @@ VARIANTS = {
 
 
 def test_every_registered_domain_is_checked_here():
-    assert set(VARIANTS) | {"grid_navigation", "grid_patrol"} == set(DOMAINS)
+    assert set(VARIANTS) | {"grid_navigation", "grid_patrol", "police"} == set(DOMAINS)
     assert {domain_class(n).__name__ for n in ("grid_navigation", "grid_patrol")} == {"GridNavigation", "GridPatrol"}
 
 
@@ -139,3 +139,56 @@ def test_mcac_learns_to_patrol():
     learned = sample_episodes(dom, learner.as_policy(), 256, np.random.default_rng(5)).reward.sum(1)
     uniform = sample_episodes(dom, Uniform(), 256, np.random.default_rng(5)).reward.sum(1)
     assert learned.mean() > uniform.mean() + 3 * np.sqrt(learned.var() / 256 + uniform.var() / 256)
+
+
+# ---------------------------------------------------------------- police patrolling (§6.4.2, A.4)
+from cdec_sumo.domains.police import PoliceConfig, PolicePatrol, static_allocation  # noqa: E402
+
+SMALL_POLICE = PoliceConfig(nx=3, ny=2, cars=4, periods=12, engagement=(2, 4), max_busy=8)
+
+
+def test_check_domain_passes_on_police():
+    check_domain(PolicePatrol(SMALL_POLICE))
+    check_domain(PolicePatrol(SMALL_POLICE).with_allocation(np.array([1, 0, 1, 0, 2, 0])))
+
+
+def test_police_sends_the_earliest_car_and_counts_late_responses():
+    dom = PolicePatrol(SMALL_POLICE)
+    Z, S, A = dom.n_zones, dom.n_states, dom.n_actions
+    n_sa = np.zeros((1, S, A), int)
+    n_sa[0, 0, 0] = 1  # a free car stays in sector 0
+    n_sa[0, 3 * Z + 5, 0] = 3  # three cars busy 3 more periods in sector 5
+    # An urgent incident in sector 5: the busy cars there are free in 2 periods, then 1 to drive;
+    # the car in sector 0 is travel[0, 5] away. The earliest is sent.
+    d_t = np.array([[1, 5, 1, 3]])
+    land, group, assigned, response = dom._dispatch(n_sa, d_t)
+    want = min(dom.travel[0, 5], 2 + dom.travel[5, 5])
+    assert response[0] == want
+    late = dom.late(n_sa, d_t)[0]
+    assert late == (want > SMALL_POLICE.urgent_periods)
+    L, key = dom.transition_groups(n_sa, d_t, 0)
+    g = group[0]
+    assert dom.travel[0, 5] > 3 and g == 2 * Z + 5  # sector 0 is 7.5 km away: a car of sector 5 goes
+    assert L[0, g, g] == pytest.approx(2 / 3) and L[0, g, assigned[0]] == pytest.approx(1 / 3)  # A.13, A.14
+    assert assigned[0] == (2 + 2 * dom.travel[5, 5] + 3) * Z + 5  # busy: wait, drive there and back, engage
+    no_incident = dom.late(n_sa, np.array([[0, 5, 1, 3]]))
+    assert no_incident[0] == 0
+
+
+def test_static_allocation_places_every_car_and_beats_an_even_spread():
+    dom = PolicePatrol()
+    x = static_allocation(dom)
+    assert x.sum() == dom.fleet_size and (x >= 0).all()
+    even = np.bincount(np.arange(dom.fleet_size) * dom.n_zones // dom.fleet_size, minlength=dom.n_zones)
+    late = {}
+    for name, alloc in (("mip", x), ("even", even)):
+        ro = sample_episodes(dom.with_allocation(alloc), Stay(), 16, np.random.default_rng(3), transitions=False)
+        late[name] = -ro.reward_global.sum() / ro.demand[..., 0].sum()
+    assert late["mip"] < late["even"]
+
+
+@pytest.mark.parametrize("algo", ["mcac", "ccac", "vanilla-ac", "fafc"])
+def test_learners_train_on_police(algo):
+    learner = make_learner(algo, PolicePatrol(SMALL_POLICE), HyperParams(batch=2), seed=0)
+    metrics = list(run(learner, iters=2))
+    assert len(metrics) == 2 and all(np.isfinite(m["objective"]) for m in metrics)

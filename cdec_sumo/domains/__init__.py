@@ -16,6 +16,7 @@ DOMAINS: dict[str, str] = {
     "taxi": "cdec_sumo.domains.taxi:TaxiDomain",
     "grid_navigation": "cdec_sumo.domains.grid:GridNavigation",
     "grid_patrol": "cdec_sumo.domains.grid:GridPatrol",
+    "police": "cdec_sumo.domains.police:PolicePatrol",
 }
 
 
