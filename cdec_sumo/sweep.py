@@ -70,15 +70,15 @@ def parse_axes(items: list[str]) -> dict[str, list]:
 def cell(scenario: str, overrides_json: str, policy: str, seed: int, minutes: float, iters: int | None,
          episodes: int, ckpt_dir: str) -> dict:
     """One cell: train ``policy`` if it is a learner, then evaluate it; a row of the table."""
-    from .domains.taxi import TaxiDomain
+    from .domains import make_domain
     from .registry import make_policy
     from .scenario import load_scenario
-    from .simulate import run_simulation
+    from .simulate import episode_totals, run_simulation
     from .stats import mean_ci
 
     overrides = json.loads(overrides_json)
     scen = load_scenario(scenario, **overrides)
-    domain = TaxiDomain(scen)
+    domain = make_domain(scen)
     row: dict = {**overrides, "policy": policy, "seed": seed, "episodes": episodes,
                  "train_iterations": 0, "train_cpu_s": 0.0}
     from .learn.algorithms import ALGORITHMS
@@ -103,9 +103,8 @@ def cell(scenario: str, overrides_json: str, policy: str, seed: int, minutes: fl
         pol = learner.as_policy()
     else:
         pol = make_policy(policy, scen, domain)
-    kpis = run_simulation(domain, pol, episodes, seed, progress=False).kpis
-    per_ep = kpis.groupby("episode")[["objective", "served", "requests", "revenue", "move_cost"]].sum()
-    per_ep["served_share"] = per_ep["served"] / per_ep["requests"].where(per_ep["requests"] > 0)
+    per_ep = episode_totals(run_simulation(domain, pol, episodes, seed, progress=False).kpis)
+    per_ep["served_share"] = per_ep["served_rate"]
     for col in ("objective", "served_share", "revenue", "move_cost"):
         row[col], row[f"{col}_ci95"] = mean_ci(per_ep[col])
     return row

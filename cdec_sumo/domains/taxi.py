@@ -33,6 +33,7 @@ class TaxiDomain(Domain):
     """The taxi city of a :class:`~cdec_sumo.scenario.Scenario` as a collective domain."""
 
     noop_action = 0  # slot 0: stay in the zone
+    global_critic = "taxi"  # appendix B.2.2's taxi critic (cdec_sumo.learn.critics.TaxiGlobalCritic)
 
     def __init__(self, scenario: Scenario, native: bool = False):
         """``native``: the model's stand-in for SUMO's own dispatch, i.e. the service fitted to
@@ -130,21 +131,45 @@ class TaxiDomain(Domain):
             return np.where(dz > 0, (d_t * self.fare).sum(-1) / dz, 0.0)
 
     # ------------------------------------------------------------------ Domain
+    def obs_layout(self) -> dict:
+        """Own zone (and busy level) one-hot, then the slots' free taxis and demand, then the period."""
+        code = self.n_zones + (self.max_busy + 1 if self.max_busy else 0)
+        counts = code + 2 * self.n_actions
+        return {"dim": self.obs_dim, "state": (0, code), "counts": (code, counts), "period": (counts, self.obs_dim)}
+
+    def global_input(self, d: np.ndarray) -> np.ndarray:
+        """Zone demand ``d_t[z]`` [B, H, Z], the taxi critic's input."""
+        return self.zone_demand(d).astype(np.float32)
+
+    def fingerprint(self) -> dict:
+        """The scenario's (zones, adjacency, horizon, busy states, calibration file)."""
+        return self.scenario.fingerprint()
+
+    def expected_global(self, samples: int = 256, seed: int = 0) -> np.ndarray:
+        """The scenario's expected OD demand [1, H, Z, Z] (E[v_z] = 1: the truncation is symmetric)."""
+        return np.asarray(self.scenario.demand_mean, float)[None]
+
     def initial_distribution(self) -> np.ndarray:
         b0 = np.zeros(self.n_states)
         b0[: self.n_zones] = self.scenario.initial
         return b0
 
-    def sample_global(self, rng: np.random.Generator, batch: int) -> np.ndarray:
-        """Demand ``d`` [B, H, Z, Z] (int): expected OD demand times ``v_z ~ N^(1, sigma_z)`` on [0, 2]."""
-        scen = self.scenario
-        H, Z = self.horizon, self.n_zones
-        sigma = np.broadcast_to(scen.sigma, (batch, H, Z))
-        v = np.ones((batch, H, Z))
+    def demand_multiplier(self, rng: np.random.Generator, shape: tuple[int, ...]) -> np.ndarray:
+        """The demand noise model (thesis §5.6.1): ``v_z ~ N(1, sigma_z)`` truncated to [0, 2], of
+        ``shape`` [..., Z] (1 where sigma_z = 0). The one place it is defined: the samplers and
+        OAA's scenarios draw from it."""
+        sigma = np.broadcast_to(self.scenario.sigma, shape)
+        v = np.ones(shape)
         noisy = sigma > 1e-9
         if noisy.any():
             s = sigma[noisy]
             v[noisy] = truncnorm.rvs(-1.0 / s, 1.0 / s, loc=1.0, scale=s, random_state=rng)
+        return v
+
+    def sample_global(self, rng: np.random.Generator, batch: int) -> np.ndarray:
+        """Demand ``d`` [B, H, Z, Z] (int): expected OD demand times ``v_z ~ N^(1, sigma_z)`` on [0, 2]."""
+        scen = self.scenario
+        v = self.demand_multiplier(rng, (batch, self.horizon, self.n_zones))
         lam = scen.demand_mean[None] * v[..., None]
         if scen.demand_sampling == "poisson":
             return rng.poisson(lam).astype(np.int32)

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import torch
 
-from .loop import Batch, Learner, count_gradient
+from .loop import Batch, GlobalReturn, Learner, count_gradient
 
 
 def counterfactual_advantage(pi: torch.Tensor, grad_q: torch.Tensor) -> torch.Tensor:
@@ -26,11 +26,11 @@ def counterfactual_advantage(pi: torch.Tensor, grad_q: torch.Tensor) -> torch.Te
 class CCAC(Learner):
     """Collective counterfactual actor-critic."""
 
-    name, critic_update = "ccac", "Q"
+    name, critic_update = "ccac", GlobalReturn()
 
     def actor_loss(self, batch: Batch) -> torch.Tensor:
         logp = self.policy(batch.obs, batch.t)  # [B, H, S, A]
         # dQ_w/dn_sa at the sampled counts, in units of one agent's return (B.1)
-        grad_q = count_gradient(self.critic, batch.n_sa, batch.zone_demand, batch.t) / self.value_scale()
+        grad_q = count_gradient(self.critic, batch.n_sa, batch.global_input, batch.t) / self.value_scale()
         adv = counterfactual_advantage(logp.exp().detach(), grad_q)  # eq. 6.18
         return -(batch.n_sa * logp * adv).sum() / (batch.B * batch.M)  # eq. 6.14

@@ -87,7 +87,7 @@ def run_train(args) -> int:
     from tqdm import tqdm
 
     from ..cli import load_with_overrides
-    from ..domains.taxi import TaxiDomain
+    from ..domains import make_domain
     from .algorithms import canonical_name, make_learner
     from .checkpoint import load_learner, save_checkpoint
     from .hparams import from_scenario
@@ -96,7 +96,7 @@ def run_train(args) -> int:
     algo = canonical_name(args.algo)
     _set_threads(args.threads)
     scen, seed = load_with_overrides(args)
-    domain = TaxiDomain(scen)
+    domain = make_domain(scen)
     out = Path(args.out) if args.out else Path("runs") / f"train-{scen.name}-{algo}-s{seed}"
     ckpt = out / "checkpoint.pt"
     cli_hp = _cli_hparams(args)
@@ -219,42 +219,29 @@ def add_evaluate_args(p: argparse.ArgumentParser) -> None:
 
 def evaluate_policy(domain, policy, episodes: int, seed: int, batch: int = 48,
                     progress: bool = False, on_batch=None) -> pd.DataFrame:
-    """Per-episode KPI totals of ``episodes`` sampled episodes (columns: the period KPIs, served_rate).
+    """Per-episode KPI totals of ``episodes`` sampled episodes (columns: the period KPIs, served_rate):
+    :func:`~cdec_sumo.simulate.run_simulation` keeping the KPIs only (Ctrl-C is raised on).
 
     ``on_batch(rollout, episode_offset)`` sees every batch before its tables are reused.
     """
-    from tqdm import tqdm
+    from ..simulate import episode_totals, run_simulation
 
-    from ..sampler import sample_episodes
-    from ..simulate import KPI_COLUMNS, kpi_table
-
-    rng = np.random.default_rng(seed)
-    frames, table, done = [], None, 0
-    with tqdm(total=episodes, unit="ep", desc=f"evaluate {getattr(policy, 'name', 'policy')}",
-              disable=not progress, leave=False) as bar:
-        while done < episodes:
-            b = min(batch, episodes - done)
-            ro = sample_episodes(domain, policy, b, rng, out=table if b == batch else None)
-            table = ro.counts
-            frames.append(kpi_table(domain, ro, done))
-            if on_batch is not None:
-                on_batch(ro, done)
-            done += b
-            bar.update(b)
-    per_ep = pd.concat(frames, ignore_index=True).groupby("episode")[list(KPI_COLUMNS)].sum()
-    per_ep["served_rate"] = per_ep["served"] / per_ep["requests"].where(per_ep["requests"] > 0)
-    return per_ep
+    res = run_simulation(domain, policy, episodes, seed, batch=batch, progress=progress, on_batch=on_batch,
+                         keep=False, label="evaluate")
+    if res.interrupted:
+        raise KeyboardInterrupt
+    return episode_totals(res.kpis)
 
 
 def run_evaluate(args) -> int:
     from ..cli import load_with_overrides
-    from ..domains.taxi import TaxiDomain
+    from ..domains import make_domain
     from ..registry import make_policy
 
     _set_threads(args.threads)
     scen, seed = load_with_overrides(args)
     scen.check_memory(args.batch)
-    domain = TaxiDomain(scen)
+    domain = make_domain(scen)
     policy = make_policy(args.policy, scen, domain)
     recorder = None
     if args.rerun:

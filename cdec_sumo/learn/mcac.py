@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import torch
 
-from .loop import Batch, Learner, count_gradient
+from .loop import Batch, GlobalReturn, Learner, count_gradient
 
 
 def mcac_surrogate(pi: torch.Tensor, n_s: torch.Tensor, grad_q: torch.Tensor) -> torch.Tensor:
@@ -28,11 +28,11 @@ def mcac_surrogate(pi: torch.Tensor, n_s: torch.Tensor, grad_q: torch.Tensor) ->
 class MCAC(Learner):
     """Mean collective actor-critic."""
 
-    name, critic_update = "mcac", "Q"
+    name, critic_update = "mcac", GlobalReturn()
 
     def actor_loss(self, batch: Batch) -> torch.Tensor:
         pi = self.policy(batch.obs, batch.t).exp()  # [B, H, S, A]
         n_star = batch.n_s.unsqueeze(-1) * pi.detach()  # n*_sa = E[n_sa | n_s] (Prop. 6.2)
         # dQ_w/dn_sa at n*, in units of one agent's return (B.1)
-        grad_q = count_gradient(self.critic, n_star, batch.zone_demand, batch.t) / self.value_scale()
+        grad_q = count_gradient(self.critic, n_star, batch.global_input, batch.t) / self.value_scale()
         return -mcac_surrogate(pi, batch.n_s, grad_q) / (batch.B * batch.M)  # Cor. 6.1
