@@ -77,8 +77,9 @@ def evaluate(city: str, policy: str, spec: str, episodes: int) -> dict:
 
     scen = load_scenario(ROOT / "scenarios" / city)
     domain = make_domain(scen)
-    # Empty driving: the free-flow time of every move a free taxi makes (slot 0 stays).
-    slot_h = np.where(domain._free_valid, scen.time_s[domain.zone_of_state[:, None], domain.slot_zone], 0.0) / 3600
+    # Empty driving: the free-flow time of every move a free taxi makes to another zone (staying drives nowhere).
+    moves = domain._free_valid & (domain.slot_zone != domain.zone_of_state[:, None])
+    slot_h = np.where(moves, scen.time_s[domain.zone_of_state[:, None], domain.slot_zone], 0.0) / 3600
     empty: list[float] = []
     per_ep = evaluate_policy(domain, make_policy(spec, scen, domain), episodes, 0,
                              on_batch=lambda ro, _: empty.extend((ro.counts.n_sa * slot_h).sum((1, 2, 3))))
