@@ -35,7 +35,6 @@ from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
-from scipy import stats
 from tqdm import tqdm
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -43,6 +42,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
 import _peer_adapter as peer_adapter  # noqa: E402
+from cdec_sumo.stats import mean_ci  # noqa: E402  (the project's one interval formula)
 
 CACHE = ROOT / "benchmarks" / "_cache" / "peer_rl4amod"
 DATA_FALLBACK = ROOT.parent / "shared" / "data" / "rl4amod"  # gzipped copies of the city files
@@ -55,15 +55,6 @@ METRICS = (  # field, column, scale, decimals
 CACHE_VERSION = 1  # bump when the adapter's numbers change meaning
 OURS = ("stay", "plus-one", "min-cost-flow", "oaa", "fafc", "mcac", "ccac")
 LEARNERS = ("fafc", "mcac", "ccac")
-
-
-def mean_ci(values) -> tuple[float, float]:
-    """Mean and half-width of the 95% t-interval (nan for a single value)."""
-    x = np.asarray(values, dtype=float)
-    if len(x) < 2:
-        return float(x.mean()), math.nan
-    half = stats.t.ppf(0.975, len(x) - 1) * x.std(ddof=1) / math.sqrt(len(x))
-    return float(x.mean()), float(half)
 
 
 def fmt(values, scale: float, decimals: int) -> str:
