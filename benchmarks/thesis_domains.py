@@ -22,7 +22,6 @@ Writes ``results/thesis_domains.md``; last line ``domain_claims_held=<k>/<n>``.
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 import time
 from pathlib import Path
@@ -34,6 +33,7 @@ sys.path.insert(0, str(ROOT))
 
 from cdec_sumo.outputs import write_text  # noqa: E402
 from cdec_sumo.parallel import add_parallel_args, run_jobs  # noqa: E402
+from cdec_sumo.stats import welch  # noqa: E402
 
 POLICE_LEARNERS = ("mcac", "ccac", "vanilla-ac")
 PATROL = {"ns": (2, 8), "learners": ("mcac", "ccac", "vanilla-ac")}
@@ -89,22 +89,6 @@ def job(spec: str, policy: str, seed: int, minutes: float, lr: float, episodes: 
     if spec == "police":
         row["incidents"] = ro.demand[..., 0].sum(1).tolist()
     return row
-
-
-def welch(a, b) -> tuple[float, float, float]:
-    """(mean(a) - mean(b), 95% interval) by Welch's t (a or b may be a single value: its own noise
-    is then in the other's spread only)."""
-    from scipy.stats import t
-
-    a, b = np.asarray(a, float), np.asarray(b, float)
-    va = a.var(ddof=1) / len(a) if len(a) > 1 else 0.0
-    vb = b.var(ddof=1) / len(b) if len(b) > 1 else 0.0
-    diff, se = a.mean() - b.mean(), math.sqrt(va + vb)
-    if se == 0:
-        return diff, diff, diff
-    df = (va + vb) ** 2 / ((va**2 / (len(a) - 1) if len(a) > 1 else 0) + (vb**2 / (len(b) - 1) if len(b) > 1 else 0))
-    h = t.ppf(0.975, df) * se
-    return diff, diff - h, diff + h
 
 
 def verdict(lo: float, hi: float, sign: int = 1) -> str:

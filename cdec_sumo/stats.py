@@ -31,4 +31,23 @@ def mean_ci(values) -> tuple[float, float]:
     return float(a.mean()), float(t_halfwidth(a))
 
 
-__all__ = ["t_halfwidth", "mean_ci"]
+def welch(a, b, level: float = 0.95) -> tuple[float, float, float]:
+    """``(mean(a) - mean(b), lo, hi)``: the difference of two means and its Welch t-interval.
+
+    A side with one value (a rule's single mean) adds no variance of its own; both single: the
+    point difference, lo = hi.
+    """
+    from scipy.stats import t
+
+    a, b = np.asarray(a, float).ravel(), np.asarray(b, float).ravel()
+    va = a.var(ddof=1) / len(a) if len(a) > 1 else 0.0
+    vb = b.var(ddof=1) / len(b) if len(b) > 1 else 0.0
+    diff, se = float(a.mean() - b.mean()), math.sqrt(va + vb)
+    if se == 0:
+        return diff, diff, diff
+    df = (va + vb) ** 2 / ((va**2 / (len(a) - 1) if len(a) > 1 else 0.0) + (vb**2 / (len(b) - 1) if len(b) > 1 else 0.0))
+    h = float(t.ppf(0.5 + level / 2, df)) * se
+    return diff, diff - h, diff + h
+
+
+__all__ = ["t_halfwidth", "mean_ci", "welch"]
