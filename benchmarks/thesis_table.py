@@ -1,29 +1,38 @@
-"""Regenerate ``results/thesis81.md``: the thesis's comparison on the thesis81 scenario.
+"""Regenerate ``results/thesis81.md``: the thesis's taxi comparison (§5.6.1, §6.4.1) on thesis81.
 
-Settings: MaxVar 1 and 10 with the local reward (w = 0), and MaxVar 1 with the QoS reward
-(w = 1; its w = 0 counterpart is the first setting). In each, the non-learned policies (stay,
-greedy, plus-one, min-cost-flow, OAA) are evaluated and every learner (SMFU, fA+avg-flow,
-fAfC-0, fAfC, AC, MCAC, CCAC; plus gA, rA and fAC for the convergence claim) trains for the
-same wall-clock budget (``--clock cpu``: CPU budget, the fair measure while other jobs share
-the machine), then is evaluated on the same episodes; learners of local rewards only reuse their
-w = 0 policy in the w = 1 setting (w is not in their rewards). Each finished cell is a JSON
-file (and a checkpoint) under ``--cells``; a rerun skips finished cells, so the table can run
-in the background and resume after an interruption (an interrupted cell restarts).
+Three phases, every piece a cached cell (a JSON file, and a checkpoint for a trained policy,
+under ``--cells``), so the table runs in the background, on several processes, and resumes
+after an interruption (an interrupted cell restarts):
 
-    python benchmarks/thesis_table.py [--minutes 10] [--clock wall|cpu] [--episodes 96] [--cells results/thesis81_cells]
-                                      [--workers N] [--address RAY]
+1. **Tuning, on scenarios/thesis81-dev only.** Every learner gets the same search: two
+   settings of its step size (``SEARCH``), each trained ``--minutes`` CPU minutes (seed 0) and
+   evaluated; the better one is that learner's setting on thesis81. Learners of local rewards
+   are tuned at w = 0, those of global rewards (MCAC, CCAC, vanilla AC, fAfC-g) at w = 1.
+2. **Rules** (stay, greedy, plus-one, min-cost-flow, OAA) evaluated on thesis81 in every setting.
+3. **Learners** trained on thesis81 with the tuned settings: ``SEEDED`` learners on 3 training
+   seeds (``--seeds``), the others on one; at MaxVar 1, 3, 5, 7, 10 (w = 0: fAfC, fAfC-0,
+   fA+avg-flow; the middle MaxVars on ``--sweep-seeds`` seeds) and at w = 1 and 10 (MCAC,
+   CCAC, fAfC-g, vanilla AC). Learners of local rewards do not see w: their w = 1, 10 rows
+   evaluate the policy trained at w = 0. fAfC-g at w = 0 is fAfC (no global reward to share).
 
-``--workers N`` trains and evaluates N cells at once on Ray (``--clock cpu`` then keeps the
-budgets fair).
+Evaluation uses common random numbers: episode k of every policy sees the same demand (chunks
+of 16 episodes, each chunk one seeded run; OAA, which plans every period, runs the first chunk
+only, and is compared on those episodes). Each claim is decided by a 95% t-interval on a
+difference: per training seed against a rule (paired by episode), Welch over training seeds
+between two learners. A claim holds when the interval is above zero, fails when below, and is
+"not shown" when it covers zero. ``stay`` is run through the ratio claims as a sanity row.
 
-Prints the table and one line per qualitative thesis result (SPEC §3, end) saying whether it
-holds here; the last line, also the last line of the file, is
-``thesis_claims_held=<k>/<n> mcac_vs_oaa=<r> fafc_minutes_to_95=<m>``.
+    python benchmarks/thesis_table.py [--minutes 2] [--workers 2] [--cells results/thesis81_cells]
+
+Last line (also of the file): ``thesis_claims_held=<k>/<n> claims_not_shown=<u> stay_passes=<s>
+mcac_vs_oaa=<r>``. Figures: ``results/thesis81_maxvar.png`` (the MaxVar sweep) and
+``results/thesis81_curves.png`` (objective against CPU minutes, mean and range over seeds).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import time
@@ -34,221 +43,439 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from cdec_sumo.outputs import write_text  # noqa: E402
 from cdec_sumo.domains import make_domain  # noqa: E402
-from cdec_sumo.registry import make_policy  # noqa: E402
 from cdec_sumo.learn.commands import evaluate_policy  # noqa: E402
-from cdec_sumo.scenario import load_scenario  # noqa: E402
+from cdec_sumo.outputs import write_text  # noqa: E402
 from cdec_sumo.parallel import add_parallel_args, map_jobs  # noqa: E402
-from cdec_sumo.stats import t_halfwidth  # noqa: E402
+from cdec_sumo.registry import make_policy  # noqa: E402
+from cdec_sumo.scenario import load_scenario  # noqa: E402
+from cdec_sumo.stats import mean_ci, welch  # noqa: E402
 
-SETTINGS = {  # name: (MaxVar, QoS weight w)
-    "mv1_w0": (1.0, 0.0),
-    "mv10_w0": (10.0, 0.0),
-    "mv1_w1": (1.0, 1.0),
-}
+TEST, DEV = "thesis81", "thesis81-dev"
 FIXED = ["stay", "greedy", "plus-one", "min-cost-flow", "oaa"]
-LEARNERS = ["smfu", "fa-avg-flow", "fafc-0", "fafc", "ac", "mcac", "ccac"]
-CONVERGENCE = ["ga", "ra", "fac"]  # only in mv1_w0
-# Learners of local rewards only: the QoS weight w is not part of what they learn from, so their
-# w = 1 cells evaluate the MaxVar-1 policy trained at w = 0 (same scenario otherwise).
-LOCAL = ["smfu", "fa-avg-flow", "fafc-0", "fafc", "ac"]
+SEEDED = ["fafc", "fafc-0", "fa-avg-flow", "ac", "mcac", "ccac", "fafc-g", "vanilla-ac"]
+ONCE = ["smfu", "ga", "ra", "fac"]
+GLOBAL = ["mcac", "ccac", "fafc-g", "vanilla-ac"]  # learn from the global reward (chapter 6)
+LOCAL = [p for p in SEEDED + ONCE if p not in GLOBAL]
+SWEEP = ["fafc", "fafc-0", "fa-avg-flow"]  # Fig. 5.3/5.4
+MAXVARS = [1, 3, 5, 7, 10]
+WEIGHTS = [0, 1, 10]
+# The default 1e-2 (hparams.py) and a larger step: budgets of minutes favour larger steps.
+_LR = [{"lr_actor": 1e-2, "lr_critic": 1e-2}, {"lr_actor": 3e-2, "lr_critic": 3e-2}]
+SEARCH = {p: _LR for p in SEEDED + ONCE}
+SEARCH["smfu"] = [{"smfu_step": 0.05}, {"smfu_step": 0.2}]  # SMFU has no gradient step; its mixing step
+CHUNK = 16  # episodes per common-random-number chunk
 LABEL = {"stay": "stay", "greedy": "greedy", "plus-one": "plus-one", "min-cost-flow": "min-cost-flow",
          "oaa": "OAA", "smfu": "SMFU", "fa-avg-flow": "fA+avg-flow", "fafc-0": "fAfC-0", "fafc": "fAfC",
-         "ac": "AC", "mcac": "MCAC", "ccac": "CCAC", "ga": "gA", "ra": "rA", "fac": "fAC"}
+         "fafc-g": "fAfC-g", "ac": "AC", "vanilla-ac": "vanilla AC", "mcac": "MCAC", "ccac": "CCAC",
+         "ga": "gA", "ra": "rA", "fac": "fAC"}
 
 
-def evaluate(domain, policy, episodes: int, seed: int, batch: int = 48) -> dict:
-    """Per-episode totals -> mean and 95% CI of objective, profit, served rate, QoS shortfall."""
+@dataclasses.dataclass(frozen=True)
+class Cell:
+    """One unit of work: a policy in one setting of one scenario (a training seed and an
+    hyper-parameter choice for a learner; ``source``: the cell whose checkpoint it evaluates)."""
+
+    scenario: str
+    max_var: float
+    w: float
+    policy: str
+    seed: int = 0
+    tag: str = "-"  # "-" rules, "c0"/"c1" tuning candidates, "best" the tuned setting
+    source: "Cell | None" = None
+
+    @property
+    def key(self) -> str:
+        return f"{self.scenario}__mv{self.max_var:g}_w{self.w:g}__{self.policy}__{self.tag}__s{self.seed}"
+
+
+def _scenario(cell: Cell):
+    return load_scenario(ROOT / "scenarios" / cell.scenario, max_var=float(cell.max_var), qos_weight=float(cell.w))
+
+
+def evaluate(domain, policy, chunks: int, eval_seed: int) -> dict:
+    """Per-episode objective, profit, served rate and QoS shortfall, ``chunks`` x 16 episodes."""
     scen = domain.scenario
     short: list[float] = []
 
-    def shortfall(ro, _):  # unweighted QoS shortfall sum_z max(0, alpha d - nhat) over the QoS zones (Fig. 6.3c)
+    def shortfall(ro, _):  # sum over the QoS zones of max(0, alpha d - nhat) (Fig. 6.3c)
         nhat = np.stack([domain.incoming(ro.counts.n_sa[:, t]) for t in range(scen.horizon)], 1)
         dz = domain.zone_demand(ro.demand)
         short.extend((np.maximum(0.0, scen.qos_alpha * dz - nhat) * scen.qos_zones).sum((1, 2)))
 
-    per_ep = evaluate_policy(domain, policy, episodes, seed, batch=batch, on_batch=shortfall)
-    cols = {"objective": per_ep["objective"], "profit": per_ep["revenue"] - per_ep["move_cost"],
-            "served_rate": per_ep["served"] / per_ep["requests"].clip(lower=1e-9), "qos_shortfall": short,
-            "unserved": per_ep["unserved"]}
-    out = {}
-    for key, col in cols.items():
-        v = np.asarray(col, float)
-        out[key] = float(v.mean())
-        out[key + "_ci95"] = float(t_halfwidth(v)) if len(v) > 1 else 0.0
-    out["episodes"] = len(per_ep)
-    return out
+    parts = [evaluate_policy(domain, policy, CHUNK, eval_seed + k, batch=CHUNK, on_batch=shortfall)
+             for k in range(chunks)]
+    import pandas as pd
+
+    ep = pd.concat(parts, ignore_index=True)
+    return {"objective": ep["objective"].tolist(), "profit": (ep["revenue"] - ep["move_cost"]).tolist(),
+            "served_rate": (ep["served"] / ep["requests"].clip(lower=1e-9)).tolist(),
+            "qos_shortfall": [float(x) for x in short]}
 
 
-def train(name: str, domain, scen, minutes: float, seed: int, ckpt: Path, clock: str = "wall") -> tuple:
-    from cdec_sumo.learn.algorithms import make_learner
-    from cdec_sumo.learn.checkpoint import save_checkpoint
+def hp_for(cell: Cell, cells: Path):
     from cdec_sumo.learn.hparams import from_scenario
-    from cdec_sumo.learn.loop import run
 
-    learner = make_learner(name, domain, from_scenario(scen), seed)
-    curve = []
-    start = time.perf_counter()
-    for m in run(learner, minutes=minutes, clock=clock):
-        curve.append((m["cpu_s"] if clock == "cpu" else m["wall_s"], m["objective"]))
-    wall = time.perf_counter() - start
-    save_checkpoint(ckpt, learner, scen)
-    return learner.as_policy(), curve, wall, learner.iteration
+    hp = from_scenario(_scenario(cell))
+    if cell.tag.startswith("c"):
+        choice = SEARCH[cell.policy][int(cell.tag[1:])]
+    else:
+        choice = best_choice(cell.policy, cells)
+    return dataclasses.replace(hp, **choice), choice
 
 
-def cell(cells: Path, setting: str, policy: str, args) -> dict:
-    path = cells / f"{setting}__{policy}.json"
+def tuning_cells(policy: str, minutes: float) -> list[Cell]:
+    w = 1.0 if policy in GLOBAL else 0.0
+    return [Cell(DEV, 1.0, w, policy, 0, f"c{k}") for k in range(len(SEARCH[policy]))]
+
+
+def best_choice(policy: str, cells: Path) -> dict:
+    """The tuning candidate with the higher mean objective on thesis81-dev."""
+    scores = [np.mean(load(cells, c)["objective"]) for c in tuning_cells(policy, 0)]
+    return SEARCH[policy][int(np.argmax(scores))]
+
+
+def load(cells: Path, cell: Cell) -> dict:
+    return json.loads((cells / f"{cell.key}.json").read_text())
+
+
+def run_cell(cells: Path, cell: Cell, args) -> dict:
+    path = cells / f"{cell.key}.json"
     if path.exists():
         return json.loads(path.read_text())
     import torch
 
     torch.set_num_threads(1)  # the networks are small; a second thread only contends with the sampler
-    max_var, w = SETTINGS[setting]
-    scen = load_scenario(ROOT / "scenarios/thesis81", max_var=max_var, qos_weight=w)
+    scen = _scenario(cell)
     domain = make_domain(scen)
-    result: dict = {"setting": setting, "policy": policy, "max_var": max_var, "w": w}
-    t0 = time.perf_counter()
-    if policy in FIXED:
-        pol = make_policy(policy, scen, domain)
-        episodes = args.oaa_episodes if policy == "oaa" else args.episodes
-        result["train_wall_s"] = 0.0
-    elif setting == "mv1_w1" and policy in LOCAL:
-        trained = cell(cells, "mv1_w0", policy, args)  # the same learner: w is not in its rewards
-        pol = make_policy(str(cells / f"mv1_w0__{policy}.pt"), scen, domain)
-        result.update(train_wall_s=trained["train_wall_s"], iterations=trained["iterations"],
-                      trained_in="mv1_w0")
-        episodes = args.episodes
+    out: dict = {**dataclasses.asdict(cell), "source": cell.source.key if cell.source else None}
+    if cell.policy in FIXED:
+        pol = make_policy(cell.policy, scen, domain)
+    elif cell.source is not None:
+        pol = make_policy(str(cells / f"{cell.source.key}.pt"), scen, domain)
+        out.update({k: v for k, v in load(cells, cell.source).items() if k in ("hp", "iterations", "curve", "train_s")})
     else:
-        print(f"[{setting}] training {LABEL[policy]} for {args.minutes:g} {args.clock} min ...", flush=True)
-        pol, curve, wall, iters = train(policy, domain, scen, args.minutes, args.seed,
-                                        cells / f"{setting}__{policy}.pt", args.clock)
-        result.update(train_wall_s=wall, iterations=iters, curve=curve, clock=args.clock)
-        episodes = args.episodes
-    result.update(evaluate(domain, pol, episodes, args.seed + 1000))
-    result["eval_wall_s"] = time.perf_counter() - t0 - result["train_wall_s"]
-    write_text(path, json.dumps(result))
-    print(f"[{setting}] {LABEL[policy]:<14} objective {result['objective']:.4g} ± {result['objective_ci95']:.2g}",
-          flush=True)
-    return result
+        from cdec_sumo.learn.algorithms import make_learner
+        from cdec_sumo.learn.checkpoint import save_checkpoint
+        from cdec_sumo.learn.loop import run
 
-
-def minutes_to_fraction(curve, fraction=0.95, window=10) -> float:
-    """Training minutes until the smoothed objective first reaches ``fraction`` of its final value."""
-    if not curve:
-        return float("nan")
-    wall = np.array([c[0] for c in curve])
-    obj = np.array([c[1] for c in curve])
-    w = max(1, min(window, len(obj) // 5 or 1))
-    smooth = np.convolve(obj, np.ones(w) / w, mode="valid")
-    final = smooth[-1]
-    hit = np.flatnonzero(smooth >= fraction * final)
-    return float(wall[hit[0] + w - 1] / 60.0) if len(hit) else float("nan")
-
-
-def claims(res: dict) -> list[tuple[str, bool, str]]:
-    def obj(s, p):
-        return res[s][p]["objective"]
-
-    out = []
-    for s in ("mv1_w0", "mv10_w0"):
-        worst = min(obj(s, "fafc"), obj(s, "fafc-0"))
-        best_avg = max(obj(s, "smfu"), obj(s, "fa-avg-flow"))
-        out.append((f"fAfC and fAfC-0 beat SMFU and fA+avg-flow at MaxVar {SETTINGS[s][0]:g}",
-                    worst > best_avg, f"min(fAfC, fAfC-0) {worst:.4g} vs max(avg-flow) {best_avg:.4g}"))
-    gap = {s: (min(obj(s, "fafc"), obj(s, "fafc-0")) - max(obj(s, "smfu"), obj(s, "fa-avg-flow")))
-           / abs(max(obj(s, "smfu"), obj(s, "fa-avg-flow"))) for s in ("mv1_w0", "mv10_w0")}
-    out.append(("fAfC's lead over the average-flow methods grows with MaxVar",
-                gap["mv10_w0"] > max(gap["mv1_w0"], 0.0),
-                f"relative gap {gap['mv1_w0']:+.1%} at MaxVar 1, {gap['mv10_w0']:+.1%} at MaxVar 10"))
-    out.append(("closed-loop fAfC beats open-loop fAfC-0 at MaxVar 10",
-                obj("mv10_w0", "fafc") > obj("mv10_w0", "fafc-0"),
-                f"{obj('mv10_w0', 'fafc'):.4g} vs {obj('mv10_w0', 'fafc-0'):.4g}"))
-    f = obj("mv1_w0", "fafc")
-    alike = all(abs(obj("mv1_w0", a) - f) <= 0.05 * abs(f) for a in ("ga", "ra"))
-    out.append(("fAfC, gA and rA converge alike (within 5%)", alike,
-                f"fAfC {f:.4g}, gA {obj('mv1_w0', 'ga'):.4g}, rA {obj('mv1_w0', 'ra'):.4g}"))
-    worse = all(obj("mv1_w0", a) < 0.95 * f for a in ("ac", "fac"))
-    out.append(("AC and fAC fall short of fAfC at 8000 taxis (below 95%)", worse,
-                f"AC {obj('mv1_w0', 'ac'):.4g}, fAC {obj('mv1_w0', 'fac'):.4g}"))
-    m, c, fa = obj("mv1_w1", "mcac"), obj("mv1_w1", "ccac"), obj("mv1_w1", "fafc")
-    out.append(("with the QoS reward MCAC ~ CCAC > fAfC", abs(m - c) <= 0.05 * abs(max(m, c)) and min(m, c) > fa,
-                f"MCAC {m:.4g}, CCAC {c:.4g}, fAfC {fa:.4g} (fAfC/MCAC {fa / m:.0%}; thesis ~85%)"))
-    for s, target in (("mv1_w0", 0.85), ("mv1_w1", 0.75)):
-        r = max(obj(s, "mcac"), obj(s, "ccac")) / obj(s, "oaa")
-        out.append((f"MCAC/CCAC reach >= {target:.0%} of OAA at w = {SETTINGS[s][1]:g} "
-                    f"(thesis ~{'89' if s == 'mv1_w0' else '81'}%)", r >= target, f"{r:.1%}"))
-    for a in ("mcac", "ccac"):
-        s0, s1 = res["mv1_w0"][a], res["mv1_w1"][a]
-        drop = 1 - s1["qos_shortfall"] / max(s0["qos_shortfall"], 1e-9)
-        profit = s1["profit"] / s0["profit"]
-        out.append((f"{LABEL[a]}: w 0 -> 1 cuts the QoS shortfall (>= 15%, thesis ~32%) at equal profit (>= 95%)",
-                    drop >= 0.15 and profit >= 0.95, f"shortfall {-drop:+.0%}, profit x{profit:.3f}"))
+        hp, choice = hp_for(cell, cells)
+        learner = make_learner(cell.policy, domain, hp, cell.seed)
+        curve = [(m["cpu_s"], m["objective"]) for m in run(learner, minutes=args.minutes, clock="cpu")]
+        save_checkpoint(cells / f"{cell.key}.pt", learner, scen)
+        pol = learner.as_policy()
+        out.update(hp=choice, iterations=learner.iteration, curve=curve, train_s=curve[-1][0] if curve else 0.0,
+                   minutes=args.minutes)
+    t0 = time.process_time()
+    chunks = 1 if cell.policy == "oaa" else (1 if cell.scenario == DEV else args.chunks)
+    out.update(evaluate(domain, pol, chunks, args.eval_seed))
+    out["eval_cpu_s"] = time.process_time() - t0
+    write_text(path, json.dumps(out))
+    m, h = mean_ci(out["objective"])
+    print(f"[{cell.key}] objective {m:.4g} ± {h:.2g}", flush=True)
     return out
 
 
-def render(res: dict, claim_rows, last_line: str, minutes: float, clock: str) -> str:
-    lines = ["# thesis81: collective RL against the baselines", "",
-             f"Regenerate with `python benchmarks/thesis_table.py --minutes {minutes:g} --clock {clock}` "
-             f"(every learner trains {minutes:g} {'CPU' if clock == 'cpu' else 'wall-clock'} minutes, one thread; "
-             "cells cached in `results/thesis81_cells/`). Learners of local rewards only (SMFU, fA+avg-flow, "
-             "fAfC-0, fAfC, AC) do not see w: their w = 1 rows evaluate the policy trained at w = 0. "
-             "Learners start near \"stay\" (`init_noop_logit`), except rA, which starts uniform.",
-             "Objective = revenue - move cost - QoS penalty per episode (mean ± 95% CI); "
-             "QoS shortfall = sum over the 15 QoS zones of max(0, 0.95 d - nhat).", ""]
-    for s, (mv, w) in SETTINGS.items():
-        lines += [f"## MaxVar {mv:g}, w = {w:g}", "",
-                  "| policy | objective | profit | served rate | QoS shortfall | train wall s | iterations |",
-                  "|---|---|---|---|---|---|---|"]
-        for p, r in res[s].items():
-            lines.append(f"| {LABEL[p]} | {r['objective']:.4g} ± {r['objective_ci95']:.2g} | {r['profit']:.4g} | "
-                         f"{r['served_rate']:.3f} | {r['qos_shortfall']:.4g} | {r['train_wall_s']:.0f} | "
-                         f"{r.get('iterations', '-')} |")
-        lines.append("")
-    lines += ["## Thesis results (SPEC §3)", ""]
-    lines += [f"- {'HOLDS' if ok else 'does not hold'}: {text} — {why}" for text, ok, why in claim_rows]
-    lines += ["", last_line, ""]
+# ---------------------------------------------------------------------------- the plan
+def plan(args) -> list[list[Cell]]:
+    """The cells in waves: each wave needs only the cells of earlier waves."""
+    seeds = list(range(args.seeds))
+    tuning = [c for p in SEEDED + ONCE for c in tuning_cells(p, args.minutes)]
+    rules = [Cell(TEST, mv, 0.0, p) for mv in MAXVARS for p in FIXED if p != "oaa" or mv in (1, 10)]
+    rules += [Cell(TEST, 1.0, w, p) for w in WEIGHTS[1:] for p in FIXED]
+    train = [Cell(TEST, 1.0, 0.0, p, s, "best") for p in SEEDED if p not in ("fafc-g", "vanilla-ac") for s in seeds]
+    train += [Cell(TEST, 1.0, 0.0, p, 0, "best") for p in ONCE]
+    for mv in MAXVARS[1:]:
+        ss = seeds if mv == MAXVARS[-1] else list(range(args.sweep_seeds))
+        train += [Cell(TEST, mv, 0.0, p, s, "best") for p in SWEEP for s in ss]
+    train.append(Cell(TEST, 10.0, 0.0, "smfu", 0, "best"))
+    for w in WEIGHTS[1:]:
+        train += [Cell(TEST, 1.0, w, p, s, "best") for p in ("mcac", "ccac", "fafc-g") for s in seeds]
+    train += [Cell(TEST, 1.0, 1.0, "vanilla-ac", s, "best") for s in seeds]
+    reuse = [Cell(TEST, 1.0, w, p, s, "best", Cell(TEST, 1.0, 0.0, p, s, "best"))
+             for w in WEIGHTS[1:] for p in ("fafc", "ac") for s in seeds]
+    return [tuning + rules, train, reuse]
+
+
+def policy_runs(cells: Path, mv: float, w: float, policy: str, seeds: int) -> list[dict]:
+    """The finished cells of ``policy`` in a setting, one per training seed (rules: one)."""
+    if policy == "fafc-g" and w == 0:
+        policy = "fafc"  # no global reward to share: the same algorithm
+    out = []
+    for s in range(seeds if policy not in FIXED else 1):
+        for cell in (Cell(TEST, mv, w, policy, s, "-" if policy in FIXED else "best"),
+                     Cell(TEST, mv, w, policy, s, "best", Cell(TEST, 1.0, 0.0, policy, s, "best"))):
+            if (cells / f"{cell.key}.json").exists():
+                out.append(load(cells, cell))
+                break
+    return out
+
+
+# ---------------------------------------------------------------------------- claims
+class Results:
+    """The finished cells by (MaxVar, w, policy), with the comparisons the claims need."""
+
+    def __init__(self, cells: Path, seeds: int):
+        self.cells, self.seeds = cells, seeds
+
+    def runs(self, mv, w, p, key="objective") -> list[np.ndarray]:
+        return [np.asarray(r[key], float) for r in policy_runs(self.cells, mv, w, p, self.seeds)]
+
+    def mean(self, mv, w, p, key="objective") -> float:
+        runs = self.runs(mv, w, p, key)
+        return float(np.mean([r.mean() for r in runs])) if runs else float("nan")
+
+    def diff(self, a: tuple, b: tuple, scale: float = 1.0, key: str = "objective") -> tuple[float, float, float]:
+        """``mean(a) - scale * mean(b)`` and its 95% interval, on the episodes both ran."""
+        ra, rb = self.runs(*a, key=key), self.runs(*b, key=key)
+        if not ra or not rb:
+            return float("nan"), float("nan"), float("nan")
+        n = min(min(len(x) for x in ra), min(len(x) for x in rb))
+        ra, rb = [x[:n] for x in ra], [scale * x[:n] for x in rb]
+        if len(ra) == 1 and len(rb) == 1:  # one run each: paired by episode
+            m, h = mean_ci(ra[0] - rb[0])
+            return m, m - h, m + h
+        if len(rb) == 1 or len(ra) == 1:  # seeds against one run: per seed, paired by episode
+            one, many, sign = (rb[0], ra, 1) if len(rb) == 1 else (ra[0], rb, -1)
+            m, h = mean_ci([sign * (x.mean() - one.mean()) for x in many])
+            return m, m - h, m + h
+        return welch([x.mean() for x in ra], [x.mean() for x in rb])
+
+
+def verdict(lo: float, hi: float) -> str:
+    if not np.isfinite(lo):
+        return "not run"
+    return "HOLDS" if lo > 0 else "does not hold" if hi < 0 else "not shown"
+
+
+def claims(R: Results) -> tuple[list[tuple[str, str, str]], list[tuple[str, str, str]]]:
+    """The thesis's claims on the taxi problem, each (text, verdict, evidence), and the sanity
+    rows: the ratio claims with ``stay`` in place of the learner."""
+    out: list[tuple[str, str, str]] = []
+
+    def name(a, b):  # a policy's label, with its setting where the two compared differ in it
+        tag = (f" (MaxVar {a[0]:g})" if a[0] != b[0] else "") + (f" (w = {a[1]:g})" if a[1] != b[1] else "")
+        return LABEL[a[2]] + tag
+
+    def gt(text, a, b, scale=1.0, key="objective"):  # mean(a) > scale * mean(b)
+        d, lo, hi = R.diff(a, b, scale, key)
+        what = f"{name(a, b)} - {'' if scale == 1 else f'{scale:g} x '}{name(b, a)} = {d:+.4g} [{lo:+.4g}, {hi:+.4g}]"
+        out.append((text, verdict(lo, hi), what + ("" if key == "objective" else f" ({key})")))
+
+    for mv in (1, 10):
+        for p in ("fafc", "fafc-0"):
+            for base in ("smfu", "fa-avg-flow"):
+                gt(f"{LABEL[p]} beats {LABEL[base]} at MaxVar {mv} (Fig. 5.3)", (mv, 0, p), (mv, 0, base))
+    gt("closed-loop fAfC beats open-loop fAfC-0 at MaxVar 10 (Fig. 5.4)", (10, 0, "fafc"), (10, 0, "fafc-0"))
+    for p, base in (("fafc", "fa-avg-flow"), ("fafc", "fafc-0")):
+        leads = {}
+        for mv in (1, 10):
+            ra, rb = R.runs(mv, 0, p), R.runs(mv, 0, base)
+            k = min(len(ra), len(rb))
+            leads[mv] = [(ra[i].mean() - rb[i].mean()) / abs(rb[i].mean()) for i in range(k)]
+        if all(len(v) for v in leads.values()):
+            d, lo, hi = welch(leads[10], leads[1])
+            ev = (f"relative lead {np.mean(leads[1]):+.2%} at MaxVar 1, {np.mean(leads[10]):+.2%} at MaxVar 10; "
+                  f"growth {d:+.2%} [{lo:+.2%}, {hi:+.2%}]")
+        else:
+            lo = hi = float("nan")
+            ev = "not run"
+        out.append((f"{LABEL[p]}'s lead over {LABEL[base]} grows with MaxVar (Fig. 5.3/5.4)", verdict(lo, hi), ev))
+    def within(text, a, b, share=0.05):  # |a - b| within ``share`` of b
+        d, lo, hi = R.diff(a, b)
+        band = share * abs(R.mean(*b))
+        v = "HOLDS" if -band < lo and hi < band else "does not hold" if hi < -band or lo > band else "not shown"
+        return text, v if np.isfinite(lo) else "not run", \
+            f"{LABEL[a[2]]} - {LABEL[b[2]]} = {d:+.4g} [{lo:+.4g}, {hi:+.4g}], {share:.0%} = {band:.4g}"
+
+    def below(text, a, b, scale, key="objective"):  # mean(a) < scale * mean(b)
+        d, lo, hi = R.diff(a, b, scale, key)
+        out.append((text, verdict(-hi, -lo), f"{name(a, b)} - {scale:.3g} x {name(b, a)} = {d:+.4g} "
+                                           f"[{lo:+.4g}, {hi:+.4g}]" + ("" if key == "objective" else f" ({key})")))
+
+    for p in ("ga", "ra"):
+        out.append(within(f"{LABEL[p]} converges like fAfC (within 5%, §5.6.1)", (1, 0, p), (1, 0, "fafc")))
+    for p in ("ac", "fac"):
+        below(f"{LABEL[p]} falls short of 95% of fAfC at 8000 taxis (§5.6.1)", (1, 0, p), (1, 0, "fafc"), 0.95)
+    for w in (0, 1):
+        learners = ["fafc", "fafc-0", "fa-avg-flow", "ac", "mcac", "ccac", "smfu", "ga", "ra", "fac"] if w == 0 \
+            else ["mcac", "ccac", "fafc-g", "vanilla-ac", "fafc", "ac"]
+        worst = [R.diff((1, w, "oaa"), (1, w, p)) for p in learners]
+        worst = [x for x in worst if np.isfinite(x[1])]
+        lo = min((x[1] for x in worst), default=float("nan"))
+        hi = min((x[2] for x in worst), default=float("nan"))
+        out.append((f"OAA is the best policy at w = {w} (every learner below it, §6.4.1)", verdict(lo, hi),
+                    f"smallest OAA - learner lower bound {lo:+.4g}"))
+    ratio_claims = [("mcac", 0, 0.85, 89), ("ccac", 0, 0.85, 89), ("mcac", 1, 0.75, 81), ("ccac", 1, 0.75, 81)]
+    for p, w, r, thesis in ratio_claims:
+        gt(f"{LABEL[p]} reaches {r:.0%} of OAA at w = {w} (thesis ~{thesis}%)", (1, w, p), (1, w, "oaa"), r)
+    out.append(within("MCAC ~ CCAC with the QoS reward (within 5%, Fig. 6.2)", (1, 1, "mcac"), (1, 1, "ccac")))
+    for p in ("mcac", "ccac"):
+        gt(f"{LABEL[p]} beats fAfC-g (fAfC on the global reward) at w = 1 (Fig. 6.3a)", (1, 1, p), (1, 1, "fafc-g"))
+    for p in ("mcac", "ccac"):
+        gt(f"vanilla AC falls short of {LABEL[p]} at w = 1 ('does not learn any useful policy', Fig. 6.2)",
+           (1, 1, p), (1, 1, "vanilla-ac"))
+    for p in ("mcac", "ccac"):
+        below(f"{LABEL[p]}: w 0 -> 1 cuts the QoS shortfall by >= 15% (thesis 32%)", (1, 1, p), (1, 0, p), 0.85,
+              "qos_shortfall")
+        gt(f"{LABEL[p]}: w 0 -> 1 keeps >= 95% of the profit (Fig. 6.3b)", (1, 1, p), (1, 0, p), 0.95, key="profit")
+        gt(f"{LABEL[p]}: w 1 -> 10 costs profit (Fig. 6.3b)", (1, 1, p), (1, 10, p), key="profit")
+    below("MCAC leaves less QoS shortfall than fAfC-g at w = 1 (Fig. 6.3c: fAfC 'fails to achieve such a "
+          "balance')", (1, 1, "mcac"), (1, 1, "fafc-g"), 1.0, "qos_shortfall")
+    n_claims = len(out)
+    # Sanity rows: the same claims with stay in place of the learner; stay must fail each.
+    for _p, w, r, _t in ratio_claims[::2]:
+        gt(f"stay reaches {r:.0%} of OAA at w = {w}", (1, w, "stay"), (1, w, "oaa"), r)
+    out.append(within("stay converges like fAfC (within 5%)", (1, 0, "stay"), (1, 0, "fafc")))
+    gt("stay beats fA+avg-flow at MaxVar 1", (1, 0, "stay"), (1, 0, "fa-avg-flow"))
+    return out[:n_claims], out[n_claims:]
+
+
+# ---------------------------------------------------------------------------- report
+ROWS_W0 = FIXED + ["smfu", "fa-avg-flow", "fafc-0", "fafc", "ac", "mcac", "ccac", "ga", "ra", "fac"]
+ROWS_W = FIXED + ["fafc", "ac", "fafc-g", "vanilla-ac", "mcac", "ccac"]
+
+
+def table(R: Results, mv, w, rows) -> list[str]:
+    lines = ["| policy | seeds | objective (95% CI over seeds) | profit | served rate | QoS shortfall | tuned on dev | iterations |",
+             "|---|---|---|---|---|---|---|---|"]
+    for p in rows:
+        runs = policy_runs(R.cells, mv, w, p, R.seeds)
+        if not runs:
+            continue
+        per = [np.mean(r["objective"]) for r in runs]
+        m, h = mean_ci(per) if len(per) > 1 else mean_ci(runs[0]["objective"])
+        cols = [np.mean([np.mean(r[k]) for r in runs]) for k in ("profit", "served_rate", "qos_shortfall")]
+        hp = runs[0].get("hp")
+        hp = ", ".join(f"{k}={v:g}" for k, v in hp.items() if k != "lr_critic") if hp else "-"
+        it = "/".join(str(r["iterations"]) for r in runs) if "iterations" in runs[0] else "-"
+        note = "" if len(per) > 1 else " (episodes)"
+        lines.append(f"| {LABEL[p]} | {len(runs)} | {m:.4g} ± {h:.2g}{note} | {cols[0]:.4g} | {cols[1]:.3f} | "
+                     f"{cols[2]:.4g} | {hp} | {it} |")
+    return lines
+
+
+def figures(R: Results, out_dir: Path) -> list[Path]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    paths = []
+    fig, ax = plt.subplots(figsize=(6.4, 4.2))
+    for p in SWEEP + ["stay", "min-cost-flow"]:
+        xs, ms, lo, hi = [], [], [], []
+        for mv in MAXVARS:
+            per = [r.mean() for r in R.runs(mv, 0, p)]
+            if per:
+                xs.append(mv), ms.append(np.mean(per)), lo.append(min(per)), hi.append(max(per))
+        if xs:
+            ax.plot(xs, ms, "o-" if p in SWEEP else "--", label=LABEL[p])
+            ax.fill_between(xs, lo, hi, alpha=0.2)
+    ax.set_xlabel("MaxVar (demand noise)")
+    ax.set_ylabel("objective per episode")
+    ax.set_title("thesis81: the MaxVar sweep (Fig. 5.3/5.4); band = range over seeds")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    paths.append(out_dir / "thesis81_maxvar.png")
+    fig.savefig(paths[-1], dpi=120)
+    plt.close(fig)
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
+    for ax, (w, names) in zip(axes, ((0, LOCAL + ["mcac", "ccac"]), (1, GLOBAL))):
+        for p in names:
+            runs = policy_runs(R.cells, 1, w, p if not (p == "fafc-g" and w == 0) else "fafc", R.seeds)
+            curves = [np.asarray(r["curve"], float) for r in runs if r.get("curve") and not r.get("source")]
+            if not curves:
+                continue
+            k = 5  # a running mean over the last k iterations (each iteration's objective is a 16-episode sample)
+            curves = [np.column_stack([c[k - 1:, 0], np.convolve(c[:, 1], np.ones(k) / k, mode="valid")])
+                      for c in curves if len(c) >= k]
+            if not curves:
+                continue
+            grid = np.linspace(max(c[0, 0] for c in curves), min(c[-1, 0] for c in curves), 60)
+            ys = np.stack([np.interp(grid, c[:, 0], c[:, 1]) for c in curves])
+            line, = ax.plot(grid / 60, ys.mean(0), label=LABEL[p])
+            ax.fill_between(grid / 60, ys.min(0), ys.max(0), alpha=0.15, color=line.get_color())
+        for rule in ("stay", "oaa"):
+            m = R.mean(1, w, rule)
+            if np.isfinite(m):
+                ax.axhline(m, ls=":", color="grey")
+                ax.annotate(LABEL[rule], (0, m), fontsize=7, color="grey")
+        ax.set_xlabel("training CPU minutes")
+        ax.set_ylabel("objective of the sampled episodes")
+        ax.set_title(f"thesis81, MaxVar 1, w = {w}")
+        ax.legend(fontsize=7, ncol=2)
+    fig.tight_layout()
+    paths.append(out_dir / "thesis81_curves.png")
+    fig.savefig(paths[-1], dpi=120)
+    plt.close(fig)
+    return paths
+
+
+def render(R: Results, claim_rows, sanity, last: str, args) -> str:
+    stay, oaa = R.mean(1, 0, "stay"), R.mean(1, 0, "oaa")
+    served = R.mean(1, 0, "stay", "served_rate")
+    lines = ["# thesis81: collective RL against the baselines (thesis §5.6.1, §6.4.1)", "",
+             f"Regenerate with `python benchmarks/thesis_table.py --minutes {args.minutes:g} --seeds {args.seeds} "
+             f"--sweep-seeds {args.sweep_seeds}` (cells cached in `results/thesis81_cells/`; see the script's "
+             "docstring for the phases). Every learner trains "
+             f"{args.minutes:g} CPU minutes, one thread; its step size was chosen on scenarios/thesis81-dev from "
+             "two candidates (the same search for every learner). Learners start near \"stay\" "
+             "(`init_noop_logit`), except rA, which starts uniform. Objective = revenue - move cost - QoS "
+             "penalty per episode; QoS shortfall = sum over the 15 QoS zones of max(0, 0.95 d - nhat). "
+             "The objective's ± is the 95% t-interval over training seeds (over episodes where one run).", "",
+             f"Regime (MaxVar 1, w = 0): stay serves {served:.1%} of the requests (target <= 75%); "
+             f"OAA - stay = {(oaa - stay) / abs(oaa):.1%} of OAA's objective (target >= 25%).", ""]
+    for mv in MAXVARS:
+        lines += [f"## MaxVar {mv}, w = 0", ""] + table(R, mv, 0, ROWS_W0) + [""]
+    for w in WEIGHTS[1:]:
+        lines += [f"## MaxVar 1, w = {w}", ""] + table(R, 1, w, ROWS_W) + [""]
+    lines += ["## Figures", "", "![MaxVar sweep](thesis81_maxvar.png)", "", "![learning curves](thesis81_curves.png)", "",
+              "## The thesis's claims", "",
+              "Each decided by the 95% interval of a difference (paired by episode against a rule, Welch "
+              "over training seeds between learners): HOLDS above zero, does not hold below, not shown across.", ""]
+    lines += [f"- {v}: {text} — {why}" for text, v, why in claim_rows]
+    lines += ["", "## Sanity rows (stay put through the claims it must fail)", ""]
+    lines += [f"- {v}: {text} — {why}" for text, v, why in sanity]
+    lines += ["", last, ""]
     return "\n".join(lines)
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--minutes", type=float, default=10.0, help="training budget per learner (default 10)")
-    ap.add_argument("--episodes", type=int, default=96, help="evaluation episodes per cell (default 96)")
-    ap.add_argument("--oaa-episodes", type=int, default=24, help="evaluation episodes of OAA (default 24)")
-    ap.add_argument("--clock", choices=("wall", "cpu"), default="wall",
-                    help="count the budget in wall-clock or CPU minutes (cpu: fair on a shared machine)")
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--minutes", type=float, default=2.0, help="CPU minutes per training run (default 2)")
+    ap.add_argument("--seeds", type=int, default=3, help="training seeds of the SEEDED learners (default 3)")
+    ap.add_argument("--sweep-seeds", type=int, default=1, help="training seeds at MaxVar 3, 5, 7 (default 1)")
+    ap.add_argument("--chunks", type=int, default=3, help="evaluation chunks of 16 episodes (default 3; OAA 1)")
+    ap.add_argument("--eval-seed", type=int, default=1000)
     ap.add_argument("--cells", default=str(ROOT / "results/thesis81_cells"))
     ap.add_argument("--out", default=str(ROOT / "results/thesis81.md"))
-    ap.add_argument("--policies", nargs="*", default=None,
-                    help="compute only these cells and stop, e.g. to warm the cache from a second process")
-    ap.add_argument("--settings", nargs="*", default=None, choices=list(SETTINGS),
-                    help="with --policies: only these settings")
+    ap.add_argument("--only", type=int, choices=(1, 2, 3), default=None, help="run only this wave and stop")
     add_parallel_args(ap)
     args = ap.parse_args()
     cells = Path(args.cells)
     cells.mkdir(parents=True, exist_ok=True)
-    wanted = [(s, p) for s in (args.settings or SETTINGS)
-              for p in (args.policies or FIXED + LEARNERS + CONVERGENCE) if not (p in CONVERGENCE and s != "mv1_w0")]
-    # The w = 1 cells of local-reward learners evaluate the w = 0 policy: those run after it.
-    later = [(s, p) for s, p in wanted if s == "mv1_w1" and p in LOCAL]
-    for wave in ([c for c in wanted if c not in later], later):
-        todo = [(cells, s, p, args) for s, p in wave if not (cells / f"{s}__{p}.json").exists()]
-        for _ in map_jobs(cell, todo, workers=args.workers, address=args.address, label="cells"):
+    for k, wave in enumerate(plan(args), 1):
+        if args.only not in (None, k):
+            continue
+        todo = [(cells, c, args) for c in wave if not (cells / f"{c.key}.json").exists()]
+        for _ in map_jobs(run_cell, todo, workers=args.workers, address=args.address, label=f"wave {k}"):
             pass
-    if args.policies:
+    if args.only:
         return
-    res: dict = {s: {p: cell(cells, s, p, args) for p in FIXED + LEARNERS + (CONVERGENCE if s == "mv1_w0" else [])}
-                 for s in SETTINGS}
-    claim_rows = claims(res)
-    held = sum(ok for _, ok, _ in claim_rows)
-    ratio = max(res["mv1_w0"]["mcac"]["objective"], res["mv1_w0"]["ccac"]["objective"]) / \
-        res["mv1_w0"]["oaa"]["objective"]
-    to95 = minutes_to_fraction(res["mv1_w0"]["fafc"].get("curve", []))
-    last = f"thesis_claims_held={held}/{len(claim_rows)} mcac_vs_oaa={ratio:.3f} fafc_minutes_to_95={to95:.2f}"
-    text = render(res, claim_rows, last, args.minutes, args.clock)
-    write_text(Path(args.out), text)
+    R = Results(cells, args.seeds)
+    claim_rows, sanity = claims(R)
+    held = sum(v == "HOLDS" for _, v, _ in claim_rows)
+    unshown = sum(v == "not shown" for _, v, _ in claim_rows)
+    stay_passes = sum(v == "HOLDS" for _, v, _ in sanity)
+    ratio = max(R.mean(1, 0, "mcac"), R.mean(1, 0, "ccac")) / R.mean(1, 0, "oaa")
+    last = (f"thesis_claims_held={held}/{len(claim_rows)} claims_not_shown={unshown} stay_passes={stay_passes} "
+            f"mcac_vs_oaa={ratio:.3f}")
+    out = Path(args.out)
+    figures(R, out.parent)
+    text = render(R, claim_rows, sanity, last, args)
+    write_text(out, text)
     print(text)
 
 

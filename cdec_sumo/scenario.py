@@ -44,7 +44,7 @@ MEMORY_ENV = "CDEC_SUMO_MEMORY_GB"
 TOP_KEYS = ("name", "domain", "seed", "fleet_size", "horizon", "period_s", "start_hour", "zones", "network",
             "initial", "demand", "fares", "costs", "qos", "busy", "learning", "sumo", "calibration")
 GENERATOR_KEYS = ("generator", "trips_per_period", "business_zones", "residential_zones", "peak_factor",
-                  "night_factor")
+                  "night_factor", "hub_weight")
 DEMAND_KEYS = ("file", "max_var", "sampling", "distance_decay_km", "events") + GENERATOR_KEYS
 DEMAND_COLUMNS = ("period", "origin", "destination", "count")
 PAIR_COLUMNS = ("origin", "destination", "fare", "time_s")  # a zone-pair table ([fares] / [busy] file)
@@ -500,10 +500,12 @@ def _demand(d: Table, base: Path, index, horizon, period_s, start_hour, dist_km)
         residential = [_zone_index(d, "residential_zones", z, index) for z in d.items("residential_zones", [])]
         peak_factor = d.number("peak_factor", 2.5, lo=1.0, hi=100.0)
         night_factor = d.number("night_factor", 0.3, lo=0.0, hi=1.0, lo_open=True)
+        hub_weight = d.number("hub_weight", 3.0, lo=1.0, hi=100.0)
         hours = (start_hour + (np.arange(horizon) + 0.5) * period_s / 3600.0) % 24.0
         with np.errstate(divide="ignore", invalid="ignore", under="ignore"):
             out = daily_profile_demand(n_z, hours, trips, np.asarray(business, int),
-                                       np.asarray(residential, int), dist_km, peak_factor, night_factor, decay_km)
+                                       np.asarray(residential, int), dist_km, peak_factor, night_factor, decay_km,
+                                       hub_weight)
         if not np.isfinite(out).all():  # every trip weight exp(-dist / decay) underflowed to 0
             raise d.error("distance_decay_km", f"too small for distances of {dist_km.min():g} km and more")
     for k, ev in enumerate(d.items("events", [])):
@@ -537,12 +539,14 @@ def _add_event(demand: np.ndarray, ev: Table, index, dist_km: np.ndarray, decay_
 
 
 def daily_profile_demand(n_z, hours, trips, business, residential, dist_km,
-                         peak_factor=2.5, night_factor=0.3, decay_km=5.0) -> np.ndarray:
+                         peak_factor=2.5, night_factor=0.3, decay_km=5.0, hub_weight=3.0) -> np.ndarray:
     """Expected OD demand [H, Z, Z] with a morning and an evening peak.
 
     In the morning peak (around 8h) trips go mostly from residential to business zones, in the
     evening peak (around 18h) back; at night demand drops to ``night_factor``. Longer trips are
     rarer (``exp(-dist / decay_km)``). ``trips`` is the mean total over a day's periods.
+    ``hub_weight``: how many times an ordinary zone a residential zone sends in the morning (and
+    a business zone attracts), and the reverse in the evening: how strongly zones differ.
     """
     def bump(h, centre, width=1.5):
         return np.exp(-0.5 * ((h - centre) / width) ** 2)
@@ -552,8 +556,8 @@ def daily_profile_demand(n_z, hours, trips, business, residential, dist_km,
     level = 1.0 + (peak_factor - 1.0) * (morning + evening) - (1.0 - night_factor) * night
     level = level / level.mean()
     w_home, w_work = np.ones(n_z), np.ones(n_z)
-    w_home[residential] = 3.0
-    w_work[business] = 3.0
+    w_home[residential] = hub_weight
+    w_work[business] = hub_weight
     decay = np.exp(-dist_km / decay_km)
     out = np.empty((len(hours), n_z, n_z))
     for t in range(len(hours)):

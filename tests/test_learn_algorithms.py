@@ -17,7 +17,7 @@ from conftest import scenario_toml
 
 torch.set_num_threads(1)
 
-THESIS_NAMES = {"fafc", "fafc-0", "ac", "afc", "fac", "ga", "ra", "mcac", "ccac", "vanilla-ac",
+THESIS_NAMES = {"fafc", "fafc-0", "fafc-g", "ac", "afc", "fac", "ga", "ra", "mcac", "ccac", "vanilla-ac",
                 "fa-avg-flow", "smfu"}
 
 

@@ -51,3 +51,19 @@ def test_individual_values_follow_the_recursion_of_theorem_5_2():
 
 def test_returns_to_go_sums_the_future():
     np.testing.assert_array_equal(returns_to_go(np.array([[1.0, 2.0, 3.0]])), [[6.0, 5.0, 3.0]])
+
+
+def test_fafc_g_values_add_up_to_the_total_return_with_the_global_reward(write_scenario):
+    """fAfC-g's targets share each period's global reward (the QoS penalty) equally among the
+    agents: their counts-weighted sum is the return of local and global rewards together."""
+    from cdec_sumo.learn.loop import Batch
+
+    domain = TaxiDomain(load_scenario(write_scenario(scenario_toml(qos_weight=1.0))))
+    ro = sample_episodes(domain, Uniform(), 4, np.random.default_rng(3))
+    assert np.abs(ro.reward_global).sum() > 0  # the QoS penalty binds somewhere
+    batch = Batch(domain, ro)
+    shared = batch.q_individual_shared.double().numpy()
+    local = batch.q_individual.double().numpy()
+    n_sa = ro.counts.n_sa
+    np.testing.assert_allclose((n_sa * shared).sum((2, 3)), returns_to_go(ro.reward), rtol=1e-5)
+    np.testing.assert_allclose((n_sa * local).sum((2, 3)), returns_to_go(ro.reward_local), rtol=1e-5)

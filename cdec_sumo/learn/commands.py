@@ -33,7 +33,7 @@ from ..stats import t_halfwidth
 DEFAULT_ITERS = 100
 # The names of .algorithms.ALGORITHMS, repeated so that building the CLI does not import torch
 # (a test keeps the two equal).
-ALGORITHM_NAMES = ("fafc", "fafc-0", "ac", "afc", "fac", "ga", "ra", "mcac", "ccac", "vanilla-ac",
+ALGORITHM_NAMES = ("fafc", "fafc-0", "fafc-g", "ac", "afc", "fac", "ga", "ra", "mcac", "ccac", "vanilla-ac",
                    "fa-avg-flow", "smfu")
 SCENARIO_HELP = "scenario .toml, directory with scenario.toml, or builtin:NAME (default: builtin:tiny)"
 SUMMARY_KPIS = ("objective", "revenue", "served_rate", "qos_penalty", "move_cost", "served", "unserved")

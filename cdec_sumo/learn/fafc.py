@@ -10,6 +10,7 @@ actors, with ``f`` the PopArt-normalised critic and ``b(i) = sum_j' pi(j'|i,o) f
 - ``rA`` (line 13, eq. 5.55, replicator dynamics): ``theta += sum n_s pi [f - b] grad pi``
 
 Algorithms: ``fafc`` = fA + fC, ``fafc-0`` = fA + fC with the open-loop policy ``pi(j|i,t)``,
+``fafc-g`` = fA + fC on rewards that include an equal share of the global reward,
 ``ac`` = A + C, ``afc`` = A + fC, ``fac`` = fA + C, ``ga`` = gA + fC, ``ra`` = rA + fC.
 All learn from the local rewards only: a global reward such as the QoS penalty is part of the
 reported objective but not of their critics (the chapter 6 algorithms learn from it).
@@ -19,7 +20,7 @@ from __future__ import annotations
 
 import torch
 
-from .loop import Batch, IndividualValues, Learner, PeriodTotals
+from .loop import Batch, IndividualValues, Learner, PeriodTotals, SharedGlobalValues
 
 
 class Actor:
@@ -94,6 +95,13 @@ class FAfC0(FactoredActorCritic):
     """fAfC-0: fAfC with the open-loop policy ``pi(j | i, t)`` (no count observation)."""
 
     name, actor, critic_update, open_loop = "fafc-0", FactoredActor(), IndividualValues(), True
+
+
+class FAfCG(FactoredActorCritic):
+    """fAfC-g: fAfC whose critic also learns from the global reward, shared equally by the agents
+    (the thesis's 'fAfC' of chapter 6, Fig. 6.2-6.3). With no global reward it is fAfC."""
+
+    name, actor, critic_update = "fafc-g", FactoredActor(), SharedGlobalValues()
 
 
 class AC(FactoredActorCritic):

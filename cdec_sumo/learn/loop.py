@@ -10,6 +10,8 @@ The critic update is one of three small classes, the class attribute ``critic_up
 
 - :class:`IndividualValues` (``fC``): the factored critic on individual values (eq. 5.35),
   ``sum_{t,i,j} n_sa[i,j] (f_w(i,j,o) - Q_t(i,j))^2`` with Q_t from Thm 5.2 (local rewards);
+- :class:`SharedGlobalValues` (``fC+g``): the same with an equal share of the global reward
+  in every agent's reward (fAfC on chapter 6's rewards);
 - :class:`PeriodTotals` (``C``): the same critic on the period totals (Alg. 3 line 7),
   ``sum_t (sum n_sa f_w - R_t)^2``;
 - :class:`GlobalReturn` (``Q``): the global taxi critic ``Q_w(n_sa, d)`` on the global return
@@ -72,6 +74,16 @@ class Batch:
         return torch.from_numpy(Q.astype(np.float32))
 
     @cached_property
+    def q_individual_shared(self) -> torch.Tensor:
+        """Individual values with each period's global reward shared equally by the agents
+        (every agent's reward is ``r_t(i, j) + R^g_t / M``): [B, H, S, A]."""
+        c = self.rollout.counts
+        r = mean_local_rewards(self.domain, c.n_sa, self.rollout.demand)
+        r = r + (self.rollout.reward_global / self.M)[:, :, None, None]
+        Q, _ = individual_values(c.n_s, c.n_sa, c.n_sas, r)
+        return torch.from_numpy(Q.astype(np.float32))
+
+    @cached_property
     def returns_total(self) -> torch.Tensor:
         """Global return ``R_t`` of local plus global rewards: [B, H]."""
         return torch.from_numpy(returns_to_go(self.rollout.reward).astype(np.float32))
@@ -130,6 +142,21 @@ class IndividualValues(CriticUpdate):
 
     def fit(self, batch: Batch, f: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
         return (batch.n_sa * (f - q) ** 2).sum() / batch.n_sa.sum()  # eq. 5.35
+
+
+class SharedGlobalValues(IndividualValues):
+    """``fC`` on individual values whose rewards include an equal share ``R^g_t / M`` of the
+    period's global reward: how fAfC learns from global rewards in chapter 6 (l. 2339: "for
+    global rewards, we change the training procedure of the critic"; the thesis does not print
+    the change, this is the simplest one that makes sum_ij n_sa Q_t equal the total return)."""
+
+    label = "fC+g"
+
+    def track_targets(self, learner, batch: Batch) -> None:
+        learner.critic.update_targets(batch.q_individual_shared, batch.n_sa)
+
+    def loss(self, learner, batch: Batch) -> torch.Tensor:
+        return self.fit(batch, learner.f_w(batch), learner.critic.popart.normalise(batch.q_individual_shared))
 
 
 class PeriodTotals(IndividualValues):
