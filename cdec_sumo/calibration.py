@@ -19,6 +19,13 @@ One period, per zone (``nhat`` taxis arriving, ``d`` passengers, ``N(n)`` neighb
     cross[z] = beta[z] * min(unmet[z], offer[z])
     used[n, z] = cross[z] * (spare[n] / |N(n)|) / offer[z]        (taxis of n serving z)
 
+SUMO's own dispatch (``[native]``) matches city-wide, not only with neighbours: a third stage
+with ``gamma[z]``, the share of what is still unmet that the spare taxis of the whole city serve
+(``gamma`` is fitted for ``[native]`` only; the bridge dispatches to neighbours at most)::
+
+    unmet2 = unmet - cross;  spare2[n] = spare[n] - sum_z used[n, z];  U = sum_z gamma[z] unmet2[z]
+    far[z] = gamma[z] unmet2[z] min(1, sum spare2 / U);  used[n, z] += far[z] spare2[n] / sum spare2
+
 A taxi in n serves ``(own[n] + sum_z used[n, z]) / nhat[n]`` trips; it has had work with
 probability ``min(1, that)`` and then ends in the destination of one of those trips (drawn in
 proportion). With ``kappa = 1`` and ``beta = 0`` this is eq. A.1 exactly; a scenario with no
@@ -55,6 +62,7 @@ class Calibration:
     beta: np.ndarray
     meta: dict = field(default_factory=dict)
     native: "Calibration | None" = None  # the same fitted to runs of SUMO's own dispatch, if any
+    gamma: np.ndarray | None = None  # [Z] city-wide matching share ([native] only); None: none
 
     @classmethod
     def thesis(cls, zones: list[str], horizon: int) -> "Calibration":
@@ -84,7 +92,7 @@ class Service:
     """One period's service, each [B, Z] unless said: see the module docstring."""
 
     own: np.ndarray
-    cross: np.ndarray
+    cross: np.ndarray  # served by taxis of other zones: neighbours' (and the city's, with gamma)
     used: np.ndarray  # [B, Z(n), Z(z)]: trips of zone z served by taxis of zone n
     served_by: np.ndarray  # trips served by the taxis of each zone: own + sum_z used
 
@@ -94,8 +102,10 @@ class Service:
         return self.own + self.cross
 
 
-def service(nhat: np.ndarray, dz: np.ndarray, kappa: np.ndarray, beta: np.ndarray, W: np.ndarray) -> Service:
-    """The calibrated service of one period from ``nhat`` and zone demand ``dz`` (both [B, Z])."""
+def service(nhat: np.ndarray, dz: np.ndarray, kappa: np.ndarray, beta: np.ndarray, W: np.ndarray,
+            gamma: np.ndarray | None = None) -> Service:
+    """The calibrated service of one period from ``nhat`` and zone demand ``dz`` (both [B, Z]);
+    ``gamma`` [Z] adds the city-wide stage (SUMO's own dispatch)."""
     nhat = np.asarray(nhat, float)
     dz = np.asarray(dz, float)
     cap = kappa * nhat
@@ -108,6 +118,15 @@ def service(nhat: np.ndarray, dz: np.ndarray, kappa: np.ndarray, beta: np.ndarra
     with np.errstate(divide="ignore", invalid="ignore"):
         frac = np.where(offer > 0, cross / offer, 0.0)  # share of each offer taken
     used = give * frac[..., None, :]
+    if gamma is not None:
+        spare2 = np.maximum(spare - used.sum(-1), 0.0)  # [B, n]
+        want = gamma * (unmet - cross)  # [B, z]
+        pool, total = spare2.sum(-1, keepdims=True), want.sum(-1, keepdims=True)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            far = want * np.where(total > 0, np.minimum(1.0, pool / total), 0.0)
+            share = np.where(pool > 0, spare2 / pool, 0.0)
+        used = used + share[..., :, None] * far[..., None, :]
+        cross = cross + far
     return Service(own=own, cross=cross, used=used, served_by=own + used.sum(-1))
 
 
@@ -139,6 +158,9 @@ def save_calibration(cal: Calibration, path: Path) -> None:
         lines += [f"  [{', '.join(num(v) for v in row)}]," for row in cal.native.kappa]
         lines.append("]")
         lines.append(f"beta = [{', '.join(num(v) for v in cal.native.beta)}]")
+        if cal.native.gamma is not None:
+            lines.append("# gamma: share of what is still unmet that the spare taxis of the whole city serve")
+            lines.append(f"gamma = [{', '.join(num(v) for v in cal.native.gamma)}]")
     from .outputs import atomic_write
 
     text = "\n".join(lines) + "\n"
@@ -167,6 +189,12 @@ def load_calibration(path: Path, zone_ids: list[str], horizon: int) -> Calibrati
         if not isinstance(raw["native"], dict):
             raise InputError(str(path), "native", "must be a table with kappa and beta")
         native = Calibration(list(zones), *_parameters(raw["native"], path, "native.", len(zone_ids), horizon))
+        if "gamma" in raw["native"]:
+            gamma = np.asarray(raw["native"]["gamma"], float) if isinstance(raw["native"]["gamma"], list) else None
+            if gamma is None or gamma.shape != (len(zone_ids),) or not (np.isfinite(gamma).all() and
+                                                                      (gamma >= 0).all() and (gamma <= 1).all()):
+                raise InputError(str(path), "native.gamma", f"must be {len(zone_ids)} numbers in [0, 1]")
+            native.gamma = gamma
     meta = {k: v for k, v in raw.items() if k not in ("format", "version", "zones", "kappa", "beta", "native")}
     return Calibration(list(zones), kappa, beta, meta, native)
 
@@ -217,15 +245,16 @@ BETA_GRID = np.linspace(0.0, 1.0, 41)
 FACTOR_GRID = np.exp(np.linspace(math.log(0.25), math.log(4.0), 81))
 
 
-def _served_loss(obs: Observations, kappa: np.ndarray, beta: np.ndarray, W: np.ndarray) -> np.ndarray:
+def _served_loss(obs: Observations, kappa: np.ndarray, beta: np.ndarray, W: np.ndarray,
+                 gamma: np.ndarray | None = None) -> np.ndarray:
     """Squared error of the served passengers per record and zone, for candidate parameters
-    ``kappa`` [K, R, Z] (or broadcastable) and ``beta`` [K, 1, Z]: [K]."""
-    sv = service(obs.nhat[None], obs.d[None], kappa, beta, W)
+    ``kappa`` [K, R, Z] (or broadcastable), ``beta`` and ``gamma`` [K, 1, Z]: [K]."""
+    sv = service(obs.nhat[None], obs.d[None], kappa, beta, W, gamma)
     return ((sv.served - (obs.own + obs.cross)[None]) ** 2).sum((1, 2))
 
 
 def fit(obs: Observations, horizon: int, W: np.ndarray, zones: list[str], sweeps: int = 4,
-        ridge: float = 1.0) -> Calibration:
+        ridge: float = 1.0, citywide: bool = False) -> Calibration:
     """Least-squares fit of ``kappa[h, z] = g[h] k[z]`` and ``beta[z]`` to the passengers served
     per record and zone (own zone's taxis and neighbours' together), by coordinate descent on
     grids: each zone's ``k`` (``KAPPA_GRID``), then each zone's ``beta`` (``BETA_GRID``), then each
@@ -235,6 +264,8 @@ def fit(obs: Observations, horizon: int, W: np.ndarray, zones: list[str], sweeps
     also lends neighbours spare taxis the data may not show: each ``log k[z]`` and ``log g[h]``
     pays ``ridge`` squared passengers per record for each unit away from its start (``k``:
     served trips per arriving taxi, pooled over all zones; ``g``: 1), so such a zone keeps that.
+    ``citywide``: also each zone's ``gamma`` (``BETA_GRID``), the city-wide stage of SUMO's own
+    dispatch.
     """
     Z = obs.nhat.shape[1]
     served = obs.own + obs.cross
@@ -243,6 +274,7 @@ def fit(obs: Observations, horizon: int, W: np.ndarray, zones: list[str], sweeps
     k_start = min(max(k0, KAPPA_GRID[0]), KAPPA_GRID[-1])
     k = np.full(Z, k_start)
     beta = np.full(Z, 0.5)
+    gamma = np.full(Z, 0.5) if citywide else None
     g = np.ones(horizon)
     t = np.minimum(obs.t, horizon - 1)
 
@@ -259,27 +291,38 @@ def fit(obs: Observations, horizon: int, W: np.ndarray, zones: list[str], sweeps
         for z in range(Z):
             kk = np.broadcast_to(k, (len(KAPPA_GRID), Z)).copy()
             kk[:, z] = KAPPA_GRID
-            k[z] = pick(KAPPA_GRID, _served_loss(obs, kk[:, None, :] * g[t][None, :, None], beta[None, None], W), k[z],
-                        k_start)
+            k[z] = pick(KAPPA_GRID, _served_loss(obs, kk[:, None, :] * g[t][None, :, None], beta[None, None], W,
+                                                 _grid(gamma)), k[z], k_start)
         for z in range(Z):
             bb = np.broadcast_to(beta, (len(BETA_GRID), Z)).copy()
             bb[:, z] = BETA_GRID
-            beta[z] = pick(BETA_GRID, _served_loss(obs, (k[None] * g[t][:, None])[None], bb[:, None, :], W), beta[z])
+            beta[z] = pick(BETA_GRID, _served_loss(obs, (k[None] * g[t][:, None])[None], bb[:, None, :], W,
+                                                   _grid(gamma)), beta[z])
+        if gamma is not None:
+            for z in range(Z):
+                cc = np.broadcast_to(gamma, (len(BETA_GRID), Z)).copy()
+                cc[:, z] = BETA_GRID
+                gamma[z] = pick(BETA_GRID, _served_loss(obs, (k[None] * g[t][:, None])[None], beta[None, None], W,
+                                                        cc[:, None, :]), gamma[z])
         for h in np.unique(t):
             gg = np.broadcast_to(g, (len(FACTOR_GRID), horizon)).copy()
             gg[:, h] = FACTOR_GRID
             kap = gg[:, t][..., None] * k[None, None, :]  # [K, R, Z]
-            g[h] = pick(FACTOR_GRID, _served_loss(obs, kap, beta[None, None], W), g[h], 1.0)
+            g[h] = pick(FACTOR_GRID, _served_loss(obs, kap, beta[None, None], W, _grid(gamma)), g[h], 1.0)
     kappa = np.clip(g[:, None] * k[None, :], 0.0, 1e3)
-    sse = float(_served_loss(obs, kappa[t][None], beta[None, None], W)[0])
+    sse = float(_served_loss(obs, kappa[t][None], beta[None, None], W, _grid(gamma))[0])
     meta = {"records": int(len(obs)), "fit_sse": sse, "served_per_taxi": k0}
-    return Calibration(list(zones), kappa, beta, meta)
+    return Calibration(list(zones), kappa, beta, meta, gamma=gamma)
+
+
+def _grid(gamma: np.ndarray | None) -> np.ndarray | None:
+    return None if gamma is None else gamma[None, None]
 
 
 def predict(cal: Calibration, obs: Observations, W: np.ndarray) -> Service:
     """The calibrated model's service for each observation record (its ``nhat`` and ``d``)."""
     kappa = cal.kappa[np.minimum(obs.t, len(cal.kappa) - 1)]
-    return service(obs.nhat, obs.d, kappa, cal.beta, W)
+    return service(obs.nhat, obs.d, kappa, cal.beta, W, cal.gamma)
 
 
 __all__ = ["Calibration", "Observations", "Service", "service", "neighbour_shares", "fit", "predict",

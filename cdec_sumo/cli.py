@@ -94,6 +94,8 @@ def _simulate(args) -> int:
     scen, seed = load_with_overrides(args)
     scen.check_memory(args.batch)
     domain = make_domain(scen)
+    if args.policy is None:
+        args.policy = "greedy" if domain.zoned else "stay"
     policy = make_policy(args.policy, scen, domain)
     out = make_out_dir(args.out or Path("runs") / f"simulate-{scen.name}-{args.policy.replace('/', '_')}")
     recorder = None
@@ -121,7 +123,7 @@ def _simulate(args) -> int:
                 "complete": not result.interrupted, "summary": summary.to_dict(orient="index")}))
         tables.finish("interrupted" if result.interrupted else "complete")
     print(f"{scen.name}: policy {args.policy}, {result.episodes} episodes of {scen.horizon} periods, "
-          f"{scen.fleet_size} taxis, seed {seed}")
+          f"{scen.fleet_size} {domain.agents_label}, seed {seed}")
     if summary is not None:
         print(format_summary(summary))
     print(f"outputs: {out}")
@@ -141,7 +143,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("simulate", help="run a policy on the abstract count model")
     p.add_argument("scenario", nargs="?", default=DEFAULT_SCENARIO,
                    help="scenario .toml, directory with scenario.toml, or builtin:NAME (default: builtin:tiny)")
-    p.add_argument("--policy", default="greedy", help=f"{'|'.join(POLICY_NAMES)} or a checkpoint path")
+    p.add_argument("--policy", default=None,
+                   help=f"{'|'.join(POLICY_NAMES)} or a checkpoint path (default: greedy; stay where the "
+                        f"domain has no zones)")
     p.add_argument("--episodes", type=int, default=16, help="number of episodes (default 16)")
     p.add_argument("--batch", type=int, default=16, help="episodes sampled together (default 16)")
     p.add_argument("--out", default=None, help="output directory (default runs/simulate-<scenario>-<policy>)")

@@ -29,6 +29,30 @@ class Domain(ABC):
     noop_action: int | None = None  # the slot that leaves an agent where it is, if there is one
     global_critic = "generic"  # the global critic of MCAC / CCAC / vanilla AC (cdec_sumo.learn.critics)
     slot_target: np.ndarray  # [S, A] the state each slot heads for (-1: invalid), for the generic critic
+    agents_label = "agents"  # what the CLI calls the agents ("taxis", "cars", "robots")
+    # Zoned domains (taxis) also have n_zones, zone_demand, zone_series: the fleet environments,
+    # the Rerun recorders and the zone planners need those.
+    zoned = False
+    kpi_names: tuple[str, ...] = ("reward_local", "reward_global", "objective")  # what period_kpis gives
+
+    @classmethod
+    def parameters(cls) -> dict:
+        """The domain's scenario-file parameters and their defaults (its ``[<domain>]`` table;
+        default: the keyword arguments of the constructor)."""
+        import inspect
+
+        return {k: p.default for k, p in inspect.signature(cls.__init__).parameters.items()
+                if k != "self" and p.default is not inspect.Parameter.empty}
+
+    @classmethod
+    def from_scenario(cls, scenario, **kwargs):
+        """The domain a scenario describes (default: ``cls(**scenario.params)``; taxis: ``cls(scenario)``)."""
+        return cls(**scenario.params, **kwargs)
+
+    def period_kpis(self, n_sa: np.ndarray, d_t: np.ndarray, t: int | None = None) -> dict[str, np.ndarray]:
+        """The KPIs of one period, each [B] (named by ``kpi_names``; default: the rewards)."""
+        local, glob = self.reward(n_sa, d_t, 0 if t is None else t)
+        return {"reward_local": local, "reward_global": glob, "objective": local + glob}
 
     @abstractmethod
     def initial_distribution(self) -> np.ndarray:

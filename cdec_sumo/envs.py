@@ -40,7 +40,6 @@ from pettingzoo import ParallelEnv
 from .cli import FLAGS
 from .config import check_integer, check_number
 from .domain import Domain
-from .domains.taxi import TaxiDomain
 from .errors import InputError
 from .policies import Policy
 from .sampler import sample_policy_counts, sample_transitions
@@ -51,8 +50,8 @@ LOGIT_BOUND = 20.0  # the action Box is [-LOGIT_BOUND, LOGIT_BOUND]; see the mod
 OVERRIDES = ("max_var", "qos_weight", "fleet_size")  # as the CLI's --max-var, --qos-weight, --fleet-size
 
 
-def load_domain(scenario: Domain | Scenario | str | Path, **overrides: Any) -> TaxiDomain:
-    """The domain an environment runs: a :class:`TaxiDomain` as it is; a :class:`Scenario` or a
+def load_domain(scenario: Domain | Scenario | str | Path, **overrides: Any) -> Domain:
+    """The domain an environment runs, a zoned one (taxis): a built domain as it is; a :class:`Scenario` or a
     scenario spec (a ``.toml``, a folder with ``scenario.toml``, ``builtin:NAME``) as the CLI
     builds it, ``make_domain(load_scenario(spec, **overrides))``."""
     for key, value in overrides.items():
@@ -67,14 +66,14 @@ def load_domain(scenario: Domain | Scenario | str | Path, **overrides: Any) -> T
     if isinstance(scenario, Domain):
         if overrides:
             raise InputError("environment", ", ".join(overrides), "overrides apply to a scenario, not to a built domain")
-        if not isinstance(scenario, TaxiDomain):
+        if not scenario.zoned:
             raise InputError("environment", "scenario", "the environments need a taxi domain (zones and demand)")
         return scenario
     from .domains import make_domain
 
     domain = make_domain(scenario.with_overrides(**overrides) if overrides else scenario) \
         if isinstance(scenario, Scenario) else make_domain(load_scenario(scenario, **overrides))
-    if not isinstance(domain, TaxiDomain):
+    if not domain.zoned:
         raise InputError("environment", "scenario", "the environments need a taxi domain (zones and demand)")
     return domain
 
@@ -194,7 +193,7 @@ class FleetEnv(gymnasium.Env):
         return fleet_observation(self.domain, self.n_s, self._d_t(), self.t)
 
 
-def fleet_observation(domain: TaxiDomain, n_s: np.ndarray, d_t: np.ndarray, t: int) -> np.ndarray:
+def fleet_observation(domain: Domain, n_s: np.ndarray, d_t: np.ndarray, t: int) -> np.ndarray:
     """:class:`FleetEnv`'s observation of counts ``n_s [S]`` and demand ``d_t`` at period ``t``."""
     M, H = domain.fleet_size, domain.horizon
     period = np.zeros(H)

@@ -18,8 +18,14 @@ PLANNERS = ("plus-one", "min-cost-flow", "oaa")
 POLICY_NAMES = tuple(HEURISTICS) + PLANNERS
 
 
+ZONED_ONLY = ("greedy",) + PLANNERS  # they read zones and zone demand (taxis)
+
+
 def make_policy(spec: str, scenario, domain):
     """A policy for ``domain`` from a name in :data:`POLICY_NAMES` or a checkpoint path."""
+    if spec in ZONED_ONLY and not domain.zoned:
+        raise InputError(spec, "--policy", f"needs a taxi city (zones and demand); the {scenario.domain} domain "
+                                           f"runs stay, uniform or a checkpoint written by train")
     if spec in HEURISTICS:
         return HEURISTICS[spec]()
     if spec in PLANNERS:

@@ -112,10 +112,109 @@ class Scenario:
             out["calibration"] = Path(os.path.relpath(self.calibration, Path(self.source).parent)).as_posix()
         return out
 
-    def check_memory(self, batch: int, flag: str = "--batch") -> None:
-        """Refuse a batch of episodes whose count tables would not fit (see :func:`check_memory`)."""
+    def check_memory(self, batch: int, flag: str = "--batch", transitions: bool = True) -> None:
+        """Refuse a batch of episodes whose count tables would not fit (see :func:`check_memory`;
+        ``transitions=False``: a run that keeps no ``n_sas``)."""
         n_actions = 1 + max((len(n) for n in self.neighbors), default=0)
-        check_memory(flag, None, self.horizon, self.n_zones, self.max_busy_periods, n_actions, batch)
+        check_memory(flag, None, self.horizon, self.n_zones, self.max_busy_periods, n_actions, batch, transitions)
+
+
+@dataclass
+class DomainScenario:
+    """A scenario of a domain other than taxis (``domain = "police"`` ...): its name, seed,
+    ``[learning]`` table and the domain's own parameters (its ``[<domain>]`` table, checked
+    against :meth:`~cdec_sumo.domain.Domain.parameters`); ``make_domain`` builds the domain."""
+
+    name: str
+    source: str
+    domain: str
+    seed: int
+    params: dict[str, Any]
+    learning: dict[str, Any] = field(default_factory=dict)
+    fleet_size: int = 0  # the agents and the periods of the domain it builds (filled at load)
+    horizon: int = 0
+    n_states: int = 0
+    n_actions: int = 0
+    sumo: dict[str, Any] = field(default_factory=dict)  # no SUMO side
+    fleet_param: str | None = None  # the parameter --fleet-size sets ("agents", "cars")
+
+    def with_overrides(self, **kw: Any) -> "DomainScenario":
+        bad = [k for k in kw if k != "fleet_size"]
+        if bad:
+            raise InputError(self.source, bad[0], f"not a parameter of the {self.domain} domain (a taxi override)")
+        if "fleet_size" in kw:
+            if self.fleet_param is None:
+                raise InputError(self.source, "fleet_size", f"the {self.domain} domain has no fleet size to set")
+            import dataclasses
+
+            return _domain_scenario_built(dataclasses.replace(
+                self, params={**self.params, self.fleet_param: int(kw["fleet_size"])}))
+        return self
+
+    def fingerprint(self) -> dict[str, Any]:
+        return {"domain": self.domain, **{k: list(v) if isinstance(v, tuple) else v for k, v in self.params.items()}}
+
+    def check_memory(self, batch: int, flag: str = "--batch", transitions: bool = True) -> None:
+        # n_sas [B, H, S, A, S] int32 (where kept), n_s and n_sa besides: a taxi city's bound
+        need = 4 * batch * self.horizon * self.n_states * self.n_actions * ((self.n_states if transitions else 0) + 2)
+        limit = memory_limit_bytes()
+        if need > limit:
+            raise InputError(flag, None, f"{batch} episode(s) would need {_gib(need)} of count tables; "
+                                         f"the limit is {_gib(limit)}")
+
+
+FLEET_PARAMS = ("agents", "cars")  # the parameter names a domain's fleet size goes by
+MAX_PARAM = 10_000  # a domain's integer parameter (grid size, cars, periods) beyond this is a typo
+
+
+def _domain_scenario(r: Table, domain: str, name: str) -> DomainScenario:
+    """A non-taxi scenario: top-level name, seed, [learning], and the domain's own table."""
+    from .domains import domain_class
+
+    cls = domain_class(domain)
+    known = ("name", "domain", "seed", "learning", domain)
+    for key in r.table:
+        if key not in known and key in TOP_KEYS:
+            raise r.error(key, f"a taxi city's table, not used by the {domain} domain "
+                               f"(it reads: {', '.join(known)})")
+    r.keys(known)
+    defaults = cls.parameters()
+    t = r.sub(domain, defaults)
+    params: dict[str, Any] = {}
+    for key, default in defaults.items():
+        if not t.has(key):
+            continue
+        if isinstance(default, bool):
+            params[key] = t.flag(key)
+        elif isinstance(default, int):
+            params[key] = t.integer(key, lo=0, hi=MAX_PARAM)
+        elif isinstance(default, float):
+            params[key] = t.number(key, lo=0.0)
+        elif isinstance(default, tuple):
+            v = t.items(key)
+            if not (isinstance(v, list) and len(v) == len(default)
+                    and all(isinstance(x, type(d)) and not isinstance(x, bool) for x, d in zip(v, default))):
+                raise t.error(key, f"must be a list like {list(default)}")
+            params[key] = tuple(v)
+        else:
+            params[key] = t.any(key)
+    fleet = next((k for k in FLEET_PARAMS if k in defaults), None)
+    scen = DomainScenario(name=name, source=r.source, domain=domain, seed=r.integer("seed", 0, lo=0, hi=MAX_SEED),
+                          params=params, learning=dict(r.table.get("learning", {})), fleet_param=fleet)
+    return _domain_scenario_built(scen)
+
+
+def _domain_scenario_built(scen: DomainScenario) -> DomainScenario:
+    """``scen`` with the sizes of the domain it builds (a parameter the domain refuses: one line)."""
+    from .domains import domain_class
+
+    try:
+        dom = domain_class(scen.domain).from_scenario(scen)
+    except (ValueError, TypeError) as err:
+        raise InputError(scen.source, scen.domain, str(err)) from None
+    scen.fleet_size, scen.horizon = int(dom.fleet_size), int(dom.horizon)
+    scen.n_states, scen.n_actions = int(dom.n_states), int(dom.n_actions)
+    return scen
 
 
 def _sigma(seed: int, n_zones: int, max_var: float) -> np.ndarray:
@@ -147,14 +246,15 @@ def _gib(n: float) -> str:
 
 
 def check_memory(source: object, field: str | None, horizon: int, n_zones: int, max_busy: int,
-                 n_actions: int, batch: int = 1) -> None:
+                 n_actions: int, batch: int = 1, transitions: bool = True) -> None:
     """Refuse sizes whose count tables would not fit, before anything of that size is allocated.
 
     A batch of B episodes holds ``n_sas`` [B, H, S, A, S] (int32, S = Z (C + 1) states) and its
     sampled demand [B, H, Z, Z] (int64), besides the scenario's expected demand [H, Z, Z].
     """
     S = n_zones * (max_busy + 1)
-    per_episode = 4 * (horizon * S * n_actions * (S + 1) + (horizon + 1) * S) + 8 * horizon * n_zones**2
+    per_episode = 4 * (horizon * S * n_actions * ((S if transitions else 0) + 1) + (horizon + 1) * S) \
+        + 8 * horizon * n_zones**2
     need = batch * per_episode + 8 * horizon * n_zones**2
     limit = memory_limit_bytes()
     if need > limit:
@@ -184,7 +284,7 @@ def resolve_path(spec: str | Path) -> Path:
     return path
 
 
-def load_scenario(spec: str | Path, **overrides: Any) -> Scenario:
+def load_scenario(spec: str | Path, **overrides: Any) -> "Scenario | DomainScenario":
     """Read and check a scenario; ``overrides`` replace fields after loading."""
     path = resolve_path(spec)
     src = str(path)
@@ -194,7 +294,8 @@ def load_scenario(spec: str | Path, **overrides: Any) -> Scenario:
         raise InputError(src, None, f"not valid TOML: {err}") from None
     except (OSError, UnicodeDecodeError) as err:
         raise InputError(src, None, f"cannot read: {err}") from None
-    scen = _build(Table(src, raw).keys(TOP_KEYS), path.parent)
+    table = Table(src, raw)
+    scen = _build(table if raw.get("domain", "taxi") != "taxi" else table.keys(TOP_KEYS), path.parent)
     return scen.with_overrides(**overrides) if overrides else scen
 
 
@@ -203,9 +304,8 @@ def _build(r: Table, base: Path) -> Scenario:
     from .domains import DOMAINS
 
     domain = r.text("domain", "taxi", choices=tuple(DOMAINS))
-    if domain != "taxi":  # the others take their few parameters in Python (cdec_sumo.domains.grid)
-        raise r.error("domain", f"{domain!r} is made in Python (cdec_sumo.domains.{DOMAINS[domain].split(':')[0].rsplit('.', 1)[1]}), "
-                                "not from a scenario file; a scenario file is a taxi city")
+    if domain != "taxi":
+        return _domain_scenario(r, domain, name)
     seed = r.integer("seed", 0, lo=0, hi=MAX_SEED)
     fleet = r.integer("fleet_size", lo=1, hi=MAX_FLEET)
     horizon = r.integer("horizon", lo=1)
@@ -695,5 +795,5 @@ def busy_periods(scen: Scenario) -> np.ndarray:
     return np.clip(periods, 0, scen.max_busy_periods) if scen.max_busy_periods else np.zeros_like(periods)
 
 
-__all__ = ["Scenario", "load_scenario", "resolve_path", "daily_profile_demand", "busy_periods", "period_hours",
+__all__ = ["Scenario", "DomainScenario", "load_scenario", "resolve_path", "daily_profile_demand", "busy_periods", "period_hours",
            "qos_weights"]

@@ -23,7 +23,7 @@ from .outputs import BatchTables, sigint_deferred
 from .sampler import Rollout, sample_episodes
 from .stats import t_halfwidth
 
-KPI_COLUMNS = ("requests", "served", "unserved", "revenue", "move_cost", "qos_penalty", "objective")
+KPI_COLUMNS = ("requests", "served", "unserved", "revenue", "move_cost", "qos_penalty", "objective")  # taxis'
 TABLES = ("counts_sas.parquet", "counts_s.parquet", "kpis.parquet")
 CSV = {"kpis.csv": "kpis.parquet"}
 SUMMARY = "summary.json"
@@ -32,10 +32,10 @@ SUMMARY = "summary.json"
 def kpi_table(domain: Domain, rollout: Rollout, episode_offset: int = 0) -> pd.DataFrame:
     """Per-(episode, period) KPIs of a rollout as a DataFrame."""
     B, H = rollout.counts.batch, rollout.counts.horizon
-    cols: dict[str, list] = {k: [] for k in KPI_COLUMNS}
+    cols: dict[str, list] = {k: [] for k in domain.kpi_names}
     for t in range(H):
         k = domain.period_kpis(rollout.counts.n_sa[:, t], rollout.demand[:, t], t)
-        for name in KPI_COLUMNS:
+        for name in domain.kpi_names:
             cols[name].append(k[name])
     df = pd.DataFrame({name: np.stack(v, 1).ravel() for name, v in cols.items()})
     df.insert(0, "period", np.tile(np.arange(H), B))
@@ -100,7 +100,8 @@ def run_simulation(domain: Domain, policy, episodes: int, seed: int, out: BatchT
     try:
         while done < episodes:
             b = min(batch, episodes - done)
-            ro = sample_episodes(domain, policy, b, rng, out=None if keep or b != batch else table)
+            ro = sample_episodes(domain, policy, b, rng, out=None if keep or b != batch else table,
+                                 transitions=keep or out is not None)  # n_sas only where kept or written
             table = ro.counts
             k = kpi_table(domain, ro, done)
             frames = {"kpis.parquet": k}
@@ -123,12 +124,14 @@ def run_simulation(domain: Domain, policy, episodes: int, seed: int, out: BatchT
         interrupted = True
     finally:
         bar.close()
-    frame = pd.concat(kpis, ignore_index=True) if kpis else pd.DataFrame(columns=["episode", "period", *KPI_COLUMNS])
+    frame = pd.concat(kpis, ignore_index=True) if kpis else pd.DataFrame(columns=["episode", "period", *domain.kpi_names])
     return SimulationResult(frame, [r.counts for r in rollouts], rollouts, interrupted)
 
 
 def episode_totals(kpis: pd.DataFrame) -> pd.DataFrame:
-    """Per-episode sums of the period KPIs, and ``served_rate`` (served / requests)."""
-    per_ep = kpis.groupby("episode")[list(KPI_COLUMNS)].sum()
-    per_ep["served_rate"] = per_ep["served"] / per_ep["requests"].where(per_ep["requests"] > 0)
+    """Per-episode sums of the period KPIs, and ``served_rate`` (served / requests) where there
+    are those (taxis)."""
+    per_ep = kpis.groupby("episode")[[c for c in kpis.columns if c not in ("episode", "period")]].sum()
+    if "served" in per_ep and "requests" in per_ep:
+        per_ep["served_rate"] = per_ep["served"] / per_ep["requests"].where(per_ep["requests"] > 0)
     return per_ep

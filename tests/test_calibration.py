@@ -117,6 +117,47 @@ def test_service_conserves_trips():
     assert (sv.served_by <= kappa * nhat + 1e-9).all() and (sv.served <= dz + 1e-9).all()
 
 
+def test_citywide_stage_conserves_trips_and_matches_what_the_city_can_serve():
+    """With gamma = 1 and a neighbourless city (beta = 0) every passenger the city's spare
+    capacity can take is served, wherever the taxis are; gamma = 0 is the two-stage service."""
+    rng = np.random.default_rng(1)
+    scen = load_scenario("scenarios/tiny")
+    Z = scen.n_zones
+    W = neighbour_shares(scen.neighbors, Z)
+    nhat = rng.poisson(4, (40, Z)).astype(float)
+    dz = rng.poisson(5, (40, Z)).astype(float)
+    kappa, beta = rng.uniform(0.5, 2, Z), np.zeros(Z)
+    sv = service(nhat, dz, kappa, beta, W, np.ones(Z))
+    np.testing.assert_allclose(sv.served.sum(-1), np.minimum(dz.sum(-1), (kappa * nhat).sum(-1)))
+    np.testing.assert_allclose(sv.served_by.sum(-1), sv.served.sum(-1))
+    assert (sv.served_by <= kappa * nhat + 1e-9).all() and (sv.served <= dz + 1e-9).all()
+    b = rng.uniform(0, 1, Z)
+    np.testing.assert_allclose(service(nhat, dz, kappa, b, W, np.zeros(Z)).used, service(nhat, dz, kappa, b, W).used)
+
+
+def test_native_calibration_with_gamma_round_trips_and_stays_exact(tmp_path):
+    """A [native] part with gamma: read back as written, a bad gamma is one line, and the
+    native stand-in's sampler is still the agent-based oracle in distribution."""
+    scen = load_scenario("scenarios/tiny", fleet_size=30)
+    Z, H = scen.n_zones, scen.horizon
+    rng = np.random.default_rng(5)
+    cal = Calibration(list(scen.zone_ids), np.ones((H, Z)), np.zeros(Z))
+    cal.native = Calibration(list(scen.zone_ids), rng.uniform(0.8, 2, (H, Z)), rng.uniform(0, 1, Z),
+                             gamma=rng.uniform(0.3, 1, Z))
+    path = tmp_path / "calibration.toml"
+    save_calibration(cal, path)
+    back = load_calibration(path, list(scen.zone_ids), H)
+    np.testing.assert_allclose(back.native.gamma, cal.native.gamma, rtol=1e-5)
+    assert back.gamma is None
+    (tmp_path / "bad.toml").write_text(path.read_text().replace("gamma = [", "gamma = [2, "))
+    with pytest.raises(InputError, match="native.gamma"):
+        load_calibration(tmp_path / "bad.toml", list(scen.zone_ids), H)
+    domain = TaxiDomain(dataclasses.replace(scen, calibration=path), native=True)
+    assert domain.calibration.gamma is not None
+    pvals = _agreement_pvalues(domain, Greedy(), episodes=600, seed=13)
+    assert pvals.min() > 1e-3 / len(pvals), f"min p = {pvals.min():.2g} over {len(pvals)} tests"
+
+
 def test_fit_recovers_known_parameters_from_the_models_own_data(tmp_path):
     """Data made by a calibrated model (its counts and its expected service) give back its
     parameters where the data say anything about them (zones whose capacity binds)."""

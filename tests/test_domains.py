@@ -13,12 +13,73 @@ from conftest import ROOT, scenario_toml
 VARIANTS = {
     "taxi": [scenario_toml(), scenario_toml(nx=2, ny=3, max_busy=2, qos_weight=1.0, period_s=300),
              ROOT / "scenarios/porto"],
+    "police": [ROOT / "scenarios/police", 'domain = "police"\nseed = 3\n[police]\nnx = 3\nny = 2\ncars = 4\n'
+                                          'periods = 24\nmax_busy = 6\nengagement = [2, 4]\n'],
+    "grid_navigation": [ROOT / "scenarios/grid_navigation",
+                        'domain = "grid_navigation"\n[grid_navigation]\nsize = 3\nagents = 2\nhorizon = 6\n'],
+    "grid_patrol": [ROOT / "scenarios/grid_patrol", 'domain = "grid_patrol"\n[grid_patrol]\nsize = 3\nagents = 1\n'],
 }
 
 
 def test_every_registered_domain_is_checked_here():
-    assert set(VARIANTS) | {"grid_navigation", "grid_patrol", "police"} == set(DOMAINS)
+    assert set(VARIANTS) == set(DOMAINS)
     assert {domain_class(n).__name__ for n in ("grid_navigation", "grid_patrol")} == {"GridNavigation", "GridPatrol"}
+
+
+def test_scenario_files_build_the_domains_their_parameters_say():
+    """A shipped scenario file gives the domain its Python defaults give (police: the thesis's
+    district of §6.4.2), and a table's values reach the constructor."""
+    from cdec_sumo.domains.police import PoliceConfig, PolicePatrol
+
+    police = make_domain(load_scenario(ROOT / "scenarios/police"))
+    assert police.fingerprint() == PolicePatrol(PoliceConfig()).fingerprint()
+    rng = [np.random.default_rng(5) for _ in range(2)]
+    np.testing.assert_array_equal(police.sample_global(rng[0], 3), PolicePatrol(PoliceConfig()).sample_global(rng[1], 3))
+    nav = make_domain(load_scenario(ROOT / "scenarios/grid_navigation", fleet_size=7))
+    assert (nav.fleet_size, nav.size, nav.capacity, nav.horizon) == (7, 5, 2, 100)
+    assert make_domain(load_scenario(ROOT / "scenarios/grid_patrol")).fleet_size == 4
+
+
+@pytest.mark.parametrize("text,field,why", [
+    ('domain = "police"\n[police]\ncarz = 3\n', "'carz' in [police]", "did you mean 'cars'"),
+    ('domain = "police"\n[police]\nengagement = [6]\n', "police.engagement", "must be a list like [6, 18]"),
+    ('domain = "police"\n[police]\ncars = 2.5\n', "police.cars", "integer"),
+    ('domain = "grid_patrol"\n[grid_patrol]\nsize = 1\n', "grid_patrol", "need size >= 2"),
+    ('domain = "grid_patrol"\nfleet_size = 4\n', "fleet_size", "not used by the grid_patrol domain"),
+    ('domain = "grid_navigation"\n[grid_navigation]\nsize = 1000000\n', "grid_navigation.size", "10000"),
+])
+def test_a_bad_domain_scenario_is_one_line_naming_the_field(text, field, why, write_scenario, capsys, tmp_path):
+    path = write_scenario(text)
+    assert main(["simulate", str(path), "--episodes", "1", "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and str(path) in err[0] and field in err[0] and why in err[0], err
+
+
+def test_the_cli_trains_evaluates_and_simulates_another_domain(tmp_path, capsys):
+    """train -> checkpoint -> evaluate and simulate, on the grid patrol scenario file; what only
+    a taxi city has (greedy, the planners, --max-var, --rerun) is refused in one line."""
+    import pandas as pd
+
+    spec = str(ROOT / "scenarios/grid_patrol")
+    out = tmp_path / "train"
+    assert main(["train", spec, "--algo", "mcac", "--iters", "2", "--out", str(out), "--no-progress"]) == 0
+    assert main(["evaluate", spec, "--policy", str(out / "checkpoint.pt"), "--episodes", "4", "--no-progress"]) == 0
+    text = capsys.readouterr().out
+    assert "4 robots" in text and "reward_global" in text
+    assert main(["simulate", spec, "--episodes", "3", "--out", str(tmp_path / "sim")]) == 0
+    kpis = pd.read_parquet(tmp_path / "sim" / "kpis.parquet")
+    assert list(kpis.columns) == ["episode", "period", "reward_local", "reward_global", "objective"]
+    assert len(kpis) == 3 * 50 and kpis["objective"].sum() >= 0
+    capsys.readouterr()
+    for argv, field in ((["evaluate", spec, "--policy", "oaa"], "--policy"),
+                        (["evaluate", spec, "--policy", "greedy"], "--policy"),
+                        (["evaluate", spec, "--policy", "stay", "--max-var", "2"], "max_var"),
+                        (["simulate", spec, "--policy", "stay", "--rerun", str(tmp_path / "r.rrd")], "--rerun")):
+        assert main(argv) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and field in err[0], (argv, err)
+    assert main(["train", spec, "--algo", "smfu", "--iters", "1", "--out", str(tmp_path / "smfu")]) == 2
+    assert "cannot model a global component" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("name,k", [(n, k) for n, v in VARIANTS.items() for k in range(len(v))])
@@ -60,9 +121,9 @@ def test_an_unknown_domain_is_refused_in_one_line(write_scenario, capsys, tmp_pa
     assert main(["simulate", str(path), "--episodes", "1", "--out", str(tmp_path / "o")]) == 2
     line = capsys.readouterr().err.strip().splitlines()[-1]
     assert str(path) in line and "domain: must be one of 'taxi', " in line and "(got 'robots')" in line
-    path = write_scenario('domain = "grid_patrol"\n' + scenario_toml())
+    path = write_scenario('domain = "grid_patrol"\n' + scenario_toml())  # a taxi city's tables
     assert main(["simulate", str(path), "--episodes", "1", "--out", str(tmp_path / "o")]) == 2
-    assert "made in Python (cdec_sumo.domains.grid)" in capsys.readouterr().err
+    assert "a taxi city's table, not used by the grid_patrol domain" in capsys.readouterr().err
 
 
 # ---------------------------------------------------------------- the grid domains (§5.6.2, §6.4.3)
@@ -73,8 +134,19 @@ from cdec_sumo.learn.loop import run  # noqa: E402
 from cdec_sumo.policies import Stay, Uniform  # noqa: E402
 from cdec_sumo.sampler import sample_episodes  # noqa: E402
 
-GRIDS = {"navigation": lambda: GridNavigation(size=4, agents=10, horizon=10),
-         "patrol": lambda: GridPatrol(size=4, agents=3, horizon=10)}
+def from_file(text: str):
+    """The domain of a scenario file with ``text``, built as the CLI builds it (make_domain)."""
+    import tempfile
+    from pathlib import Path
+
+    path = Path(tempfile.mkdtemp(prefix="cdec-domain-")) / "scenario.toml"
+    path.write_text(text)
+    return make_domain(load_scenario(path))
+
+
+GRIDS = {"navigation": lambda: from_file('domain = "grid_navigation"\n[grid_navigation]\nsize = 4\nagents = 10\n'
+                                         'horizon = 10\n'),
+         "patrol": lambda: from_file('domain = "grid_patrol"\n[grid_patrol]\nsize = 4\nagents = 3\nhorizon = 10\n')}
 
 
 @pytest.mark.parametrize("name", list(GRIDS))
@@ -189,6 +261,9 @@ def test_static_allocation_places_every_car_and_beats_an_even_spread():
 
 @pytest.mark.parametrize("algo", ["mcac", "ccac", "vanilla-ac", "fafc"])
 def test_learners_train_on_police(algo):
-    learner = make_learner(algo, PolicePatrol(SMALL_POLICE), HyperParams(batch=2), seed=0)
+    dom = from_file('domain = "police"\n[police]\nnx = 3\nny = 2\ncars = 4\nperiods = 12\nengagement = [2, 4]\n'
+                    'max_busy = 8\n')
+    assert dom.fingerprint() == PolicePatrol(SMALL_POLICE).fingerprint()
+    learner = make_learner(algo, dom, HyperParams(batch=2), seed=0)
     metrics = list(run(learner, iters=2))
     assert len(metrics) == 2 and all(np.isfinite(m["objective"]) for m in metrics)

@@ -29,9 +29,10 @@ def domain_class(name: str) -> type:
 
 
 def make_domain(scenario, **kwargs: Any):
-    """The domain of ``scenario`` (its ``domain`` field, default ``"taxi"``); ``kwargs`` go to its
-    constructor (the taxi domain's ``native=True``)."""
-    return domain_class(getattr(scenario, "domain", "taxi"))(scenario, **kwargs)
+    """The domain of ``scenario`` (its ``domain`` field: a taxi :class:`~cdec_sumo.scenario.Scenario`
+    or a :class:`~cdec_sumo.scenario.DomainScenario`), built by the class's ``from_scenario``;
+    ``kwargs`` go with it (the taxi domain's ``native=True``)."""
+    return domain_class(scenario.domain).from_scenario(scenario, **kwargs)
 
 
 __all__ = ["DOMAINS", "domain_class", "make_domain"]

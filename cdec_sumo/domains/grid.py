@@ -34,6 +34,7 @@ class _Grid(Domain):
     """What both grid domains share: cells, the five move slots, the local observation."""
 
     noop_action = 0
+    agents_label = "robots"
 
     def __init__(self, size: int, agents: int, horizon: int):
         if size < 2 or agents < 1 or horizon < 1:

@@ -63,6 +63,24 @@ class PolicePatrol(Domain):
 
     noop_action = 0
     global_critic = "generic"
+    agents_label = "cars"
+    kpi_names = ("incidents", "late", "objective")
+
+    @classmethod
+    def parameters(cls) -> dict:
+        """The ``[police]`` table of a scenario file: :class:`PoliceConfig`'s fields but ``seed``
+        (the scenario's seed draws the district)."""
+        import dataclasses
+
+        return {f.name: f.default for f in dataclasses.fields(PoliceConfig) if f.name != "seed"}
+
+    @classmethod
+    def from_scenario(cls, scenario, **kwargs):
+        return cls(PoliceConfig(**scenario.params, seed=scenario.seed), **kwargs)
+
+    def period_kpis(self, n_sa, d_t, t=None):
+        late = self.late(n_sa, d_t)
+        return {"incidents": d_t[:, 0].astype(float), "late": late, "objective": -late}
 
     def __init__(self, config: PoliceConfig = PoliceConfig(), allocation: np.ndarray | None = None):
         cfg = self.config = config

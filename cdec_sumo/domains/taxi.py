@@ -34,6 +34,13 @@ class TaxiDomain(Domain):
 
     noop_action = 0  # slot 0: stay in the zone
     global_critic = "taxi"  # appendix B.2.2's taxi critic (cdec_sumo.learn.critics.TaxiGlobalCritic)
+    agents_label = "taxis"
+    zoned = True
+    kpi_names = ("requests", "served", "unserved", "revenue", "move_cost", "qos_penalty", "objective")
+
+    @classmethod
+    def from_scenario(cls, scenario, **kwargs):
+        return cls(scenario, **kwargs)
 
     def __init__(self, scenario: Scenario, native: bool = False):
         """``native``: the model's stand-in for SUMO's own dispatch, i.e. the service fitted to
@@ -117,7 +124,7 @@ class TaxiDomain(Domain):
                 p_pick = np.where(nhat > 0, np.minimum(dz / nhat, 1.0), (dz > 0).astype(float))  # eq. A.1
                 return dz, nhat, p_pick, q, np.minimum(dz, nhat), None
             cal = self.calibration
-            sv = service(nhat, dz, cal.kappa_at(t), cal.beta, self._shares)
+            sv = service(nhat, dz, cal.kappa_at(t), cal.beta, self._shares, cal.gamma)
             trips = np.where(nhat > 0, sv.served_by / nhat, 0.0)  # trips per taxi of each zone
             # A taxi with work ends where one of its trips (own zone's or a neighbour's) ends.
             dest = sv.own[..., None] * q + np.einsum("bnz,bzk->bnk", sv.used, q)

@@ -115,15 +115,17 @@ def run_train(args) -> int:
                                            "or choose another --out")
         hp = from_scenario(scen, cli_hp)
         scen.check_memory(hp.batch, "batch")
-        learner = make_learner(algo, domain, hp, seed)
+        try:
+            learner = make_learner(algo, domain, hp, seed)
+        except ValueError as err:  # an algorithm that cannot model this domain
+            raise InputError("--algo", None, str(err)) from None
         history, wall = [], 0.0
         for name in TRAIN_OUTPUTS:  # an earlier run's files, never mixed with this one's
             (out / name).unlink(missing_ok=True)
     iters = args.iters if args.iters is not None or args.minutes is not None else DEFAULT_ITERS
     make_out_dir(out)
     write_json(out / "run.json", {"algo": algo, "scenario": scen.name, "source": scen.source, "seed": seed,
-                                   "max_var": scen.max_var, "qos_weight": scen.qos_weight,
-                                   "fleet_size": scen.fleet_size, "hparams": learner.hp.to_dict()})
+                                   **scenario_settings(scen), "hparams": learner.hp.to_dict()})
 
     # The last finished iteration: what Ctrl-C saves (an interrupted update is dropped).
     done = (learner.state_dict(), learner.rng_state(), learner.iteration, wall)
@@ -240,7 +242,7 @@ def run_evaluate(args) -> int:
 
     _set_threads(args.threads)
     scen, seed = load_with_overrides(args)
-    scen.check_memory(args.batch)
+    scen.check_memory(args.batch, transitions=False)  # evaluate keeps no n_sas
     domain = make_domain(scen)
     policy = make_policy(args.policy, scen, domain)
     recorder = None
@@ -254,16 +256,26 @@ def run_evaluate(args) -> int:
     finally:
         if recorder is not None:
             recorder.close()
+    settings = "".join(f", {k.replace('_', ' ')} {v:g}" for k, v in scenario_settings(scen).items() if k != "fleet_size")
     print(f"{scen.name}: policy {args.policy}, {args.episodes} episodes of {scen.horizon} periods, "
-          f"{scen.fleet_size} taxis, MaxVar {scen.max_var:g}, QoS weight {scen.qos_weight:g}, seed {seed}")
+          f"{scen.fleet_size} {domain.agents_label}{settings}, seed {seed}")
     print(format_ci(per_ep))
     return 0
+
+
+def scenario_settings(scen) -> dict:
+    """What a run's record says of its scenario's settings: fleet size, and for a taxi city
+    MaxVar and the QoS weight."""
+    out = {"fleet_size": scen.fleet_size}
+    if scen.domain == "taxi":
+        out.update(max_var=scen.max_var, qos_weight=scen.qos_weight)
+    return out
 
 
 def format_ci(per_ep: pd.DataFrame) -> str:
     """``name  mean ± half-width`` lines (95% t-interval) of per-episode KPIs."""
     lines = [f"{'per episode':<14}{'mean':>14}   {'95% CI':<10}"]
-    for name in SUMMARY_KPIS:
+    for name in SUMMARY_KPIS if "served" in per_ep else per_ep.columns:  # a taxi city's, or the domain's
         col = per_ep[name].astype(float)
         half = t_halfwidth(col.to_numpy())
         lines.append(f"{name:<14}{col.mean():>14.6g} ± {half:<10.3g}")

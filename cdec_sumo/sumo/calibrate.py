@@ -169,7 +169,7 @@ def fit_scenario(rows: pd.DataFrame, horizon: int, W: np.ndarray, zones: list[st
         raise InputError("--policies", None, "needs at least one policy besides sumo-native")
     cal = fit(observations(bridged, zones), horizon, W, zones)
     if not native.empty:
-        cal.native = fit(observations(native, zones), horizon, W, zones)
+        cal.native = fit(observations(native, zones), horizon, W, zones, citywide=True)  # it matches city-wide
     return cal
 
 

@@ -59,6 +59,8 @@ class FleetRecording:
     """One ``.rrd`` file: static map, blueprint, and a root per simulator in ``sides``."""
 
     def __init__(self, path: str | Path, scenario, domain, application: str, sides=("model",)):
+        if not domain.zoned:
+            raise InputError("--rerun", None, f"records a taxi city's zones; the {scenario.domain} domain has none")
         self.path = Path(path)
         self.scenario, self.domain = scenario, domain
         self.sides = list(sides)
