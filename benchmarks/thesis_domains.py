@@ -1,9 +1,10 @@
 """The thesis's claims on its other domains: police patrolling, robot patrolling, grid navigation.
 
-Domains (``cdec_sumo.domains``): ``police`` (§6.4.2: 24 sectors, 16 cars, one 7-19 h shift of
-5-min periods; learners and the static MIP allocation start from that allocation),
-``patrol:N`` (§6.4.3: a 4 x 4 grid, N robots, 40 periods) and ``navigation:N`` (§5.6.2: a 5 x 5
-grid, N robots, 50 periods). Every learner trains ``--minutes`` CPU minutes per training seed
+Domains (``cdec_sumo.domains``, built from ``scenarios/police`` and the grid scenario files by
+``make_domain``): ``police`` (§6.4.2: 24 sectors, 16 cars, one 7-19 h shift of 5-min periods;
+learners and the static MIP allocation start from that allocation), ``patrol:N[:L]`` (§6.4.3,
+Fig. 6.5: an L x L grid, default 4, N robots, 40 periods; N = 2, 4, 8 and a 6 x 6 grid with 4)
+and ``navigation:N`` (§5.6.2, Fig. 5.5-5.7: a 5 x 5 grid, N = 1, 5, 10, 20 robots, 50 periods). Every learner trains ``--minutes`` CPU minutes per training seed
 (``--seeds``, default hyper-parameters but the actor's step, ``--lr``, the same for all), then
 each policy is evaluated on ``--episodes`` episodes of one evaluation seed (the same draws of d
 for every policy where d does not depend on the agents).
@@ -36,27 +37,32 @@ from cdec_sumo.parallel import add_parallel_args, run_jobs  # noqa: E402
 from cdec_sumo.stats import welch  # noqa: E402
 
 POLICE_LEARNERS = ("mcac", "ccac", "vanilla-ac")
-PATROL = {"ns": (2, 8), "learners": ("mcac", "ccac", "vanilla-ac")}
-NAVIGATION = {"ns": (1, 20), "learners": ("fafc", "fafc-0", "fa-avg-flow")}
+PATROL = {"specs": ("patrol:2", "patrol:4", "patrol:8", "patrol:4:6"), "learners": ("mcac", "ccac", "vanilla-ac")}
+NAVIGATION = {"ns": (1, 5, 10, 20), "learners": ("fafc", "fafc-0", "fa-avg-flow", "fac")}
 POLICE_BATCH = 2  # episodes per iteration: a shift of 144 periods and 504 states is heavy (the thesis: one day)
 
 
 def make(spec: str):
-    """The domain of ``spec`` (``police``, ``patrol:N``, ``navigation:N``)."""
-    kind, _, n = spec.partition(":")
+    """The domain of ``spec`` (``police``, ``patrol:N[:L]``, ``navigation:N``): the scenario
+    file's, with the spec's sizes."""
+    import dataclasses
+
+    from cdec_sumo.domains import make_domain
+    from cdec_sumo.scenario import load_scenario
+
+    kind, _, rest = spec.partition(":")
     if kind == "police":
-        from cdec_sumo.domains.police import PolicePatrol, static_allocation
+        from cdec_sumo.domains.police import static_allocation
 
-        dom = PolicePatrol()
+        dom = make_domain(load_scenario(ROOT / "scenarios/police"))
         return dom.with_allocation(static_allocation(dom))
-    if kind == "patrol":
-        from cdec_sumo.domains.grid import GridPatrol
-
-        return GridPatrol(size=4, agents=int(n), horizon=40)
-    if kind == "navigation":
-        from cdec_sumo.domains.grid import GridNavigation
-
-        return GridNavigation(size=5, agents=int(n), horizon=50)
+    n, _, size = rest.partition(":")
+    if kind in ("patrol", "navigation"):
+        name = "grid_patrol" if kind == "patrol" else "grid_navigation"
+        scen = load_scenario(ROOT / "scenarios" / name)
+        params = {"size": int(size or (4 if kind == "patrol" else 5)), "agents": int(n),
+                  "horizon": 40 if kind == "patrol" else 50}
+        return make_domain(dataclasses.replace(scen, params={**scen.params, **params}))
     raise ValueError(f"unknown domain spec {spec!r}")
 
 
@@ -110,7 +116,7 @@ def main(argv=None) -> int:
     if len(args.seeds) < 2 or args.minutes <= 0 or args.episodes < 2:
         ap.error("need at least 2 seeds, --minutes > 0 and --episodes >= 2")
     specs = {"police": ("stay", "uniform") + POLICE_LEARNERS}
-    specs.update({f"patrol:{n}": ("stay", "uniform") + PATROL["learners"] for n in PATROL["ns"]})
+    specs.update({s: ("stay", "uniform") + PATROL["learners"] for s in PATROL["specs"]})
     specs.update({f"navigation:{n}": ("stay", "uniform") + NAVIGATION["learners"] for n in NAVIGATION["ns"]})
     jobs = [(s, p, seed, args.police_minutes if s == "police" else args.minutes, args.lr, args.episodes)
             for s, pols in specs.items() for p in pols for seed in ([0] if p in ("stay", "uniform") else args.seeds)]
@@ -138,15 +144,16 @@ def main(argv=None) -> int:
 
     from cdec_sumo.stats import mean_ci
 
-    say("| domain | " + " | ".join(["stay", "uniform", "learner 1", "learner 2", "learner 3"]) + " |")
-    say("|---" * 6 + "|")
+    width = max(map(len, specs.values()))
+    say("| domain | " + " | ".join(["stay", "uniform"] + [f"learner {k}" for k in range(1, width - 1)]) + " |")
+    say("|---" * (width + 1) + "|")
     for spec, pols in specs.items():
         cells = []
         for p in pols:
             vals = means(spec, p) if p not in ("stay", "uniform") else res[(spec, p)][0]["objective"]
             m, h = mean_ci(vals)
             cells.append(f"{p} {m:.2f} ± {h:.2f}")
-        say(f"| {spec} | " + " | ".join(cells) + " |")
+        say(f"| {spec} | " + " | ".join(cells + [""] * (width - len(cells))) + " |")
     say()
     say("Police: share of incidents reached late (mean over seeds): " + ", ".join(
         f"{p} {np.mean(late_share('police', p)):.2%}" for p in specs["police"]) + " (stay = the static MIP allocation)")
@@ -165,11 +172,12 @@ def main(argv=None) -> int:
     claim("police: MCAC's late share < the static MIP allocation's", late_share("police", "mcac"),
           late_share("police", "stay"), sign=-1)
     claim("police: MCAC > vanilla AC", means("police", "mcac"), means("police", "vanilla-ac"))
-    for n in PATROL["ns"]:
-        s = f"patrol:{n}"
-        claim(f"patrol N={n}: MCAC > CCAC", means(s, "mcac"), means(s, "ccac"))
-        claim(f"patrol N={n}: MCAC > vanilla AC", means(s, "mcac"), means(s, "vanilla-ac"))
-        claim(f"patrol N={n}: MCAC > stay (sanity)", means(s, "mcac"), res[(s, "stay")][0]["objective"])
+    for s in PATROL["specs"]:
+        _, n, size = (s.split(":") + ["4"])[:3]
+        what = f"patrol N={n}" + (f" on {size}x{size}" if size != "4" else "")
+        claim(f"{what}: MCAC > CCAC (Fig. 6.5: CCAC suffers where n_sa is sparse)", means(s, "mcac"), means(s, "ccac"))
+        claim(f"{what}: MCAC > vanilla AC", means(s, "mcac"), means(s, "vanilla-ac"))
+        claim(f"{what}: MCAC > stay (sanity)", means(s, "mcac"), res[(s, "stay")][0]["objective"])
     big = f"navigation:{max(NAVIGATION['ns'])}"
     claim(f"navigation N={max(NAVIGATION['ns'])}: fAfC (closed loop) > fAfC-0 (open loop)",
           means(big, "fafc"), means(big, "fafc-0"))
@@ -178,6 +186,10 @@ def main(argv=None) -> int:
     gap = {s: np.subtract(means(s, "fafc"), means(s, "fafc-0")) for s in (small, big)}  # paired by seed
     claim(f"navigation: fAfC's lead over fAfC-0 grows from N={min(NAVIGATION['ns'])} to N={max(NAVIGATION['ns'])}",
           gap[big], gap[small])
+    claim(f"navigation N={max(NAVIGATION['ns'])}: fAfC > fAC", means(big, "fafc"), means(big, "fac"))
+    gap = {s: np.subtract(means(s, "fafc"), means(s, "fac")) for s in (small, big)}
+    claim(f"navigation: fAC falls further behind fAfC from N={min(NAVIGATION['ns'])} to N={max(NAVIGATION['ns'])} "
+          "(Fig. 5.5-5.7: fAC gets worse as the population grows)", gap[big], gap[small])
     say()
     held = sum(c == "holds" for c in claims)
     say(f"domain_claims_held={held}/{len(claims)} not_shown={sum(c == 'not shown' for c in claims)}")
