@@ -3,7 +3,7 @@
 Each subcommand's work lives in its own module (``simulate``, ``learn.commands``,
 ``sumo.commands``, ``sweep``, ``viz.commands``), imported only when that subcommand runs so that
 ``simulate`` never loads torch or SUMO. Before a command starts, :func:`check_flags` reads
-every flag it has (the one table :data:`FLAGS`: integer ranges, finite numbers) and the
+every flag it has (the one table :data:`~cdec_sumo.config.FLAGS`: integer ranges, finite numbers) and the
 output paths (``--out``, ``--rerun``) are checked. User errors
 (:class:`~cdec_sumo.errors.InputError`) and outputs that cannot be written (a full disk)
 become one line on stderr and exit code 2; Ctrl-C exits 130 after the command has saved
@@ -17,30 +17,10 @@ import contextlib
 import sys
 from pathlib import Path
 
-from .config import check_integer, check_number
+from .config import FLAGS, check_integer, check_number
 from .errors import InputError
 
 DEFAULT_SCENARIO = "builtin:tiny"
-MAX_SEED = MAX_FLEET = 2**31 - 1  # as cdec_sumo.scenario (not imported here: it loads numpy)
-
-# Every numeric flag of every command, by argparse name: (kind, low, high); a float is finite
-# and, with a low bound of 0.0 in a tuple ``(0.0, "open")``, strictly above it.
-FLAGS: dict[str, tuple] = {
-    "seed": (int, 0, MAX_SEED),
-    "episodes": (int, 1, None),
-    "batch": (int, 1, None),
-    "iters": (int, 1, None),
-    "checkpoint_every": (int, 1, None),
-    "threads": (int, 1, 1024),
-    "workers": (int, 1, 256),
-    "fleet_size": (int, 1, MAX_FLEET),
-    "minutes": (float, (0.0, "open"), None),
-    "lr": (float, (0.0, "open"), 1.0),
-    "max_var": (float, 0.0, None),
-    "qos_weight": (float, 0.0, 1e9),
-}
-
-
 class _Parser(argparse.ArgumentParser):
     def error(self, message: str):  # argparse's own errors: one line, exit 2
         self.exit(2, f"{self.prog}: error: {message}\n")

@@ -19,6 +19,26 @@ from typing import Any, Iterable
 
 from .errors import InputError, unknown_key
 
+MAX_SEED = 2**31 - 1  # SUMO's --seed is a 32-bit int
+MAX_FLEET = 2**31 - 1  # counts are int32 (cdec_sumo.counts.COUNT_DTYPE)
+
+# Every numeric flag of every command, by argparse name: (kind, low, high); a float is finite
+# and, with a low bound of 0.0 in a tuple ``(0.0, "open")``, strictly above it.
+FLAGS: dict[str, tuple] = {
+    "seed": (int, 0, MAX_SEED),
+    "episodes": (int, 1, None),
+    "batch": (int, 1, None),
+    "iters": (int, 1, None),
+    "checkpoint_every": (int, 1, None),
+    "threads": (int, 1, 1024),
+    "workers": (int, 1, 256),
+    "fleet_size": (int, 1, MAX_FLEET),
+    "minutes": (float, (0.0, "open"), None),
+    "lr": (float, (0.0, "open"), 1.0),
+    "max_var": (float, 0.0, None),
+    "qos_weight": (float, 0.0, 1e9),
+}
+
 _MISSING: Any = object()
 
 

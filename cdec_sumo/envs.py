@@ -37,8 +37,7 @@ import numpy as np
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
-from .cli import FLAGS
-from .config import check_integer, check_number
+from .config import FLAGS, check_integer, check_number
 from .domain import Domain
 from .errors import InputError
 from .policies import Policy

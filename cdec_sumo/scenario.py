@@ -29,13 +29,11 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from .config import Table
+from .config import MAX_FLEET, MAX_SEED, Table
 from .errors import InputError, did_you_mean
 from .zones_file import read_zones_file
 
 BUILTIN_DIR = Path(__file__).parent / "data"
-MAX_SEED = 2**31 - 1  # SUMO's --seed is a 32-bit int
-MAX_FLEET = 2**31 - 1  # counts are int32 (cdec_sumo.counts.COUNT_DTYPE)
 MAX_MONEY = 1e9  # a fare, cost or QoS weight beyond this is a typo (and revenue sums would overflow)
 MAX_TRIPS = 1e9  # passengers per period or table row (the Poisson sampler's limit is far above)
 MAX_KM = 1e4  # a zone size or spacing beyond this is a typo (a city is not wider than a continent)

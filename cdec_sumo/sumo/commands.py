@@ -42,7 +42,7 @@ def run_validate(args) -> int:
     from ..registry import make_policy
     from .validate import NATIVE, compare, format_comparison, model_rollout, prepare, run_in_sumo
 
-    scen, seed = load_with_overrides(args)  # every table checked, [learning] too (--episodes: cli.FLAGS)
+    scen, seed = load_with_overrides(args)  # every table checked, [learning] too (--episodes: config.FLAGS)
     _preflight(scen, args.scenario)
     setup = prepare(scen, seed)
     name = NATIVE if args.sumo_native else args.policy
