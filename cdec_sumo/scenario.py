@@ -215,6 +215,13 @@ def _domain_scenario_built(scen: DomainScenario) -> DomainScenario:
     return scen
 
 
+def require_taxi_city(scen, command: str) -> None:
+    """Refuse a scenario of another domain for a command that runs a taxi city in SUMO."""
+    if scen.domain != "taxi":
+        raise InputError(scen.source, "domain", f"cdec-sumo {command} runs a taxi city in SUMO; this scenario "
+                                                f"is the {scen.domain} domain (train, evaluate, simulate and sweep run it)")
+
+
 def _sigma(seed: int, n_zones: int, max_var: float) -> np.ndarray:
     # The problem setting (thesis §5.6.1) is fixed by the scenario seed, not by the episode.
     return np.random.default_rng([seed, 7]).uniform(0.0, max_var, n_zones)
@@ -793,5 +800,5 @@ def busy_periods(scen: Scenario) -> np.ndarray:
     return np.clip(periods, 0, scen.max_busy_periods) if scen.max_busy_periods else np.zeros_like(periods)
 
 
-__all__ = ["Scenario", "DomainScenario", "load_scenario", "resolve_path", "daily_profile_demand", "busy_periods", "period_hours",
+__all__ = ["Scenario", "DomainScenario", "load_scenario", "require_taxi_city", "resolve_path", "daily_profile_demand", "busy_periods", "period_hours",
            "qos_weights"]

@@ -104,8 +104,9 @@ def cell(scenario: str, overrides_json: str, policy: str, seed: int, minutes: fl
     else:
         pol = make_policy(policy, scen, domain)
     per_ep = episode_totals(run_simulation(domain, pol, episodes, seed, progress=False).kpis)
-    per_ep["served_share"] = per_ep["served_rate"]
-    for col in ("objective", "served_share", "revenue", "move_cost"):
+    if "served_rate" in per_ep:  # a taxi city's KPIs (other domains: the objective)
+        per_ep["served_share"] = per_ep["served_rate"]
+    for col in [c for c in ("objective", "served_share", "revenue", "move_cost") if c in per_ep]:
         row[col], row[f"{col}_ci95"] = mean_ci(per_ep[col])
     return row
 
@@ -140,10 +141,11 @@ def run_sweep(args) -> int:
         return job_name((*[f"{k}{v:g}" for k, v in over.items()], job[2], job[3]))
 
     rows = run_jobs(cell, jobs, cells, workers=args.workers, address=args.address, name=name, label="cells",
-                    describe=lambda r: f"objective {r['objective']:.1f}, served {r['served_share']:.1%}")
+                    describe=lambda r: f"objective {r['objective']:.1f}"
+                                       + (f", served {r['served_share']:.1%}" if "served_share" in r else ""))
     table = pd.DataFrame(rows)
     write_table(table, out / "sweep.parquet")
-    show = [*axes, "policy", "seed", "objective", "objective_ci95", "served_share"]
+    show = [c for c in (*axes, "policy", "seed", "objective", "objective_ci95", "served_share") if c in table]
     print(table[show].to_string(index=False, float_format=lambda v: f"{v:.4g}"))
     print(f"outputs: {out / 'sweep.parquet'} ({len(table)} cells; checkpoints in {ckpts})")
     return 0

@@ -74,12 +74,19 @@ def test_the_cli_trains_evaluates_and_simulates_another_domain(tmp_path, capsys)
     for argv, field in ((["evaluate", spec, "--policy", "oaa"], "--policy"),
                         (["evaluate", spec, "--policy", "greedy"], "--policy"),
                         (["evaluate", spec, "--policy", "stay", "--max-var", "2"], "max_var"),
-                        (["simulate", spec, "--policy", "stay", "--rerun", str(tmp_path / "r.rrd")], "--rerun")):
+                        (["simulate", spec, "--policy", "stay", "--rerun", str(tmp_path / "r.rrd")], "--rerun"),
+                        (["check", spec], "domain: cdec-sumo check runs a taxi city in SUMO"),
+                        (["validate", spec], "domain: cdec-sumo validate runs a taxi city"),
+                        (["calibrate", spec, "--out", str(tmp_path / "cal")], "domain: cdec-sumo calibrate")):
         assert main(argv) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and field in err[0], (argv, err)
     assert main(["train", spec, "--algo", "smfu", "--iters", "1", "--out", str(tmp_path / "smfu")]) == 2
     assert "cannot model a global component" in capsys.readouterr().err
+    assert main(["sweep", spec, "--policies", "stay", "uniform", "--seeds", "0", "--episodes", "4",
+                 "--set", "fleet_size=2,4", "--out", str(tmp_path / "sweep")]) == 0
+    table = pd.read_parquet(tmp_path / "sweep" / "sweep.parquet")
+    assert sorted(table["fleet_size"]) == [2, 2, 4, 4] and np.isfinite(table["objective"]).all()
 
 
 @pytest.mark.parametrize("name,k", [(n, k) for n, v in VARIANTS.items() for k in range(len(v))])

@@ -244,7 +244,7 @@ def run_calibrate(args) -> int:
     if set(args.fit_seeds) & set(args.test_seeds):
         raise InputError("--test-seeds", None, "must differ from --fit-seeds (the report is on unseen seeds)")
     scen = load_scenario(args.scenario)
-    _preflight(scen, args.scenario)
+    _preflight(scen, args.scenario, "calibrate")
     zones = list(scen.zone_ids)
     if args.policies is None:
         from .validate import NATIVE

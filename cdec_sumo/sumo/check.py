@@ -324,7 +324,10 @@ def add_check_args(p: argparse.ArgumentParser) -> None:
 def run_check(args) -> int:
     from ..scenario import load_scenario
 
+    from ..scenario import require_taxi_city
+
     scenario = load_scenario(args.scenario)
+    require_taxi_city(scenario, "check")
     net = load_net(scenario.network["net"]) if "net" in (scenario.network or {}) else None
     findings = check_network(scenario, net)
     errors = [f for f in findings if f.level == ERROR]

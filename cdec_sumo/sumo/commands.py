@@ -93,9 +93,12 @@ def run_validate(args) -> int:
     return outcome.exit_code
 
 
-def _preflight(scen, path) -> None:
+def _preflight(scen, path, command: str = "validate") -> None:
     """The network check of ``cdec-sumo check``; its first error stops the run as bad input."""
+    from ..scenario import require_taxi_city
     from .check import ERROR, preflight
+
+    require_taxi_city(scen, command)
 
     errors = [f for f in preflight(scen) if f.level == ERROR]
     if errors:
