@@ -35,6 +35,11 @@ def test_scenario_files_build_the_domains_their_parameters_say():
     assert police.fingerprint() == PolicePatrol(PoliceConfig()).fingerprint()
     rng = [np.random.default_rng(5) for _ in range(2)]
     np.testing.assert_array_equal(police.sample_global(rng[0], 3), PolicePatrol(PoliceConfig()).sample_global(rng[1], 3))
+    mip = load_scenario(ROOT / "scenarios/police")
+    mip.params["start"] = "mip"  # the static MIP baseline's start, as [police] start = "mip" gives
+    from cdec_sumo.domains.police import static_allocation
+
+    np.testing.assert_array_equal(make_domain(mip).allocation, static_allocation(PolicePatrol(PoliceConfig())))
     nav = make_domain(load_scenario(ROOT / "scenarios/grid_navigation", fleet_size=7))
     assert (nav.fleet_size, nav.size, nav.capacity, nav.horizon) == (7, 5, 2, 100)
     assert make_domain(load_scenario(ROOT / "scenarios/grid_patrol")).fleet_size == 4
@@ -45,6 +50,7 @@ def test_scenario_files_build_the_domains_their_parameters_say():
     ('domain = "police"\n[police]\nengagement = [6]\n', "police.engagement", "must be a list like [6, 18]"),
     ('domain = "police"\n[police]\ncars = 2.5\n', "police.cars", "integer"),
     ('domain = "grid_patrol"\n[grid_patrol]\nsize = 1\n', "grid_patrol", "need size >= 2"),
+    ('domain = "police"\n[police]\nstart = "random"\n', "police", "start must be one of 'spread', 'mip'"),
     ('domain = "grid_patrol"\nfleet_size = 4\n', "fleet_size", "not used by the grid_patrol domain"),
     ('domain = "grid_navigation"\n[grid_navigation]\nsize = 1000000\n', "grid_navigation.size", "10000"),
 ])

@@ -66,17 +66,26 @@ class PolicePatrol(Domain):
     agents_label = "cars"
     kpi_names = ("incidents", "late", "objective")
 
+    STARTS = ("spread", "mip")  # [police] start: cars drawn uniformly over sectors, or the static MIP allocation
+
     @classmethod
     def parameters(cls) -> dict:
         """The ``[police]`` table of a scenario file: :class:`PoliceConfig`'s fields but ``seed``
-        (the scenario's seed draws the district)."""
+        (the scenario's seed draws the district), and ``start``: ``"spread"`` (each car in a
+        uniformly drawn sector) or ``"mip"`` (every episode from :func:`static_allocation`, the
+        thesis's static baseline; ``stay`` then keeps it)."""
         import dataclasses
 
-        return {f.name: f.default for f in dataclasses.fields(PoliceConfig) if f.name != "seed"}
+        return {**{f.name: f.default for f in dataclasses.fields(PoliceConfig) if f.name != "seed"}, "start": "spread"}
 
     @classmethod
     def from_scenario(cls, scenario, **kwargs):
-        return cls(PoliceConfig(**scenario.params, seed=scenario.seed), **kwargs)
+        params = dict(scenario.params)
+        start = params.pop("start", "spread")
+        if start not in cls.STARTS:
+            raise ValueError(f"start must be one of {', '.join(map(repr, cls.STARTS))} (got {start!r})")
+        dom = cls(PoliceConfig(**params, seed=scenario.seed), **kwargs)
+        return dom.with_allocation(static_allocation(dom)) if start == "mip" else dom
 
     def period_kpis(self, n_sa, d_t, t=None):
         late = self.late(n_sa, d_t)
