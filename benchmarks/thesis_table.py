@@ -183,15 +183,14 @@ def plan(args) -> list[list[Cell]]:
     tuning = [c for p in SEEDED + ONCE for c in tuning_cells(p, args.minutes)]
     rules = [Cell(TEST, mv, 0.0, p) for mv in MAXVARS for p in FIXED if p != "oaa" or mv in (1, 10)]
     rules += [Cell(TEST, 1.0, w, p) for w in WEIGHTS[1:] for p in FIXED]
+    # The cells the claims decide on first, the middle of the MaxVar sweep (a figure) last.
     train = [Cell(TEST, 1.0, 0.0, p, s, "best") for p in SEEDED if p not in ("fafc-g", "vanilla-ac") for s in seeds]
     train += [Cell(TEST, 1.0, 0.0, p, 0, "best") for p in ONCE]
-    for mv in MAXVARS[1:]:
-        ss = seeds if mv == MAXVARS[-1] else list(range(args.sweep_seeds))
-        train += [Cell(TEST, mv, 0.0, p, s, "best") for p in SWEEP for s in ss]
+    train += [Cell(TEST, 1.0, 1.0, p, s, "best") for p in ("mcac", "ccac", "fafc-g", "vanilla-ac") for s in seeds]
+    train += [Cell(TEST, 10.0, 0.0, p, s, "best") for p in SWEEP for s in seeds]
     train.append(Cell(TEST, 10.0, 0.0, "smfu", 0, "best"))
-    for w in WEIGHTS[1:]:
-        train += [Cell(TEST, 1.0, w, p, s, "best") for p in ("mcac", "ccac", "fafc-g") for s in seeds]
-    train += [Cell(TEST, 1.0, 1.0, "vanilla-ac", s, "best") for s in seeds]
+    train += [Cell(TEST, 1.0, 10.0, p, s, "best") for p in ("mcac", "ccac", "fafc-g") for s in seeds]
+    train += [Cell(TEST, mv, 0.0, p, s, "best") for mv in MAXVARS[1:-1] for p in SWEEP for s in range(args.sweep_seeds)]
     reuse = [Cell(TEST, 1.0, w, p, s, "best", Cell(TEST, 1.0, 0.0, p, s, "best"))
              for w in WEIGHTS[1:] for p in ("fafc", "ac") for s in seeds]
     return [tuning + rules, train, reuse]
