@@ -49,6 +49,7 @@ import numpy as np
 import pandas as pd
 
 from .errors import InputError
+from .zones_file import write_zones_file
 
 NOMINAL_KMH = 25.0  # distances from times, for the layout only (the files have no distances)
 PEER_STEPS = 20  # the peer's episode (src/config/simulator/macro.yaml: max_steps)
@@ -208,14 +209,7 @@ def write_city(city: City, out: str | Path) -> Path:
     Z = len(city.zone_ids)
     dist_m = city.reb_min / 60.0 * NOMINAL_KMH * 1000.0
     xy = mds_layout(dist_m)
-    r = lambda v: round(float(v), 3)  # noqa: E731
-    zones = {
-        "format": "cdec_sumo.zones", "version": 1, "zone_ids": city.zone_ids,
-        "centroid_xy": [[r(x), r(y)] for x, y in xy], "adjacency": city.adjacency,
-        "dist_m": [[r(v) for v in row] for row in dist_m],
-        "time_s": [[r(v * 60.0) for v in row] for row in city.reb_min],
-    }
-    (out / "zones.json").write_text(json.dumps(zones, separators=(",", ":")) + "\n")
+    write_zones_file(out / "zones.json", city.zone_ids, xy, city.adjacency, dist_m, np.asarray(city.reb_min) * 60.0)
 
     t, o, d = np.nonzero(city.demand)
     ids = np.asarray(city.zone_ids)

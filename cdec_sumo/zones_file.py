@@ -1,7 +1,8 @@
-"""The zones sidecar JSON (``NAME.zones.json``): its one reader.
+"""The zones sidecar JSON (``NAME.zones.json``): its one reader and its one writer.
 
 ``networks/build.py`` and ``cdec_sumo.sumo.partition`` write it next to a network
-(:func:`cdec_sumo.sumo.network.write_zones_json`); the count model (:mod:`cdec_sumo.scenario`),
+(:func:`cdec_sumo.sumo.network.write_zones_json`), the RL4AMOD importer without the SUMO
+fields, both through :func:`write_zones_file`; the count model (:mod:`cdec_sumo.scenario`),
 the SUMO side (:mod:`cdec_sumo.sumo.network`, :mod:`cdec_sumo.sumo.demand`) and the Rerun layout
 all read it through :func:`read_zones_file`. Fields: ``zone_ids`` (unique strings),
 ``centroid_xy`` [Z, 2] m, ``adjacency`` (per zone the indices of zones one road connection
@@ -135,4 +136,27 @@ def read_zones_file(path: str | os.PathLike, sumo: bool = False) -> ZonesFile:
                      boundary, edges, None if rep_edge is None else list(rep_edge))
 
 
-__all__ = ["ZonesFile", "read_zones_file", "FORMAT", "VERSION"]
+def write_zones_file(path: str | os.PathLike, zone_ids, centroid_xy, adjacency, dist_m, time_s,
+                     boundary=None, edges=None, rep_edge=None) -> Path:
+    """Write a zones sidecar (floats rounded to 1e-3: millimetres and milliseconds); the SUMO
+    fields only where given."""
+    def r(x) -> float:
+        return round(float(x), 3)
+
+    doc = {"format": FORMAT, "version": VERSION, "zone_ids": list(zone_ids),
+           "centroid_xy": [[r(x), r(y)] for x, y in np.asarray(centroid_xy)],
+           "adjacency": [[int(j) for j in row] for row in adjacency]}
+    if boundary is not None:  # the fields in the order the committed files have them
+        doc["boundary"] = [[[r(p[0]), r(p[1])] for p in poly] for poly in boundary]
+    doc["dist_m"] = [[r(v) for v in row] for row in np.asarray(dist_m)]
+    doc["time_s"] = [[r(v) for v in row] for row in np.asarray(time_s)]
+    if edges is not None:
+        doc["edges"] = {z: list(edges[z]) for z in zone_ids}
+    if rep_edge is not None:
+        doc["rep_edge"] = list(rep_edge)
+    path = Path(path)
+    path.write_text(json.dumps(doc, separators=(",", ":")) + "\n")
+    return path
+
+
+__all__ = ["ZonesFile", "read_zones_file", "write_zones_file", "FORMAT", "VERSION"]

@@ -20,7 +20,6 @@ Imports: numpy, scipy, sumolib and the standard library. It must NOT import libs
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import re
@@ -47,8 +46,6 @@ DRIVABLE_VCLASSES: tuple[str, ...] = ("passenger", "taxi")
 # graphs, which would silently delete zero-length (e.g. degenerate) connections.
 _MIN_WEIGHT = 1e-3
 
-ZONES_JSON_FORMAT = "cdec_sumo.zones"
-ZONES_JSON_VERSION = 1
 
 
 # ---------------------------------------------------------------------------------------------
@@ -518,28 +515,13 @@ def _zone_matrix(g: DrivableGraph, half_cost: np.ndarray, rep: np.ndarray, membe
 # ---------------------------------------------------------------------------------------------
 
 
-def _r(x: float) -> float:
-    # millimetre / millisecond precision: plenty for a zone model, and keeps the file small
-    return round(float(x), 3)
-
-
 def write_zones_json(geometry: ZoneGeometry, path: str | os.PathLike) -> Path:
-    """Write ``geometry`` as the zone sidecar JSON (floats rounded to 1e-3)."""
-    path = Path(path)
-    doc = {
-        "format": ZONES_JSON_FORMAT,
-        "version": ZONES_JSON_VERSION,
-        "zone_ids": list(geometry.zone_ids),
-        "centroid_xy": [[_r(x), _r(y)] for x, y in np.asarray(geometry.centroid_xy)],
-        "adjacency": [[int(j) for j in row] for row in geometry.adjacency],
-        "boundary": [[[_r(p[0]), _r(p[1])] for p in poly] for poly in geometry.boundary],
-        "dist_m": [[_r(v) for v in row] for row in np.asarray(geometry.dist_m)],
-        "time_s": [[_r(v) for v in row] for row in np.asarray(geometry.time_s)],
-        "edges": {z: list(geometry.edges[z]) for z in geometry.zone_ids},
-        "rep_edge": list(geometry.rep_edge),
-    }
-    path.write_text(json.dumps(doc, separators=(",", ":")) + "\n")
-    return path
+    """Write ``geometry`` as the zone sidecar JSON (:func:`cdec_sumo.zones_file.write_zones_file`)."""
+    from ..zones_file import write_zones_file
+
+    g = geometry
+    return write_zones_file(path, g.zone_ids, g.centroid_xy, g.adjacency, g.dist_m, g.time_s,
+                            boundary=g.boundary, edges=g.edges, rep_edge=g.rep_edge)
 
 
 def read_zones_json(path: str | os.PathLike) -> ZoneGeometry:
