@@ -34,6 +34,7 @@ class Domain(ABC):
     # the Rerun recorders and the zone planners need those.
     zoned = False
     kpi_names: tuple[str, ...] = ("reward_local", "reward_global", "objective")  # what period_kpis gives
+    mean_global = True  # E[d] is itself a global component the domain can run (the average-flow learners need it)
 
     @classmethod
     def parameters(cls) -> dict:

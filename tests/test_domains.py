@@ -272,11 +272,15 @@ def test_static_allocation_places_every_car_and_beats_an_even_spread():
     assert late["mip"] < late["even"]
 
 
-@pytest.mark.parametrize("algo", ["mcac", "ccac", "vanilla-ac", "fafc"])
-def test_learners_train_on_police(algo):
+@pytest.mark.parametrize("algo", list(ALGORITHMS))
+def test_every_learner_trains_on_police(algo):
     dom = from_file('domain = "police"\n[police]\nnx = 3\nny = 2\ncars = 4\nperiods = 12\nengagement = [2, 4]\n'
                     'max_busy = 8\n')
     assert dom.fingerprint() == PolicePatrol(SMALL_POLICE).fingerprint()
+    if algo in ("fa-avg-flow", "smfu"):  # an incident's sector has no mean (thesis §6.4.2)
+        with pytest.raises(ValueError, match="unable to model this domain"):
+            make_learner(algo, dom, HyperParams(batch=2), seed=0)
+        return
     learner = make_learner(algo, dom, HyperParams(batch=2), seed=0)
     metrics = list(run(learner, iters=2))
     assert len(metrics) == 2 and all(np.isfinite(m["objective"]) for m in metrics)

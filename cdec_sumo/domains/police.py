@@ -64,6 +64,7 @@ class PolicePatrol(Domain):
     noop_action = 0
     global_critic = "generic"
     agents_label = "cars"
+    mean_global = False  # d holds an incident's sector: its mean is no sector (thesis §6.4.2: no average flow)
     kpi_names = ("incidents", "late", "objective")
 
     STARTS = ("spread", "mip")  # [police] start: cars drawn uniformly over sectors, or the static MIP allocation

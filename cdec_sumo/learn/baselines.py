@@ -50,6 +50,9 @@ class _AverageFlowLearner(Learner):
         if type(domain).advance_global is not Domain.advance_global:  # thesis §6.4: "unable to model"
             raise ValueError(f"{self.name} propagates a mean flow under E[d]: it cannot model a global "
                              f"component that depends on the agents ({type(domain).__name__})")
+        if not domain.mean_global:
+            raise ValueError(f"{self.name} propagates a mean flow under E[d]: {type(domain).__name__}'s global "
+                             f"component has no mean it could run (thesis §6.4.2: unable to model this domain)")
         super().__init__(domain, hp, seed)
 
     def flow_advantages(self) -> tuple[np.ndarray, np.ndarray]:
