@@ -198,7 +198,7 @@ def _domain_scenario(r: Table, domain: str, name: str) -> DomainScenario:
             params[key] = t.any(key)
     fleet = next((k for k in FLEET_PARAMS if k in defaults), None)
     scen = DomainScenario(name=name, source=r.source, domain=domain, seed=r.integer("seed", 0, lo=0, hi=MAX_SEED),
-                          params=params, learning=dict(r.table.get("learning", {})), fleet_param=fleet)
+                          params=params, learning=r.sub("learning").table, fleet_param=fleet)
     return _domain_scenario_built(scen)
 
 

@@ -85,6 +85,8 @@ class GridNavigation(_Grid):
 
     def __init__(self, size: int = 5, agents: int = 20, horizon: int = 100, capacity: int = 2,
                  p_move: float = 0.8):
+        if not (capacity >= 1 and 0.0 <= p_move <= 1.0):
+            raise ValueError(f"need capacity >= 1 and p_move in [0, 1] (got {capacity}, {p_move})")
         super().__init__(size, agents, horizon)
         self.capacity, self.p_move = int(capacity), float(p_move)
         L = self.size

@@ -57,6 +57,20 @@ class PoliceConfig:
     rate_spread: float = 1.0  # sector rates ~ Gamma(1 / spread^2): 0 = all sectors alike
     seed: int = 0
 
+    def __post_init__(self):
+        lo, hi = self.engagement
+        checks = [(self.nx >= 1 and self.ny >= 1 and self.nx * self.ny >= 2, "nx x ny must be at least 2 sectors"),
+                  (self.cars >= 1, "cars must be at least 1"), (self.periods >= 1, "periods must be at least 1"),
+                  (self.incidents_per_shift >= 0, "incidents_per_shift must be >= 0"),
+                  (0 <= self.urgent_share <= 1, "urgent_share must be in [0, 1]"),
+                  (self.urgent_periods >= 1 and self.other_periods >= 1, "urgent_periods and other_periods must be >= 1"),
+                  (1 <= lo <= hi, "engagement must be [lo, hi] periods with 1 <= lo <= hi"),
+                  (self.spacing_km > 0 and self.speed_kmh > 0, "spacing_km and speed_kmh must be > 0"),
+                  (self.max_busy >= 1, "max_busy must be at least 1"), (self.rate_spread >= 0, "rate_spread must be >= 0")]
+        for ok, why in checks:
+            if not ok:
+                raise ValueError(why)
+
 
 class PolicePatrol(Domain):
     """Patrol cars in sectors; incidents dispatched to the earliest car; -1 per late response."""
