@@ -300,9 +300,9 @@ def claims(R: Results) -> tuple[list[tuple[str, str, str]], list[tuple[str, str,
         learners = ["fafc", "fafc-0", "fa-avg-flow", "ac", "mcac", "ccac", "smfu", "ga", "ra", "fac"] if w == 0 \
             else ["mcac", "ccac", "fafc-g", "vanilla-ac", "fafc", "ac"]
         worst = [R.diff((1, w, "oaa"), (1, w, p)) for p in learners]
-        worst = [x for x in worst if np.isfinite(x[1])]
-        lo = min((x[1] for x in worst), default=float("nan"))
-        hi = min((x[2] for x in worst), default=float("nan"))
+        complete = all(np.isfinite(x[1]) for x in worst)  # a learner not run yet: not decided
+        lo = min(x[1] for x in worst) if complete else float("nan")
+        hi = min(x[2] for x in worst) if complete else float("nan")
         out.append((f"OAA is the best policy at w = {w} (every learner below it, §6.4.1)", verdict(lo, hi),
                     f"smallest OAA - learner lower bound {lo:+.4g}"))
     ratio_claims = [("mcac", 0, 0.85, 89), ("ccac", 0, 0.85, 89), ("mcac", 1, 0.75, 81), ("ccac", 1, 0.75, 81)]
@@ -451,12 +451,14 @@ def main() -> None:
     ap.add_argument("--cells", default=str(ROOT / "results/thesis81_cells"))
     ap.add_argument("--out", default=str(ROOT / "results/thesis81.md"))
     ap.add_argument("--only", type=int, choices=(1, 2, 3), default=None, help="run only this wave and stop")
+    ap.add_argument("--report-only", action="store_true",
+                    help="run nothing: write the table from the cells there are (the others: 'not run')")
     add_parallel_args(ap)
     args = ap.parse_args()
     cells = Path(args.cells)
     cells.mkdir(parents=True, exist_ok=True)
     for k, wave in enumerate(plan(args), 1):
-        if args.only not in (None, k):
+        if args.report_only or args.only not in (None, k):
             continue
         todo = [(cells, c, args) for c in wave if not (cells / f"{c.key}.json").exists()]
         for _ in map_jobs(run_cell, todo, workers=args.workers, address=args.address, label=f"wave {k}"):
@@ -469,9 +471,11 @@ def main() -> None:
     unshown = sum(v == "not shown" for _, v, _ in claim_rows)
     stay_passes = sum(v == "HOLDS" for _, v, _ in sanity)
     ratio = max(R.mean(1, 0, "mcac"), R.mean(1, 0, "ccac")) / R.mean(1, 0, "oaa")
+    not_run = sum(v == "not run" for _, v, _ in claim_rows)
     last = (f"thesis_claims_held={held}/{len(claim_rows)} claims_not_shown={unshown} stay_passes={stay_passes} "
-            f"mcac_vs_oaa={ratio:.3f}")
+            f"mcac_vs_oaa={ratio:.3f}" + (f" claims_not_run={not_run}" if not_run else ""))
     out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
     figures(R, out.parent)
     text = render(R, claim_rows, sanity, last, args)
     write_text(out, text)
