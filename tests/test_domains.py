@@ -52,6 +52,7 @@ def test_scenario_files_build_the_domains_their_parameters_say():
     ('domain = "grid_patrol"\n[grid_patrol]\nsize = 1\n', "grid_patrol", "need size >= 2"),
     ('domain = "police"\n[police]\nstart = "random"\n', "police", "start must be one of 'spread', 'mip'"),
     ('domain = "police"\n[police]\nurgent_share = 1.5\n', "police", "urgent_share must be in [0, 1]"),
+    ('domain = "police"\n[police]\nperiods = 48\n', "police", "at most one incident per period"),
     ('domain = "police"\n[police]\nengagement = [18, 6]\n', "police", "1 <= lo <= hi"),
     ('domain = "police"\nlearning = 3\n', "learning", "must be a table"),
     ('domain = "grid_navigation"\n[grid_navigation]\np_move = 1.5\n', "grid_navigation", "p_move in [0, 1]"),

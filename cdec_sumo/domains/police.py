@@ -61,7 +61,8 @@ class PoliceConfig:
         lo, hi = self.engagement
         checks = [(self.nx >= 1 and self.ny >= 1 and self.nx * self.ny >= 2, "nx x ny must be at least 2 sectors"),
                   (self.cars >= 1, "cars must be at least 1"), (self.periods >= 1, "periods must be at least 1"),
-                  (self.incidents_per_shift >= 0, "incidents_per_shift must be >= 0"),
+                  (0 <= self.incidents_per_shift <= self.periods,
+                   "incidents_per_shift must be in [0, periods] (at most one incident per period)"),
                   (0 <= self.urgent_share <= 1, "urgent_share must be in [0, 1]"),
                   (self.urgent_periods >= 1 and self.other_periods >= 1, "urgent_periods and other_periods must be >= 1"),
                   (1 <= lo <= hi, "engagement must be [lo, hi] periods with 1 <= lo <= hi"),
