@@ -14,7 +14,7 @@ VARIANTS = {
     "taxi": [scenario_toml(), scenario_toml(nx=2, ny=3, max_busy=2, qos_weight=1.0, period_s=300),
              ROOT / "scenarios/porto"],
     "police": [ROOT / "scenarios/police", 'domain = "police"\nseed = 3\n[police]\nnx = 3\nny = 2\ncars = 4\n'
-                                          'periods = 24\nmax_busy = 6\nengagement = [2, 4]\n'],
+                                          'periods = 24\nincidents_per_shift = 12.0\nmax_busy = 6\nengagement = [2, 4]\n'],
     "grid_navigation": [ROOT / "scenarios/grid_navigation",
                         'domain = "grid_navigation"\n[grid_navigation]\nsize = 3\nagents = 2\nhorizon = 6\n'],
     "grid_patrol": [ROOT / "scenarios/grid_patrol", 'domain = "grid_patrol"\n[grid_patrol]\nsize = 3\nagents = 1\n'],
@@ -234,7 +234,7 @@ def test_mcac_learns_to_patrol():
 # ---------------------------------------------------------------- police patrolling (§6.4.2, A.4)
 from cdec_sumo.domains.police import PoliceConfig, PolicePatrol, static_allocation  # noqa: E402
 
-SMALL_POLICE = PoliceConfig(nx=3, ny=2, cars=4, periods=12, engagement=(2, 4), max_busy=8)
+SMALL_POLICE = PoliceConfig(nx=3, ny=2, cars=4, periods=12, incidents_per_shift=6.0, engagement=(2, 4), max_busy=8)
 
 
 def test_check_domain_passes_on_police():
@@ -280,7 +280,7 @@ def test_static_allocation_places_every_car_and_beats_an_even_spread():
 @pytest.mark.parametrize("algo", list(ALGORITHMS))
 def test_every_learner_trains_on_police(algo):
     dom = from_file('domain = "police"\n[police]\nnx = 3\nny = 2\ncars = 4\nperiods = 12\nengagement = [2, 4]\n'
-                    'max_busy = 8\n')
+                    'max_busy = 8\nincidents_per_shift = 6.0\n')
     assert dom.fingerprint() == PolicePatrol(SMALL_POLICE).fingerprint()
     if algo in ("fa-avg-flow", "smfu"):  # an incident's sector has no mean (thesis §6.4.2)
         with pytest.raises(ValueError, match="unable to model this domain"):
