@@ -124,14 +124,14 @@ def hp_for(cell: Cell, cells: Path):
     return dataclasses.replace(hp, **choice), choice
 
 
-def tuning_cells(policy: str, minutes: float) -> list[Cell]:
+def tuning_cells(policy: str) -> list[Cell]:
     w = 1.0 if policy in GLOBAL else 0.0
     return [Cell(DEV, 1.0, w, policy, 0, f"c{k}") for k in range(len(SEARCH[policy]))]
 
 
 def best_choice(policy: str, cells: Path) -> dict:
     """The tuning candidate with the higher mean objective on thesis81-dev."""
-    scores = [np.mean(load(cells, c)["objective"]) for c in tuning_cells(policy, 0)]
+    scores = [np.mean(load(cells, c)["objective"]) for c in tuning_cells(policy)]
     return SEARCH[policy][int(np.argmax(scores))]
 
 
@@ -180,7 +180,7 @@ def run_cell(cells: Path, cell: Cell, args) -> dict:
 def plan(args) -> list[list[Cell]]:
     """The cells in waves: each wave needs only the cells of earlier waves."""
     seeds = list(range(args.seeds))
-    tuning = [c for p in SEEDED + ONCE for c in tuning_cells(p, args.minutes)]
+    tuning = [c for p in SEEDED + ONCE for c in tuning_cells(p)]
     rules = [Cell(TEST, mv, 0.0, p) for mv in MAXVARS for p in FIXED if p != "oaa" or mv in (1, 10)]
     rules += [Cell(TEST, 1.0, w, p) for w in WEIGHTS[1:] for p in FIXED]
     # The cells the claims decide on first, the middle of the MaxVar sweep (a figure) last.

@@ -149,9 +149,6 @@ class DomainScenario:
                 self, params={**self.params, self.fleet_param: int(kw["fleet_size"])}))
         return self
 
-    def fingerprint(self) -> dict[str, Any]:
-        return {"domain": self.domain, **{k: list(v) if isinstance(v, tuple) else v for k, v in self.params.items()}}
-
     def check_memory(self, batch: int, flag: str = "--batch", transitions: bool = True) -> None:
         # n_sas [B, H, S, A, S] int32 (where kept), n_s and n_sa besides: a taxi city's bound
         need = 4 * batch * self.horizon * self.n_states * self.n_actions * ((self.n_states if transitions else 0) + 2)
