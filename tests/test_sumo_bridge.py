@@ -175,6 +175,45 @@ def test_observer_sees_every_period_and_the_fleet(greedy, setup):
     assert state.shape == (M,) and set(np.unique(state)) <= set(range(len(STATE_NAMES)))
 
 
+class WhereTaxisAre(Observer):
+    """At each period end (= the next period start), straight from SUMO: free taxis per zone of
+    their road, busy taxis per zone of their last passenger's destination."""
+
+    def __init__(self, setup):
+        self.zmap, self.setup = setup.zmap, setup
+        self.dest = dict(zip(setup.passengers["person"], setup.passengers["destination"]))
+        self.free, self.busy, self.busy_road = {}, {}, {}
+
+    def on_period(self, period, n_s, n_sa, zone_series, kpis):
+        import libsumo
+
+        veh, Z = libsumo.vehicle, self.zmap.n_zones
+        free, busy, road = np.zeros(Z, int), np.zeros(Z, int), np.zeros(Z, int)
+        empty = set(veh.getTaxiFleet(0))
+        for v in veh.getTaxiFleet(-1):
+            edge = veh.getRoadID(v)
+            z = self.zmap.zone_of(veh.getRoute(v)[veh.getRouteIndex(v)] if edge.startswith(":") else edge)
+            if v in empty:
+                free[z] += 1
+            else:
+                road[z] += 1
+                busy[self.dest[veh.getParameter(v, "device.taxi.currentCustomers").split()[-1]]] += 1
+        self.free[period + 1], self.busy[period + 1], self.busy_road[period + 1] = free, busy, road
+
+
+def test_a_busy_taxi_counts_where_its_passenger_gets_off(setup, tmp_path):
+    """The model's state of a taxi with a passenger is the trip's destination (eq. A.2), so the
+    bridge counts a busy taxi there, not on the road it is on at the period start."""
+    seen = WhereTaxisAre(setup)
+    res = run_in_sumo(setup, "greedy", tmp_path, observer=seen, isolate=False, write=False).result
+    Z = setup.domain.n_zones
+    moved = 0
+    for t in seen.free:
+        np.testing.assert_array_equal(res.counts.n_s[0, t, :Z], seen.free[t] + seen.busy[t])
+        moved += int(np.abs(seen.busy[t] - seen.busy_road[t]).sum())
+    assert sum(b.sum() for b in seen.busy.values()) > 0 and moved > 0  # busy taxis, some not yet in their zone
+
+
 def test_repositioned_idle_taxis_arrive_in_their_target_zone_without_teleporting(setup, tmp_path):
     scen = setup.scenario.with_overrides(demand_mean=np.zeros_like(setup.scenario.demand_mean))
     empty = prepare(scen, seed=0)

@@ -6,7 +6,8 @@ shared policy, ``o`` the observation the count model's own
 :meth:`~cdec_sumo.domains.taxi.TaxiDomain.observation` computes.
 
 Each period start (SPEC §4): read every taxi's zone and whether it is free -> its state
-``i`` (a busy taxi counts in its current zone; with busy states ``C > 0`` as ``(zone, 1)``)
+``i`` (a busy taxi counts in the zone of its passenger's destination, where it is free again,
+as in the model (eq. A.2); with busy states ``C > 0`` as ``(that zone, 1)``)
 -> ``n_s``; at the same moment each taxi's new state closes the previous period's ``n_sas``.
 Every free taxi then samples its own action ``j ~ pi(. | i, o)`` (decentralised execution;
 a centralised planner's ``n_sa`` is dealt out to the free taxis of each state instead), busy
@@ -245,7 +246,7 @@ class Bridge:
         fleet.target[arrived] = -1
         empty = fleet.empty_mask()
         busy = np.where(empty, 0, min(1, domain.max_busy))
-        state = domain.state_index(zone, busy)
+        state = domain.state_index(self._drop_off_zones(zone, empty), busy)
         self.table.n_s[0, t] = np.bincount(state, minlength=self.S)
         self.present[t] = len(self.api.vehicle.getTaxiFleet(-1))
         total, occ = fleet.odometers()
@@ -255,6 +256,17 @@ class Bridge:
         self._odo = (total, occ)
         self._state = state
         self._empty = empty
+
+    def _drop_off_zones(self, zone: np.ndarray, empty: np.ndarray) -> np.ndarray:
+        """The zone each taxi counts in: a free taxi's own, a busy one's last passenger's
+        destination, where it is free again (the model's state: eq. A.2 ends a trip's period in
+        the destination). A busy taxi whose passenger the bridge does not know keeps its own."""
+        zone = zone.copy()
+        for k in np.flatnonzero(~empty):
+            known = [self.pax_index[p] for p in self.fleet.customers(int(k)) if p in self.pax_index]
+            if known:
+                zone[k] = self.pax_d[known[-1]]
+        return zone
 
     def _decide(self, t: int) -> None:
         """``n_sa[t]``: every free taxi draws its action; movers are sent on their way."""

@@ -95,6 +95,10 @@ class Fleet:
                 mask[k] = True
         return mask
 
+    def customers(self, k: int) -> list[str]:
+        """The persons taxi k is to pick up or has on board, in SUMO's order (its last drop-off last)."""
+        return self.api.vehicle.getParameter(self.ids[k], "device.taxi.currentCustomers").split()
+
     def states(self) -> np.ndarray:
         """[N] state codes FREE / TO_PICKUP / OCCUPIED / REPOSITIONING."""
         fleet, index = self.api.vehicle.getTaxiFleet, self.index
