@@ -18,8 +18,9 @@ on the service fitted to SUMO's own dispatch runs of the fit seeds).
     python benchmarks/fidelity.py [--scenarios grid4-event grid9 lux] [--fit-seeds 0 1]
                                   [--test-seeds 2 3] [--workers 2] [--cache benchmarks/_cache/fidelity]
 
-Every SUMO run is cached (one JSON per run; calibration runs as ``cdec-sumo calibrate`` keeps
-them), so an interrupted benchmark resumes. Last line:
+Every SUMO run is cached (``sumo-runs/``: one JSON per run with its counts and KPIs; calibration
+runs as ``cdec-sumo calibrate`` keeps them), so an interrupted benchmark resumes; the count
+models' side is recomputed from them every time (a change of the model needs no SUMO run). Last line:
 ``served_err_max_before=<a> served_err_max_after=<b> ns_tv_after=<c> rank_tau_after=<d>``
 (a, b: largest |served error| over policies, seeds and scenarios; c: largest mean n_s total
 variation after calibration; d: smallest Kendall's tau after calibration). Printed beside
@@ -36,9 +37,12 @@ import io
 import math
 import sys
 import tempfile
+from dataclasses import dataclass
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
+import pandas as pd
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -46,6 +50,7 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 
 from cdec_sumo.calibration import neighbour_shares, save_calibration  # noqa: E402
 from cdec_sumo.parallel import add_parallel_args, job_name, run_jobs  # noqa: E402
+from tqdm import tqdm  # noqa: E402
 from cdec_sumo.domains.taxi import TaxiDomain  # noqa: E402
 from cdec_sumo.registry import make_policy  # noqa: E402
 from cdec_sumo.scenario import load_scenario  # noqa: E402
@@ -58,29 +63,57 @@ RULES = ("stay", "greedy", "plus-one", "min-cost-flow", "oaa")
 LEARNERS = ("fafc", "mcac", "ccac")
 STAND_IN = {NATIVE: "stay"}  # what the count model runs for SUMO's own dispatch
 
-def one_run(scenario: str, policy: str, seed: int, episodes: int, spec: str, calibration: str) -> dict:
-    """One SUMO run of ``policy`` (``spec``: what make_policy reads for the model's side, a name
-    or a checkpoint) and the model's two predictions of it, thesis and ``calibration``."""
+@dataclass
+class Recorded:
+    """What :func:`~cdec_sumo.sumo.validate.compare` reads of a SUMO run, kept in the cache."""
+
+    periods_done: int
+    n_s: np.ndarray  # [periods_done + 1, S]
+    kpis: pd.DataFrame  # requests, served, revenue per finished period
+
+    @property
+    def counts(self):
+        return SimpleNamespace(n_s=self.n_s[None])
+
+    @classmethod
+    def of(cls, row: dict) -> "Recorded":
+        return cls(row["periods_done"], np.asarray(row["n_s"], float), pd.DataFrame(row["kpis"]))
+
+
+def sumo_run(scenario: str, policy: str, seed: int, spec: str) -> dict:
+    """One SUMO run of ``policy`` (``spec``: a name or checkpoint make_policy reads): its totals,
+    per-period KPIs and counts ``n_s``. Only SUMO's side is cached; the models' side is computed
+    from it each time (:func:`model_errors`), so a change of the model needs no SUMO run."""
     scen = load_scenario(ROOT / "scenarios" / scenario)
     setup = prepare(scen, seed)
     native = policy == NATIVE
-    calibrated = dataclasses.replace(scen, calibration=Path(calibration))
-    models = {"before": setup.domain, "after": TaxiDomain(calibrated, native=native)}
-    model_policy = make_policy(spec, scen, setup.domain)
     with tempfile.TemporaryDirectory() as tmp:
-        outcome = run_in_sumo(setup, policy, Path(tmp), native=native, policy=None if native else model_policy,
-                              write=False)
-    tot = outcome.totals()
-    row = dict(scenario=scenario, policy=policy, seed=seed, status=outcome.result.status,
-               served=tot["served"], revenue=tot["revenue"], requests=tot["requests"])
+        outcome = run_in_sumo(setup, policy, Path(tmp), native=native,
+                              policy=None if native else make_policy(spec, scen, setup.domain), write=False)
+    res, tot = outcome.result, outcome.totals()
+    h = res.periods_done
+    return dict(scenario=scenario, policy=policy, seed=seed, status=res.status, served=tot["served"],
+                revenue=tot["revenue"], requests=tot["requests"], periods_done=h,
+                n_s=res.counts.n_s[0, : h + 1].tolist(),
+                kpis={c: res.kpis[c].to_numpy(float).tolist() for c in ("requests", "served", "revenue")})
+
+
+def model_errors(row: dict, spec: str, calibration: Path, episodes: int) -> dict:
+    """The thesis model's (``before``) and the calibrated one's (``after``) errors against the
+    SUMO run ``row``: same policy, demand realisation and ``n_s(0)``."""
+    scen = load_scenario(ROOT / "scenarios" / row["scenario"])
+    setup = prepare(scen, row["seed"])
+    native = row["policy"] == NATIVE
+    models = {"before": setup.domain,
+              "after": TaxiDomain(dataclasses.replace(scen, calibration=calibration), native=native)}
+    policy = make_policy(spec, scen, setup.domain)
+    out = dict(row)
     for side, model in models.items():
         s = dataclasses.replace(setup, domain=model)
-        ro = model_rollout(s, model_policy, episodes)
-        err = total_errors(compare(s, outcome, ro))
-        row[f"served_err_{side}"] = err["served_err"]
-        row[f"revenue_err_{side}"] = err["revenue_err"]
-        row[f"ns_tv_{side}"] = err["ns_tv"]
-    return row
+        err = total_errors(compare(s, Recorded.of(row), model_rollout(s, policy, episodes)))
+        for k in ("served_err", "revenue_err", "ns_tv"):
+            out[f"{k}_{side}"] = err[k]
+    return out
 
 
 def calibrate(name: str, scen, args, cache: Path) -> Path:
@@ -138,7 +171,8 @@ def main(argv=None) -> int:
     ap.add_argument("--native-max-taxis", type=int, default=500)
     add_parallel_args(ap, default=2)
     ap.add_argument("--cache", default=str(ROOT / "benchmarks" / "_cache" / "fidelity"),
-                    help="SUMO runs, calibrations and checkpoints; delete it after changing the code")
+                    help="SUMO runs, calibrations and checkpoints; delete its sumo-runs and calibration-runs after "
+                         "changing the SUMO side (the bridge, a network)")
     args = ap.parse_args(argv)
     if set(args.fit_seeds) & set(args.test_seeds):
         ap.error("--test-seeds must differ from --fit-seeds")
@@ -160,14 +194,15 @@ def main(argv=None) -> int:
             for policy in args.policies:
                 if policy == NATIVE and scen.fleet_size > args.native_max_taxis:
                     continue
-                todo.append((name, policy, seed, args.episodes, specs[policy], str(calibrations[name])))
+                todo.append((name, policy, seed, specs[policy]))
 
     def describe(r: dict) -> str:
-        return (f"served {r['served']:.0f}, model error {r['served_err_before']:+.1%} -> "
-                f"{r['served_err_after']:+.1%}, n_s TV {r['ns_tv_before']:.1%} -> {r['ns_tv_after']:.1%}")
+        return f"served {r['served']:.0f} of {r['requests']:.0f} ({r['status']})"
 
-    rows = run_jobs(one_run, todo, cache / "runs", workers=args.workers, address=args.address, describe=describe,
-                    name=lambda job: job_name(job[:4]))
+    runs = run_jobs(sumo_run, todo, cache / "sumo-runs", workers=args.workers, address=args.address,
+                    describe=describe, name=lambda job: job_name(job[:3]))
+    rows = [model_errors(r, job[3], calibrations[job[0]], args.episodes)
+            for r, job in zip(tqdm(runs, desc="count models", leave=False), todo)]
 
     print()
     print(f"{'scenario':<12}{'policy':<15}{'served':>8}{'|served err|':>22}{'|revenue err|':>22}{'n_s TV':>18}")

@@ -126,7 +126,7 @@ def run_one(scenario_path: str, seed: int, name: str, spec: str, episodes: int, 
                teleports=res.teleports, wall_s=outcome.wall_s, sumo_s=res.wall_sumo_s + res.wall_routing_s,
                rtf=outcome.real_time_factor, served_err=math.nan, revenue_err=math.nan)
     if not native:
-        err = total_errors(compare(setup, outcome, model_rollout(setup, policy, episodes)))
+        err = total_errors(compare(setup, outcome.result, model_rollout(setup, policy, episodes)))
         row["served_err"], row["revenue_err"] = err["served_err"], err["revenue_err"]
     return row
 

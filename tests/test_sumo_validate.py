@@ -59,7 +59,7 @@ def test_comparison_uses_the_same_demand_and_initial_counts(tmp_path):
     ro = model_rollout(setup, pol, episodes=3)
     assert (ro.demand == setup.demand[None]).all() and (ro.counts.n_s[:, 0] == setup.n_s0[None]).all()
     outcome = run_in_sumo(setup, "stay", tmp_path, write=False)
-    cmp = compare(setup, outcome, ro)
+    cmp = compare(setup, outcome.result, ro)
     np.testing.assert_allclose(cmp["served_sumo"], outcome.result.kpis["served"])
     err = total_errors(cmp)
     assert np.isfinite(err["served_err"]) and np.isfinite(err["revenue_err"])

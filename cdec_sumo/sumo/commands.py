@@ -75,7 +75,7 @@ def run_validate(args) -> int:
     res = outcome.result
     print(f"{scen.name}: {name} in SUMO ({'traci' if args.traci else 'libsumo'}), {scen.fleet_size} taxis, "
           f"{res.periods_done}/{scen.horizon} periods of {scen.period_s:g} s, seed {seed}")
-    cmp = compare(setup, outcome, rollout)
+    cmp = compare(setup, outcome.result, rollout)
     write_table(cmp, out / "compare.parquet")
     print(f"SUMO vs count model ({args.episodes} episodes, same demand and n_s(0); err = (model - SUMO) / SUMO):")
     print(format_comparison(cmp))

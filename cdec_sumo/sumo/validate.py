@@ -206,15 +206,17 @@ def _rel(a, b):
         return np.where(np.abs(b) > 1e-12, (a - b) / np.abs(b), np.where(np.abs(a) > 1e-12, np.inf, 0.0))
 
 
-def compare(setup: Setup, outcome: SumoOutcome, rollout: Rollout) -> pd.DataFrame:
-    """Per finished period: served, revenue and ``n_s`` per zone, SUMO against the model mean.
+def compare(setup: Setup, result, rollout: Rollout) -> pd.DataFrame:
+    """Per finished period: served, revenue and ``n_s`` per zone, SUMO (``result``: a
+    :class:`BridgeResult`, or what it holds of one: ``periods_done``, ``counts.n_s``, ``kpis``)
+    against the model mean.
 
     ``*_err`` is the model's relative error, ``(model - SUMO) / SUMO``.
     ``ns_tv`` is the share of the fleet the two put in different zones at the period start
     (total variation of the zone counts, ``sum_z |n_sumo - n_model| / 2M``).
     """
     dom = setup.domain
-    res = outcome.result
+    res = result
     h = res.periods_done
     M = dom.fleet_size
     served_m = np.zeros(h)
