@@ -93,7 +93,7 @@ class Service:
 
     own: np.ndarray
     cross: np.ndarray  # served by taxis of other zones: neighbours' (and the city's, with gamma)
-    used: np.ndarray  # [B, Z(n), Z(z)]: trips of zone z served by taxis of zone n
+    used: np.ndarray | None  # [B, Z(n), Z(z)]: trips of zone z served by taxis of zone n (None: not asked)
     served_by: np.ndarray  # trips served by the taxis of each zone: own + sum_z used
 
     @property
@@ -103,31 +103,34 @@ class Service:
 
 
 def service(nhat: np.ndarray, dz: np.ndarray, kappa: np.ndarray, beta: np.ndarray, W: np.ndarray,
-            gamma: np.ndarray | None = None) -> Service:
+            gamma: np.ndarray | None = None, pairs: bool = True) -> Service:
     """The calibrated service of one period from ``nhat`` and zone demand ``dz`` (both [B, Z]);
-    ``gamma`` [Z] adds the city-wide stage (SUMO's own dispatch)."""
+    ``gamma`` [Z] adds the city-wide stage (SUMO's own dispatch). ``pairs=False`` leaves out
+    ``used`` (the [B, Z, Z] zone pairs), which the fit does not need."""
     nhat = np.asarray(nhat, float)
     dz = np.asarray(dz, float)
     cap = kappa * nhat
     own = np.minimum(dz, cap)
     unmet = dz - own
     spare = cap - own
-    give = spare[..., :, None] * W  # [B, n, z]: spare of n offered to z
-    offer = give.sum(-2)  # [B, z]
+    offer = spare @ W  # [B, z]: spare of the neighbours offered to z
     cross = beta * np.minimum(unmet, offer)
     with np.errstate(divide="ignore", invalid="ignore"):
         frac = np.where(offer > 0, cross / offer, 0.0)  # share of each offer taken
-    used = give * frac[..., None, :]
+    taken = spare * (frac @ W.T)  # [B, n]: trips the taxis of n serve in neighbour zones
+    used = spare[..., :, None] * W * frac[..., None, :] if pairs else None
     if gamma is not None:
-        spare2 = np.maximum(spare - used.sum(-1), 0.0)  # [B, n]
+        spare2 = np.maximum(spare - taken, 0.0)  # [B, n]
         want = gamma * (unmet - cross)  # [B, z]
         pool, total = spare2.sum(-1, keepdims=True), want.sum(-1, keepdims=True)
         with np.errstate(divide="ignore", invalid="ignore"):
             far = want * np.where(total > 0, np.minimum(1.0, pool / total), 0.0)
             share = np.where(pool > 0, spare2 / pool, 0.0)
-        used = used + share[..., :, None] * far[..., None, :]
+        taken = taken + share * far.sum(-1, keepdims=True)
+        if pairs:
+            used = used + share[..., :, None] * far[..., None, :]
         cross = cross + far
-    return Service(own=own, cross=cross, used=used, served_by=own + used.sum(-1))
+    return Service(own=own, cross=cross, used=used, served_by=own + taken)
 
 
 # ---------------------------------------------------------------------- file
@@ -249,7 +252,7 @@ def _served_loss(obs: Observations, kappa: np.ndarray, beta: np.ndarray, W: np.n
                  gamma: np.ndarray | None = None) -> np.ndarray:
     """Squared error of the served passengers per record and zone, for candidate parameters
     ``kappa`` [K, R, Z] (or broadcastable), ``beta`` and ``gamma`` [K, 1, Z]: [K]."""
-    sv = service(obs.nhat[None], obs.d[None], kappa, beta, W, gamma)
+    sv = service(obs.nhat[None], obs.d[None], kappa, beta, W, gamma, pairs=False)
     return ((sv.served - (obs.own + obs.cross)[None]) ** 2).sum((1, 2))
 
 

@@ -135,6 +135,24 @@ def test_citywide_stage_conserves_trips_and_matches_what_the_city_can_serve():
     np.testing.assert_allclose(service(nhat, dz, kappa, b, W, np.zeros(Z)).used, service(nhat, dz, kappa, b, W).used)
 
 
+@pytest.mark.parametrize("citywide", [False, True])
+def test_service_without_zone_pairs_serves_the_same(citywide):
+    """The fit's fast path (no [B, Z, Z] pairs) serves what the full service serves, and the
+    pairs account for every trip a zone's taxis serve outside their zone."""
+    rng = np.random.default_rng(2)
+    scen = load_scenario("scenarios/tiny")
+    Z = scen.n_zones
+    W = neighbour_shares(scen.neighbors, Z)
+    nhat, dz = rng.poisson(4, (30, Z)).astype(float), rng.poisson(6, (30, Z)).astype(float)
+    args = (nhat, dz, rng.uniform(0.3, 2, Z), rng.uniform(0, 1, Z), W, rng.uniform(0, 1, Z) if citywide else None)
+    full, fast = service(*args), service(*args, pairs=False)
+    assert fast.used is None
+    np.testing.assert_allclose(fast.served, full.served)
+    np.testing.assert_allclose(fast.served_by, full.served_by)
+    np.testing.assert_allclose(full.used.sum(-1), full.served_by - full.own)
+    np.testing.assert_allclose(full.used.sum(-2), full.cross)
+
+
 def test_native_calibration_with_gamma_round_trips_and_stays_exact(tmp_path):
     """A [native] part with gamma: read back as written, a bad gamma is one line, and the
     native stand-in's sampler is still the agent-based oracle in distribution."""
