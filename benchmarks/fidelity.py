@@ -24,8 +24,10 @@ models' side is recomputed from them every time (a change of the model needs no 
 ``served_err_max_before=<a> served_err_max_after=<b> ns_tv_after=<c> rank_tau_after=<d>``
 (a, b: largest |served error| over policies, seeds and scenarios; c: largest mean n_s total
 variation after calibration; d: smallest Kendall's tau after calibration). Printed beside
-n_s TV: the same for one episode of the calibrated model against its own mean, the part of TV
-that sampling noise alone makes (a SUMO run is one draw).
+n_s TV: the same for one episode of the calibrated model against its own mean (the model's own
+sampling noise), and SUMO against SUMO: stay run again on the same demand and initial counts
+with passengers and taxis placed in their zones by another seed (``PLACE_OFFSET``), i.e. the
+part of TV that no count model can predict, since it sees zones only.
 """
 
 from __future__ import annotations
@@ -61,7 +63,8 @@ from sumo_validate import cached_learner  # noqa: E402
 SCENARIOS = ("grid4-event", "grid9", "lux")
 RULES = ("stay", "greedy", "plus-one", "min-cost-flow", "oaa")
 LEARNERS = ("fafc", "mcac", "ccac")
-STAND_IN = {NATIVE: "stay"}  # what the count model runs for SUMO's own dispatch
+STAND_IN = {NATIVE: "stay"}
+FLOOR_POLICY, PLACE_OFFSET = "stay", 1000  # SUMO against itself: stay, placed with seed + 1000  # what the count model runs for SUMO's own dispatch
 
 @dataclass
 class Recorded:
@@ -80,12 +83,13 @@ class Recorded:
         return cls(row["periods_done"], np.asarray(row["n_s"], float), pd.DataFrame(row["kpis"]))
 
 
-def sumo_run(scenario: str, policy: str, seed: int, spec: str) -> dict:
+def sumo_run(scenario: str, policy: str, seed: int, spec: str, place_seed: int | None = None) -> dict:
     """One SUMO run of ``policy`` (``spec``: a name or checkpoint make_policy reads): its totals,
     per-period KPIs and counts ``n_s``. Only SUMO's side is cached; the models' side is computed
-    from it each time (:func:`model_errors`), so a change of the model needs no SUMO run."""
+    from it each time (:func:`model_errors`), so a change of the model needs no SUMO run.
+    ``place_seed``: passengers and taxis placed in their zones with that seed (same demand)."""
     scen = load_scenario(ROOT / "scenarios" / scenario)
-    setup = prepare(scen, seed)
+    setup = prepare(scen, seed, place_seed)
     native = policy == NATIVE
     with tempfile.TemporaryDirectory() as tmp:
         outcome = run_in_sumo(setup, policy, Path(tmp), native=native,
@@ -152,6 +156,16 @@ def tv_floor(name: str, calibration: Path, seeds: list[int], episodes: int) -> f
     return float(np.mean(vals))
 
 
+def sumo_tv(a: dict, b: dict) -> float:
+    """Mean per-period n_s total variation between two SUMO runs of one scenario."""
+    from cdec_sumo.sumo.validate import _zone_counts
+
+    dom = TaxiDomain(load_scenario(ROOT / "scenarios" / a["scenario"]))
+    h = min(a["periods_done"], b["periods_done"])
+    za, zb = (_zone_counts(dom, np.asarray(r["n_s"], float)[:h]) for r in (a, b))
+    return float((np.abs(za - zb).sum(-1) / (2 * dom.fleet_size)).mean())
+
+
 def kendall_tau(a: list[float], b: list[float]) -> float:
     from scipy.stats import kendalltau
 
@@ -195,12 +209,19 @@ def main(argv=None) -> int:
                 if policy == NATIVE and scen.fleet_size > args.native_max_taxis:
                     continue
                 todo.append((name, policy, seed, specs[policy]))
+            if FLOOR_POLICY in args.policies:  # SUMO against itself: the same run, placed otherwise
+                todo.append((name, FLOOR_POLICY, seed, FLOOR_POLICY, seed + PLACE_OFFSET))
 
     def describe(r: dict) -> str:
         return f"served {r['served']:.0f} of {r['requests']:.0f} ({r['status']})"
 
+    def run_name(job: tuple) -> str:
+        return job_name(job[:3]) + (f"-placed{job[4]}" if len(job) > 4 else "")
+
     runs = run_jobs(sumo_run, todo, cache / "sumo-runs", workers=args.workers, address=args.address,
-                    describe=describe, name=lambda job: job_name(job[:3]))
+                    describe=describe, name=run_name)
+    placed = {(job[0], job[2]): r for r, job in zip(runs, todo) if len(job) > 4}
+    runs, todo = zip(*[(r, job) for r, job in zip(runs, todo) if len(job) == 4])
     rows = [model_errors(r, job[3], calibrations[job[0]], args.episodes)
             for r, job in zip(tqdm(runs, desc="count models", leave=False), todo)]
 
@@ -228,6 +249,11 @@ def main(argv=None) -> int:
         floor = tv_floor(name, calibrations[name], args.test_seeds, args.episodes)
         print(f"{name:<12}n_s TV of one model episode against the model's mean (sampling noise alone, stay): "
               f"{floor:.1%}")
+        same = [sumo_tv(r, placed[(name, r["seed"])]) for r in rows
+                if r["scenario"] == name and r["policy"] == FLOOR_POLICY and (name, r["seed"]) in placed]
+        if same:
+            print(f"{name:<12}n_s TV of SUMO against SUMO (same demand and n_s(0), passengers and taxis placed "
+                  f"in their zones with another seed; {FLOOR_POLICY}): {np.mean(same):.1%}")
         tb, ta = kendall_tau(model_rank["before"], sumo_rank), kendall_tau(model_rank["after"], sumo_rank)
         taus.append(ta)
         print(f"{name:<12}Kendall's tau of the model's ranking against SUMO's: before {tb:+.2f}, after {ta:+.2f}")

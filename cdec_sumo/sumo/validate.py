@@ -63,12 +63,18 @@ class Setup:
     taxis: pd.DataFrame
 
 
-def prepare(scenario, seed: int) -> Setup:
-    """Demand, initial counts, passengers and taxis of ``seed`` (checks the network first)."""
+def prepare(scenario, seed: int, place_seed: int | None = None) -> Setup:
+    """Demand, initial counts, passengers and taxis of ``seed`` (checks the network first).
+
+    ``place_seed``: the same demand and initial counts, but passengers (edges, request times)
+    and taxis (edges) placed with that seed: what the count model cannot see, so two such runs
+    differ by SUMO's own noise below the zone level."""
     settings = SumoSettings.from_scenario(scenario)
     zmap = load_zone_map(scenario)
     domain = TaxiDomain(scenario)
     demand_rng, place_rng = (np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(2))
+    if place_seed is not None:
+        place_rng = np.random.default_rng(np.random.SeedSequence(place_seed).spawn(2)[1])
     demand = domain.sample_global(demand_rng, 1)[0]
     n_s0 = demand_rng.multinomial(domain.fleet_size, domain.initial_distribution())
     passengers = make_passengers(zmap, demand, scenario.period_s, place_rng)
