@@ -257,6 +257,14 @@ def main(argv=None) -> int:
         tb, ta = kendall_tau(model_rank["before"], sumo_rank), kendall_tau(model_rank["after"], sumo_rank)
         taus.append(ta)
         print(f"{name:<12}Kendall's tau of the model's ranking against SUMO's: before {tb:+.2f}, after {ta:+.2f}")
+        by_seed = [[next((r["served"] for r in rows if r["scenario"] == name and r["policy"] == p and r["seed"] == s),
+                         math.nan) for p in args.policies] for s in args.test_seeds]
+        by_seed = [np.asarray(v) for v in by_seed]
+        ok = np.all([np.isfinite(v) for v in by_seed], axis=0)
+        if len(by_seed) >= 2 and ok.sum() > 1:
+            split = [kendall_tau(a[ok], b[ok]) for i, a in enumerate(by_seed) for b in by_seed[i + 1:]]
+            print(f"{name:<12}Kendall's tau of SUMO's ranking on one test seed against another (how far SUMO's own "
+                  f"noise lets a ranking agree): {np.mean(split):+.2f}")
     print(f"served_err_max_before={worst['before']:.3f} served_err_max_after={worst['after']:.3f} "
           f"ns_tv_after={max(tv_after) if tv_after else math.nan:.3f} "
           f"rank_tau_after={min(taus) if taus else math.nan:.2f}")
