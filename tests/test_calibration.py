@@ -234,6 +234,12 @@ def test_calibrate_command_on_a_small_grid(tmp_path, capsys):
     assert rows["requests"].sum() > 0 and rows["own"].sum() > 0
     obs = observations(rows, list(scen.zone_ids))
     assert obs.nhat.sum(1).max() == scen.fleet_size  # every taxi is somewhere each period
+    # the rides of the fit runs: one per passenger served, as SUMO's tripinfo times them
+    times = pd.read_parquet(out / "ride_times.parquet")
+    fit_rows = rows[rows["split"] == "fit"]
+    assert times["rides"].sum() == (fit_rows["own"] + fit_rows["cross"]).sum() > 0
+    assert (times["ride_s_median"] > 0).all() and (times["wait_s_mean"] >= 0).all()
+    assert "median ride" in printed
     # A scenario naming the file: the calibrated model runs (simulate, in-process).
     toml = Path("scenarios/grid3/scenario.toml").read_text().replace("../../networks", str(Path("networks").resolve()))
     (tmp_path / "s.toml").write_text(toml + f'\n[calibration]\nfile = "{out / "calibration.toml"}"\n')

@@ -13,7 +13,10 @@ Writes to ``DIR``:
 - ``fit_report.txt`` (also printed): per test run the served passengers of SUMO against the
   thesis model and the calibrated one, each given SUMO's own ``nhat`` and demand.
 - ``fit.png``: predicted against observed served per zone and period, test runs.
-- ``runs/<policy>-<seed>.parquet``: each run's rows, so that an interrupted calibration resumes.
+- ``ride_times.parquet``: per zone pair, SUMO's rides (fit seeds): count, mean and median ride
+  (pickup to drop-off) and mean wait (request to pickup) in seconds.
+- ``runs/<policy>-<seed>.parquet``: each run's rows (and ``.rides.parquet``: its served
+  passengers' waits and rides), so that an interrupted calibration resumes.
 
 Each SUMO run takes what one ``validate`` run takes (Luxembourg: ~2 minutes); ``--workers N``
 runs N at once on a local Ray (``--address``: a Ray cluster), each SUMO in its own process.
@@ -107,6 +110,24 @@ def run_rows(domain, result, policy: str, seed: int) -> pd.DataFrame:
     return df
 
 
+def ride_rows(domain, result, policy: str, seed: int) -> pd.DataFrame:
+    """Per served passenger of the finished periods: zones, wait (request to pickup) and ride
+    (pickup to drop-off) in seconds, of one SUMO run."""
+    trips = result.trips
+    trips = trips[(trips["period"] < result.periods_done) & (trips["status"] == "served")]
+    return pd.DataFrame({"policy": policy, "seed": seed, "period": trips["period"].to_numpy(int),
+                         "origin": trips["origin"].to_numpy(object), "destination": trips["destination"].to_numpy(object),
+                         "wait_s": (trips["pickup_s"] - trips["request_s"]).to_numpy(float),
+                         "ride_s": (trips["dropoff_s"] - trips["pickup_s"]).to_numpy(float)})
+
+
+def ride_times(rides: pd.DataFrame) -> pd.DataFrame:
+    """Per zone pair: rides, mean and median ride and wait in seconds."""
+    g = rides.groupby(["origin", "destination"], sort=True)
+    return pd.DataFrame({"rides": g.size(), "ride_s_mean": g["ride_s"].mean(), "ride_s_median": g["ride_s"].median(),
+                         "wait_s_mean": g["wait_s"].mean()}).reset_index()
+
+
 def observations(df: pd.DataFrame, zones: list[str]):
     """The :class:`~cdec_sumo.calibration.Observations` of rows ``df`` (runs x periods x zones)."""
     from ..calibration import Observations
@@ -121,15 +142,15 @@ def observations(df: pd.DataFrame, zones: list[str]):
 
 
 # ---------------------------------------------------------------------- running
-def one_run(name: str, seed: int, policy, setup) -> tuple[pd.DataFrame, str]:
-    """One exploration run in SUMO: its rows, and a note where SUMO stopped early."""
+def one_run(name: str, seed: int, policy, setup) -> tuple[pd.DataFrame, pd.DataFrame, str]:
+    """One exploration run in SUMO: its rows, its rides, and a note where SUMO stopped early."""
     from .validate import run_in_sumo
 
     with tempfile.TemporaryDirectory(prefix="cdec-calibrate-") as tmp:
         outcome = run_in_sumo(setup, name, Path(tmp), policy=policy, native=policy is None, write=False)
     res = outcome.result
     note = "" if res.status == "ok" else f"{res.status}: {res.message}"
-    return run_rows(setup.domain, res, name, seed), note
+    return run_rows(setup.domain, res, name, seed), ride_rows(setup.domain, res, name, seed), note
 
 
 def collect(scen, policies: list[str], seeds: list[int], runs_dir: Path, workers: int = 1,
@@ -148,14 +169,23 @@ def collect(scen, policies: list[str], seeds: list[int], runs_dir: Path, workers
                 frames.append(pd.read_parquet(path))
                 continue
             todo.append((name, seed, exploration_policy(name, scen, setups[seed].domain), setups[seed]))
-    for i, (rows, note) in map_jobs(one_run, todo, workers=min(workers, len(todo)), address=address,
-                                    label=f"calibrate {scen.name}"):
+    for i, (rows, rides, note) in map_jobs(one_run, todo, workers=min(workers, len(todo)), address=address,
+                                           label=f"calibrate {scen.name}"):
         name, seed = todo[i][:2]
         if note:
             print(f"  {name} seed {seed}: {note} (its finished periods are used)", flush=True)
-        write_table(rows, runs_dir / f"{name}-{seed}.parquet")
+        write_table(rides, runs_dir / f"{name}-{seed}.rides.parquet")
+        write_table(rows, runs_dir / f"{name}-{seed}.parquet")  # last: its presence marks the run done
         frames.append(rows)
     return pd.concat(frames, ignore_index=True) if frames else pd.DataFrame()
+
+
+def collected_rides(policies: list[str], seeds: list[int], runs_dir: Path) -> pd.DataFrame:
+    """The rides of the runs :func:`collect` kept (runs kept before rides were recorded have none)."""
+    parts = [pd.read_parquet(p) for seed in seeds for name in policies
+             if (p := runs_dir / f"{name}-{seed}.rides.parquet").exists()]
+    return pd.concat(parts, ignore_index=True) if parts else pd.DataFrame(
+        columns=["policy", "seed", "period", "origin", "destination", "wait_s", "ride_s"])
 
 
 def fit_scenario(rows: pd.DataFrame, horizon: int, W: np.ndarray, zones: list[str]):
@@ -276,6 +306,14 @@ def run_calibrate(args) -> int:
             f"kappa {cal.kappa.min():.2f}..{cal.kappa.max():.2f} trips per taxi and period, "
             f"beta {cal.beta.min():.2f}..{cal.beta.max():.2f}")
     text = [head]
+    rides = collected_rides(list(args.policies), list(args.fit_seeds), out / "runs")
+    if len(rides):
+        write_table(ride_times(rides), out / "ride_times.parquet")
+        long = float((rides["ride_s"] > scen.period_s).mean())
+        text.append(f"rides in SUMO (fit seeds, {len(rides)} passengers): median wait {rides['wait_s'].median():.0f} s, "
+                    f"median ride {rides['ride_s'].median():.0f} s, {long:.1%} of rides longer than a period of "
+                    f"{scen.period_s:.0f} s (per zone pair: ride_times.parquet; a large share wants "
+                    f"[busy] max_periods >= 1)")
     if not test.empty:
         report, _ = fit_report(cal, test, zones, W)
         text += [f"served per test run (seeds {' '.join(map(str, args.test_seeds))}; model given SUMO's nhat "
@@ -291,5 +329,6 @@ def run_calibrate(args) -> int:
     return 0
 
 
-__all__ = ["add_calibrate_args", "run_calibrate", "run_rows", "observations", "collect", "exploration_policy",
+__all__ = ["add_calibrate_args", "run_calibrate", "run_rows", "ride_rows", "ride_times", "observations", "collect",
+           "collected_rides", "exploration_policy",
            "fit_scenario", "DEFAULT_POLICIES", "NATIVE_MAX_TAXIS"]
