@@ -214,6 +214,19 @@ def test_a_busy_taxi_counts_where_its_passenger_gets_off(setup, tmp_path):
     assert sum(b.sum() for b in seen.busy.values()) > 0 and moved > 0  # busy taxis, some not yet in their zone
 
 
+def test_without_busy_states_a_busy_taxi_moves_once_it_has_dropped_off(setup, tmp_path):
+    """In the C = 0 model every taxi is free at a period start, so in SUMO every taxi draws an
+    action: the free ones move at once, a busy one after its drop-off (more moves than free
+    taxis), and a move not made by the period's end lapses."""
+    res = run_in_sumo(setup, "always-move", tmp_path, policy=AlwaysMove(), write=False).result
+    M, k = setup.domain.fleet_size, res.kpis
+    assert res.status == "ok"
+    assert (res.counts.n_sa[0, ..., 1].sum(-1) == M).all()  # everyone drew slot 1
+    assert (k["free_at_start"] < M).any()  # there were busy taxis at some period start
+    assert (k["moves"] + k["move_failures"] > k["free_at_start"]).any()  # ... and they moved later
+    assert (k["moves"] + k["move_failures"] <= M).all()  # at most one move per taxi and period
+
+
 def test_repositioned_idle_taxis_arrive_in_their_target_zone_without_teleporting(setup, tmp_path):
     scen = setup.scenario.with_overrides(demand_mean=np.zeros_like(setup.scenario.demand_mean))
     empty = prepare(scen, seed=0)

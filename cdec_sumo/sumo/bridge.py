@@ -10,8 +10,10 @@ Each period start (SPEC §4): read every taxi's zone and whether it is free -> i
 as in the model (eq. A.2); with busy states ``C > 0`` as ``(that zone, 1)``)
 -> ``n_s``; at the same moment each taxi's new state closes the previous period's ``n_sas``.
 Every free taxi then samples its own action ``j ~ pi(. | i, o)`` (decentralised execution;
-a centralised planner's ``n_sa`` is dealt out to the free taxis of each state instead), busy
-taxis keep slot 0, and movers drive to an edge of the target zone. During the period, every
+a centralised planner's ``n_sa`` is dealt out to the taxis of each state instead), and movers
+drive to an edge of the target zone. Without busy states (``C = 0``: in the model every taxi
+is free at a period start) a busy taxi draws its action too and makes its move once it has
+dropped its passenger off; with ``C > 0`` busy taxis keep slot 0, as in the model. During the period, every
 ``dispatch_interval_s``, free taxis are sent to the waiting passengers of their zone and
 passengers not in a taxi ``patience_s`` after their request give up (see
 :class:`~cdec_sumo.sumo.fleet.Fleet`). A *native* run (the SUMO peer) leaves dispatch and
@@ -150,6 +152,7 @@ class Bridge:
         self._state = np.zeros(self.N, int)  # state of each taxi at the current period start
         self._action = np.zeros(self.N, int)
         self._empty = np.ones(self.N, bool)  # free (taxi device empty) at the current period start
+        self.pending = np.full(self.N, -1, int)  # zone a busy taxi moves to once free (-1: none)
         self._odo = (np.zeros(self.N), np.zeros(self.N))
         self._next = {"dispatch": 0.0, "observe": 0.0, "check": 60.0}  # simulated times of the next ticks
         self.status, self.message = "ok", ""
@@ -196,6 +199,7 @@ class Bridge:
 
     def finish(self) -> None:
         """After the last period: let waiting and riding passengers finish (``drain_s``)."""
+        self.pending[:] = -1  # no decisions after the horizon
         self._drain()
 
     def _insert_fleet(self) -> None:
@@ -216,6 +220,7 @@ class Bridge:
             if now >= nxt["dispatch"]:
                 self._expire(now)
                 if not self.native:
+                    self._after_drop_off(now)
                     self.fleet.dispatch(now)
                 self.unstuck[min(int(now // self.period_s), self.H - 1)] += self.fleet.unstick()
                 nxt["dispatch"] = now + s.dispatch_interval_s
@@ -269,18 +274,23 @@ class Bridge:
         return zone
 
     def _decide(self, t: int) -> None:
-        """``n_sa[t]``: every free taxi draws its action; movers are sent on their way."""
+        """``n_sa[t]``: every free taxi draws its action; movers are sent on their way. Without
+        busy states (``C = 0``) every taxi of the model is free at a period start, so a busy taxi
+        draws its action too (from its state, its passenger's destination) and carries it out
+        once it has dropped the passenger off (:meth:`_after_drop_off`)."""
         domain, fleet = self.domain, self.fleet
         state, free = self._state, self._empty
         n_s = self.table.n_s[0, t]
         d_t = self.demand[t]
         action = np.zeros(self.N, int)
         self.free_start[t] = int(free.sum())
-        if not self.native and free.any():
-            idx = np.flatnonzero(free)
+        self.pending[:] = -1  # a move a busy taxi did not get to make lapses at the period's end
+        everyone = domain.max_busy == 0
+        if not self.native and (free.any() or everyone):
+            idx = np.arange(self.N) if everyone else np.flatnonzero(free)
             if getattr(self.policy, "centralised", False):
                 n_sa = np.asarray(self.policy.counts(self.rng, domain, n_s[None], d_t[None], t))[0]
-                action[idx] = _deal_out(n_sa, state[idx], self.rng)
+                action[idx] = _deal_out(n_sa, state[idx], self.rng, free[idx])
             else:
                 obs = domain.observation(n_s[None], d_t[None], t)
                 pi = np.asarray(self.policy.probs(domain, obs, n_s[None], d_t[None], t))[0]  # [S, A]
@@ -291,7 +301,10 @@ class Bridge:
             target = domain.target[state, action]
             moves0, failed0 = fleet.stats.moves, fleet.stats.move_failed
             for k in idx:
-                if target[k] != fleet.zone[k]:
+                if not free[k]:  # busy: after its drop-off, in the zone of its state
+                    if target[k] != domain.zone_of_state[state[k]]:
+                        self.pending[k] = target[k]
+                elif target[k] != fleet.zone[k]:
                     fleet.send(int(k), int(target[k]))
                 else:
                     fleet.hold(int(k))
@@ -301,6 +314,22 @@ class Bridge:
         self.table.n_sa[0, t] = np.bincount(state * self.A + action, minlength=self.S * self.A).reshape(self.S, self.A)
 
     # ------------------------------------------------------------------ during the period
+    def _after_drop_off(self, now: float) -> None:
+        """Send the taxis that were busy at the period start and are free now where their
+        action said (before dispatch can give them a passenger of the zone they stopped in)."""
+        waiting = np.flatnonzero(self.pending >= 0)
+        if not len(waiting):
+            return
+        fleet = self.fleet
+        empty = fleet.empty_mask()
+        t = min(int(now // self.period_s), self.H - 1)
+        moves0, failed0 = fleet.stats.moves, fleet.stats.move_failed
+        for k in waiting[empty[waiting]]:
+            fleet.send(int(k), int(self.pending[k]))
+            self.pending[k] = -1
+        self.moves[t] += fleet.stats.moves - moves0
+        self.move_failed[t] += fleet.stats.move_failed - failed0
+
     def _on_arrivals(self, arrived) -> None:
         """Passengers SUMO delivered in the last step: book their fares."""
         now = self.runner.time_s - self.settings.step_length_s  # the step they arrived in
@@ -490,17 +519,20 @@ def finalise(bridge: Bridge, result: BridgeResult, tripinfo: str | Path) -> Brid
     return result
 
 
-def _deal_out(n_sa: np.ndarray, state: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """Actions for free taxis in ``state`` [F] from a planner's counts ``n_sa`` [S, A].
+def _deal_out(n_sa: np.ndarray, state: np.ndarray, rng: np.random.Generator,
+              first: np.ndarray | None = None) -> np.ndarray:
+    """Actions for taxis in ``state`` [F] from a planner's counts ``n_sa`` [S, A].
 
-    The moves of each state go to its free taxis in random order; busy taxis and any taxi
-    beyond the planned moves stay (slot 0).
+    The moves of each state go to its taxis in random order, those marked ``first`` [F] (the
+    free ones) before the others; any taxi beyond the planned moves stays (slot 0).
     """
     action = np.zeros(len(state), int)
     n_sa = np.asarray(n_sa, np.int64)
     for i in np.unique(state):
         who = np.flatnonzero(state == i)
         rng.shuffle(who)
+        if first is not None:
+            who = who[np.argsort(~first[who], kind="stable")]
         slots = np.repeat(np.arange(1, n_sa.shape[1]), np.maximum(n_sa[i, 1:], 0))[: len(who)]
         action[who[: len(slots)]] = slots
     return action
