@@ -11,10 +11,12 @@ stays exact; every learner runs unchanged):
   what the count model does not see, e.g. that a taxi busy at the period start frees up later.
 - ``beta[z]``: the share of zone z's unmet demand that the spare capacity of its neighbour
   zones serves.
+- ``rho``: the service capacity of a taxi that moved into the zone this period, as a share of
+  one that stayed (a move takes time; 1: the same).
 
 One period, per zone (``nhat`` taxis arriving, ``d`` passengers, ``N(n)`` neighbours of n)::
 
-    cap = kappa * nhat;  own = min(d, cap);  unmet = d - own;  spare = cap - own
+    cap = kappa * (nhat - (1 - rho) moved);  own = min(d, cap);  unmet = d - own;  spare = cap - own
     offer[z] = sum_{n : z in N(n)} spare[n] / |N(n)|
     cross[z] = beta[z] * min(unmet[z], offer[z])
     used[n, z] = cross[z] * (spare[n] / |N(n)|) / offer[z]        (taxis of n serving z)
@@ -28,7 +30,7 @@ with ``gamma[z]``, the share of what is still unmet that the spare taxis of the 
 
 A taxi in n serves ``(own[n] + sum_z used[n, z]) / nhat[n]`` trips; it has had work with
 probability ``min(1, that)`` and then ends in the destination of one of those trips (drawn in
-proportion). With ``kappa = 1`` and ``beta = 0`` this is eq. A.1 exactly; a scenario with no
+proportion). With ``kappa = 1``, ``beta = 0`` (and ``rho = 1``) this is eq. A.1 exactly; a scenario with no
 ``[calibration]`` does not use this module at all.
 
 The file (``calibration.toml``, written by ``cdec-sumo calibrate``, named by a scenario's
@@ -63,6 +65,7 @@ class Calibration:
     meta: dict = field(default_factory=dict)
     native: "Calibration | None" = None  # the same fitted to runs of SUMO's own dispatch, if any
     gamma: np.ndarray | None = None  # [Z] city-wide matching share ([native] only); None: none
+    rho: float = 1.0  # capacity of a taxi that moved this period, as a share of one that stayed
 
     @classmethod
     def thesis(cls, zones: list[str], horizon: int) -> "Calibration":
@@ -103,13 +106,15 @@ class Service:
 
 
 def service(nhat: np.ndarray, dz: np.ndarray, kappa: np.ndarray, beta: np.ndarray, W: np.ndarray,
-            gamma: np.ndarray | None = None, pairs: bool = True) -> Service:
+            gamma: np.ndarray | None = None, pairs: bool = True, moved: np.ndarray | None = None,
+            rho: float | np.ndarray = 1.0) -> Service:
     """The calibrated service of one period from ``nhat`` and zone demand ``dz`` (both [B, Z]);
-    ``gamma`` [Z] adds the city-wide stage (SUMO's own dispatch). ``pairs=False`` leaves out
-    ``used`` (the [B, Z, Z] zone pairs), which the fit does not need."""
+    ``gamma`` [Z] adds the city-wide stage (SUMO's own dispatch); ``moved`` [B, Z]: how many of
+    ``nhat`` moved in this period, each with ``rho`` of a stayer's capacity. ``pairs=False``
+    leaves out ``used`` (the [B, Z, Z] zone pairs), which the fit does not need."""
     nhat = np.asarray(nhat, float)
     dz = np.asarray(dz, float)
-    cap = kappa * nhat
+    cap = kappa * (nhat if moved is None else nhat - (1.0 - rho) * np.asarray(moved, float))
     own = np.minimum(dz, cap)
     unmet = dz - own
     spare = cap - own
@@ -154,6 +159,8 @@ def save_calibration(cal: Calibration, path: Path) -> None:
     lines.append("]")
     lines.append("# beta: share of a zone's unmet demand that neighbour zones' spare taxis serve")
     lines.append(f"beta = [{', '.join(num(v) for v in cal.beta)}]")
+    lines.append("# rho: capacity of a taxi that moved into its zone this period, as a share of one that stayed")
+    lines.append(f"rho = {num(cal.rho)}")
     if cal.native is not None:
         lines.append("")
         lines.append("[native]  # fitted to runs of SUMO's own dispatch: the model's stand-in for it (stay)")
@@ -198,8 +205,11 @@ def load_calibration(path: Path, zone_ids: list[str], horizon: int) -> Calibrati
                                                                       (gamma >= 0).all() and (gamma <= 1).all()):
                 raise InputError(str(path), "native.gamma", f"must be {len(zone_ids)} numbers in [0, 1]")
             native.gamma = gamma
-    meta = {k: v for k, v in raw.items() if k not in ("format", "version", "zones", "kappa", "beta", "native")}
-    return Calibration(list(zones), kappa, beta, meta, native)
+    rho = raw.get("rho", 1.0)
+    if isinstance(rho, bool) or not isinstance(rho, (int, float)) or not 0.0 <= rho <= 1.0:
+        raise InputError(str(path), "rho", "must be a number in [0, 1]")
+    meta = {k: v for k, v in raw.items() if k not in ("format", "version", "zones", "kappa", "beta", "native", "rho")}
+    return Calibration(list(zones), kappa, beta, meta, native, rho=float(rho))
 
 
 def _parameters(raw: dict, path: Path, prefix: str, Z: int, horizon: int) -> tuple[np.ndarray, np.ndarray]:
@@ -227,36 +237,43 @@ def _parameters(raw: dict, path: Path, prefix: str, Z: int, horizon: int) -> tup
 class Observations:
     """Per-period, per-zone measurements of R (run, period) records, each [R, Z] but ``t`` [R]:
     taxis arriving (``nhat``), passengers (``d``), served by taxis of their own zone (``own``)
-    and by taxis of a neighbour zone (``cross``)."""
+    and by taxis of a neighbour zone (``cross``), and how many of ``nhat`` moved there this
+    period (``moved``; None: not recorded, i.e. none)."""
 
     t: np.ndarray
     nhat: np.ndarray
     d: np.ndarray
     own: np.ndarray
     cross: np.ndarray
+    moved: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.t)
 
+    def movers(self) -> np.ndarray:
+        return np.zeros_like(self.nhat) if self.moved is None else self.moved
+
     @staticmethod
     def concat(parts: list["Observations"]) -> "Observations":
-        return Observations(*(np.concatenate([getattr(p, f) for p in parts]) for f in
-                              ("t", "nhat", "d", "own", "cross")))
+        cols = [np.concatenate([getattr(p, f) for p in parts]) for f in ("t", "nhat", "d", "own", "cross")]
+        moved = None if all(p.moved is None for p in parts) else np.concatenate([p.movers() for p in parts])
+        return Observations(*cols, moved=moved)
 
 
 BETA_GRID = np.linspace(0.0, 1.0, 41)
+RHO_GRID = np.linspace(0.0, 1.0, 21)
 FACTOR_GRID = np.exp(np.linspace(math.log(0.25), math.log(4.0), 81))
 
 
 def _served_loss(obs: Observations, kappa: np.ndarray, beta: np.ndarray, W: np.ndarray,
-                 gamma: np.ndarray | None = None) -> np.ndarray:
+                 gamma: np.ndarray | None = None, rho: float | np.ndarray = 1.0) -> np.ndarray:
     """Squared error of the served passengers per record and zone, for candidate parameters
-    ``kappa`` [K, R, Z] (or broadcastable), ``beta`` and ``gamma`` [K, 1, Z]: [K]."""
-    sv = service(obs.nhat[None], obs.d[None], kappa, beta, W, gamma, pairs=False)
+    ``kappa`` [K, R, Z] (or broadcastable), ``beta`` and ``gamma`` [K, 1, Z], ``rho`` [K, 1, 1]: [K]."""
+    sv = service(obs.nhat[None], obs.d[None], kappa, beta, W, gamma, pairs=False, moved=obs.movers()[None], rho=rho)
     return ((sv.served - (obs.own + obs.cross)[None]) ** 2).sum((1, 2))
 
 
-def fit(obs: Observations, horizon: int, W: np.ndarray, zones: list[str], sweeps: int = 4,
+def fit(obs: Observations, horizon: int, W: np.ndarray, zones: list[str], sweeps: int = 6,
         ridge: float = 1.0, citywide: bool = False) -> Calibration:
     """Least-squares fit of ``kappa[h, z] = g[h] k[z]`` and ``beta[z]`` to the passengers served
     per record and zone (own zone's taxis and neighbours' together), by coordinate descent on
@@ -268,10 +285,17 @@ def fit(obs: Observations, horizon: int, W: np.ndarray, zones: list[str], sweeps
     pays ``ridge`` squared passengers per record for each unit away from its start (``k``:
     served trips per arriving taxi, pooled over all zones; ``g``: 1), so such a zone keeps that.
     ``citywide``: also each zone's ``gamma`` (``BETA_GRID``), the city-wide stage of SUMO's own
-    dispatch.
+    dispatch. Where the records have taxis that moved in, also ``rho`` (``RHO_GRID``), after
+    the factors in each round.
     """
     Z = obs.nhat.shape[1]
     served = obs.own + obs.cross
+    rho = 1.0
+    fit_rho = obs.moved is not None and obs.moved.sum() > 0
+
+    def loss(kappa, beta_, gamma_=None, rho_=None):
+        return _served_loss(obs, kappa, beta_, W, gamma_, rho if rho_ is None else rho_)
+
     tot_nhat = obs.nhat.sum()
     k0 = float(served.sum() / tot_nhat) if tot_nhat > 0 else 1.0
     k_start = min(max(k0, KAPPA_GRID[0]), KAPPA_GRID[-1])
@@ -294,28 +318,31 @@ def fit(obs: Observations, horizon: int, W: np.ndarray, zones: list[str], sweeps
         for z in range(Z):
             kk = np.broadcast_to(k, (len(KAPPA_GRID), Z)).copy()
             kk[:, z] = KAPPA_GRID
-            k[z] = pick(KAPPA_GRID, _served_loss(obs, kk[:, None, :] * g[t][None, :, None], beta[None, None], W,
+            k[z] = pick(KAPPA_GRID, loss(kk[:, None, :] * g[t][None, :, None], beta[None, None],
                                                  _grid(gamma)), k[z], k_start)
         for z in range(Z):
             bb = np.broadcast_to(beta, (len(BETA_GRID), Z)).copy()
             bb[:, z] = BETA_GRID
-            beta[z] = pick(BETA_GRID, _served_loss(obs, (k[None] * g[t][:, None])[None], bb[:, None, :], W,
+            beta[z] = pick(BETA_GRID, loss((k[None] * g[t][:, None])[None], bb[:, None, :],
                                                    _grid(gamma)), beta[z])
         if gamma is not None:
             for z in range(Z):
                 cc = np.broadcast_to(gamma, (len(BETA_GRID), Z)).copy()
                 cc[:, z] = BETA_GRID
-                gamma[z] = pick(BETA_GRID, _served_loss(obs, (k[None] * g[t][:, None])[None], beta[None, None], W,
+                gamma[z] = pick(BETA_GRID, loss((k[None] * g[t][:, None])[None], beta[None, None],
                                                         cc[:, None, :]), gamma[z])
         for h in np.unique(t):
             gg = np.broadcast_to(g, (len(FACTOR_GRID), horizon)).copy()
             gg[:, h] = FACTOR_GRID
             kap = gg[:, t][..., None] * k[None, None, :]  # [K, R, Z]
-            g[h] = pick(FACTOR_GRID, _served_loss(obs, kap, beta[None, None], W, _grid(gamma)), g[h], 1.0)
+            g[h] = pick(FACTOR_GRID, loss(kap, beta[None, None], _grid(gamma)), g[h], 1.0)
+        if fit_rho:
+            kap = (k[None] * g[t][:, None])[None]
+            rho = pick(RHO_GRID, loss(kap, beta[None, None], _grid(gamma), RHO_GRID[:, None, None]), rho)
     kappa = np.clip(g[:, None] * k[None, :], 0.0, 1e3)
-    sse = float(_served_loss(obs, kappa[t][None], beta[None, None], W, _grid(gamma))[0])
+    sse = float(loss(kappa[t][None], beta[None, None], _grid(gamma))[0])
     meta = {"records": int(len(obs)), "fit_sse": sse, "served_per_taxi": k0}
-    return Calibration(list(zones), kappa, beta, meta, gamma=gamma)
+    return Calibration(list(zones), kappa, beta, meta, gamma=gamma, rho=float(rho))
 
 
 def _grid(gamma: np.ndarray | None) -> np.ndarray | None:
@@ -325,8 +352,8 @@ def _grid(gamma: np.ndarray | None) -> np.ndarray | None:
 def predict(cal: Calibration, obs: Observations, W: np.ndarray) -> Service:
     """The calibrated model's service for each observation record (its ``nhat`` and ``d``)."""
     kappa = cal.kappa[np.minimum(obs.t, len(cal.kappa) - 1)]
-    return service(obs.nhat, obs.d, kappa, cal.beta, W, cal.gamma)
+    return service(obs.nhat, obs.d, kappa, cal.beta, W, cal.gamma, moved=obs.moved, rho=cal.rho)
 
 
 __all__ = ["Calibration", "Observations", "Service", "service", "neighbour_shares", "fit", "predict",
-           "load_calibration", "save_calibration", "KAPPA_GRID", "BETA_GRID", "FACTOR_GRID"]
+           "load_calibration", "save_calibration", "KAPPA_GRID", "BETA_GRID", "FACTOR_GRID", "RHO_GRID"]

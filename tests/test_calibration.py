@@ -20,10 +20,10 @@ from cdec_sumo.scenario import load_scenario
 from test_sampler import _agreement_pvalues
 
 
-def _calibrated(tmp_path, kappa, beta, **overrides) -> TaxiDomain:
+def _calibrated(tmp_path, kappa, beta, rho=1.0, **overrides) -> TaxiDomain:
     scen = load_scenario("scenarios/tiny", **overrides)
     cal = Calibration(list(scen.zone_ids), np.broadcast_to(np.asarray(kappa, float), (scen.horizon, scen.n_zones)).copy(),
-                      np.broadcast_to(np.asarray(beta, float), (scen.n_zones,)).copy())
+                      np.broadcast_to(np.asarray(beta, float), (scen.n_zones,)).copy(), rho=rho)
     path = tmp_path / "calibration.toml"
     save_calibration(cal, path)
     return TaxiDomain(dataclasses.replace(scen, calibration=path))
@@ -33,11 +33,12 @@ def test_file_round_trip_and_bad_files(tmp_path):
     scen = load_scenario("scenarios/tiny")
     rng = np.random.default_rng(0)
     cal = Calibration(list(scen.zone_ids), rng.uniform(0.5, 3, (scen.horizon, scen.n_zones)),
-                      rng.uniform(0, 1, scen.n_zones), {"scenario": "tiny", "fit_seeds": [0, 1]})
+                      rng.uniform(0, 1, scen.n_zones), {"scenario": "tiny", "fit_seeds": [0, 1]}, rho=0.35)
     save_calibration(cal, tmp_path / "c.toml")
     back = load_calibration(tmp_path / "c.toml", list(scen.zone_ids), scen.horizon)
     np.testing.assert_allclose(back.kappa, cal.kappa, rtol=1e-5)
     np.testing.assert_allclose(back.beta, cal.beta, rtol=1e-5)
+    assert back.rho == pytest.approx(0.35)
     assert back.meta["fit_seeds"] == [0, 1]
     with pytest.raises(InputError, match="zones"):
         load_calibration(tmp_path / "c.toml", list(scen.zone_ids)[::-1], scen.horizon)
@@ -47,6 +48,9 @@ def test_file_round_trip_and_bad_files(tmp_path):
     (tmp_path / "neg.toml").write_text(text.replace("beta = [", "beta = [-1, "))
     with pytest.raises(InputError, match="beta"):
         load_calibration(tmp_path / "neg.toml", list(scen.zone_ids), scen.horizon)
+    (tmp_path / "rho.toml").write_text(text.replace("rho = 0.35", "rho = 1.5"))
+    with pytest.raises(InputError, match="rho"):
+        load_calibration(tmp_path / "rho.toml", list(scen.zone_ids), scen.horizon)
     (tmp_path / "junk.toml").write_text("kappa = [")
     with pytest.raises(InputError, match="cannot read"):
         load_calibration(tmp_path / "junk.toml", list(scen.zone_ids), scen.horizon)
@@ -83,7 +87,7 @@ def test_calibration_changes_the_model(tmp_path):
 def test_calibrated_sampler_matches_agent_based_in_distribution(tmp_path, busy):
     kw = dict(max_busy_periods=2, period_s=240.0) if busy else {}
     rng = np.random.default_rng(1)
-    domain = _calibrated(tmp_path, rng.uniform(0.8, 2.5, 9), rng.uniform(0.2, 0.9, 9), fleet_size=30, **kw)
+    domain = _calibrated(tmp_path, rng.uniform(0.8, 2.5, 9), rng.uniform(0.2, 0.9, 9), rho=0.5, fleet_size=30, **kw)
     pvals = _agreement_pvalues(domain, Greedy(), episodes=600, seed=11)
     assert pvals.min() > 1e-3 / len(pvals), f"min p = {pvals.min():.2g} over {len(pvals)} tests"
 
@@ -178,35 +182,45 @@ def test_native_calibration_with_gamma_round_trips_and_stays_exact(tmp_path):
 
 def test_fit_recovers_known_parameters_from_the_models_own_data(tmp_path):
     """Data made by a calibrated model (its counts and its expected service) give back its
-    parameters where the data say anything about them (zones whose capacity binds)."""
+    parameters where the data say anything about them (zones whose capacity binds), and the
+    movers' share of capacity ``rho``."""
     rng = np.random.default_rng(7)
     Z = 9
     k_true = rng.uniform(0.6, 2.5, Z)
     b_true = rng.uniform(0.2, 0.9, Z)
+    rho_true = 0.6
     # A fleet short of the demand, so that every zone's capacity binds in some periods.
-    domain = _calibrated(tmp_path, k_true, b_true, fleet_size=25)
+    domain = _calibrated(tmp_path, k_true, b_true, rho=rho_true, fleet_size=25)
     W = neighbour_shares(domain.scenario.neighbors, Z)
     parts = []
     for policy in (Uniform(), Mixture(0.3), Greedy()):
         ro = sample_episodes(domain, policy, 20, rng)
         for t in range(domain.horizon):
-            nhat = domain.incoming(ro.counts.n_sa[:, t].astype(float))
+            n_sa = ro.counts.n_sa[:, t].astype(float)
+            nhat = domain.incoming(n_sa)
+            moved = nhat - n_sa[:, :Z, 0]
             dz = domain.zone_demand(ro.demand[:, t]).astype(float)
-            sv = service(nhat, dz, domain.calibration.kappa_at(t), domain.calibration.beta, W)
-            parts.append(Observations(np.full(len(nhat), t), nhat, dz, sv.own, sv.cross))
+            sv = service(nhat, dz, domain.calibration.kappa_at(t), domain.calibration.beta, W, moved=moved,
+                         rho=rho_true)
+            parts.append(Observations(np.full(len(nhat), t), nhat, dz, sv.own, sv.cross, moved))
     obs = Observations.concat(parts)
     cal = fit(obs, domain.horizon, W, list(domain.scenario.zone_ids), ridge=0.0)
+    assert abs(cal.rho - rho_true) <= 0.1
     binding = ((obs.d - obs.own) > 0.5).sum(0) >= 20
     assert binding.sum() >= 5
     kappa_fit = cal.kappa.mean(0)
     err = np.abs(kappa_fit[binding] / k_true[binding] - 1)
     assert err.max() < 0.15 and np.median(err) < 0.05, err  # grid steps of ~3%, coordinate descent
     # served totals are reproduced
-    pred = service(obs.nhat, obs.d, cal.kappa[obs.t], cal.beta, W).served.sum()
+    pred = service(obs.nhat, obs.d, cal.kappa[obs.t], cal.beta, W, moved=obs.moved, rho=cal.rho).served.sum()
     assert abs(pred - (obs.own + obs.cross).sum()) < 0.01 * (obs.own + obs.cross).sum()
-    # and a wrong model is not: the thesis model misses them by far
-    thesis = service(obs.nhat, obs.d, np.ones(Z), np.zeros(Z), W).served.sum()
-    assert abs(thesis - (obs.own + obs.cross).sum()) > 0.05 * (obs.own + obs.cross).sum()
+    # and wrong models are not: the thesis model, and the fit that ignores the movers
+    seen = obs.own + obs.cross
+    sse = float(((service(obs.nhat, obs.d, cal.kappa[obs.t], cal.beta, W, moved=obs.moved, rho=cal.rho).served
+                  - seen) ** 2).sum())
+    thesis = float(((service(obs.nhat, obs.d, np.ones(Z), np.zeros(Z), W).served - seen) ** 2).sum())
+    blind = fit(dataclasses.replace(obs, moved=None), domain.horizon, W, list(domain.scenario.zone_ids), ridge=0.0)
+    assert blind.rho == 1.0 and thesis > 20 * sse and blind.meta["fit_sse"] > 3 * sse
 
 
 def test_calibrate_command_on_a_small_grid(tmp_path, capsys):

@@ -14,7 +14,8 @@ Local reward A.4 (trip revenue A.5 minus move cost), global QoS reward A.6.
 
 A scenario with ``[calibration]`` replaces A.1 by the service fitted from SUMO
 (:mod:`cdec_sumo.calibration`: several trips per taxi and period, passengers served by
-neighbour zones' spare taxis); transitions and rewards still depend on the counts only.
+neighbour zones' spare taxis, less service from a taxi that moved this period); transitions
+and rewards still depend on the counts only.
 
 Knows nothing about learning or SUMO; imports numpy and scipy only.
 """
@@ -124,7 +125,8 @@ class TaxiDomain(Domain):
                 p_pick = np.where(nhat > 0, np.minimum(dz / nhat, 1.0), (dz > 0).astype(float))  # eq. A.1
                 return dz, nhat, p_pick, q, np.minimum(dz, nhat), None
             cal = self.calibration
-            sv = service(nhat, dz, cal.kappa_at(t), cal.beta, self._shares, cal.gamma)
+            moved = None if cal.rho == 1.0 else nhat - n_sa[:, : self.n_zones, 0]  # arrived by a move
+            sv = service(nhat, dz, cal.kappa_at(t), cal.beta, self._shares, cal.gamma, moved=moved, rho=cal.rho)
             trips = np.where(nhat > 0, sv.served_by / nhat, 0.0)  # trips per taxi of each zone
             # A taxi with work ends where one of its trips (own zone's or a neighbour's) ends.
             dest = sv.own[..., None] * q + np.einsum("bnz,bzk->bnk", sv.used, q)

@@ -9,7 +9,7 @@ Writes to ``DIR``:
 
 - ``calibration.toml``: the parameters; a scenario uses them with ``[calibration] file = ...``.
 - ``observations.parquet``: one row per run, period and zone (policy, seed, period, zone,
-  nhat, requests, own, cross, lost, split = fit|test).
+  nhat, requests, own, cross, lost, moved (of nhat: taxis that moved there), split = fit|test).
 - ``fit_report.txt`` (also printed): per test run the served passengers of SUMO against the
   thesis model and the calibrated one, each given SUMO's own ``nhat`` and demand.
 - ``fit.png``: predicted against observed served per zone and period, test runs.
@@ -38,7 +38,7 @@ from ..parallel import add_parallel_args, map_jobs
 DEFAULT_POLICIES = ("stay", "uniform", "greedy", "min-cost-flow", "mix0.3")
 DEFAULT_FIT_SEEDS = (0, 1)
 DEFAULT_TEST_SEEDS = (2,)
-COLUMNS = ("nhat", "requests", "own", "cross", "lost")
+COLUMNS = ("nhat", "requests", "own", "cross", "lost", "moved")
 NATIVE_MAX_TAXIS = 500  # SUMO's own dispatch compares every idle taxi with every passenger (README)
 
 
@@ -81,7 +81,9 @@ def run_rows(domain, result, policy: str, seed: int) -> pd.DataFrame:
     h = result.periods_done
     Z = domain.n_zones
     zones = list(domain.scenario.zone_ids)
-    nhat = domain.incoming(result.counts.n_sa[0, :h].astype(float)) if h else np.zeros((0, Z))
+    n_sa = result.counts.n_sa[0, :h].astype(float)
+    nhat = domain.incoming(n_sa) if h else np.zeros((0, Z))
+    moved = nhat - n_sa[:, :Z, 0] if h else np.zeros((0, Z))  # of nhat: taxis that moved there
     trips = result.trips
     trips = trips[trips["period"] < h]
     index = {z: i for i, z in enumerate(zones)}
@@ -102,7 +104,7 @@ def run_rows(domain, result, policy: str, seed: int) -> pd.DataFrame:
         return out
 
     rows = {"nhat": nhat, "requests": grid(np.ones(len(trips), bool)), "own": grid(own), "cross": grid(cross),
-            "lost": grid(lost)}
+            "lost": grid(lost), "moved": moved}
     df = pd.DataFrame({"policy": policy, "seed": seed, "period": np.repeat(np.arange(h), Z),
                        "zone": np.tile(zones, h)})
     for k, v in rows.items():
@@ -135,10 +137,12 @@ def observations(df: pd.DataFrame, zones: list[str]):
     Z = len(zones)
     df = df.sort_values(["policy", "seed", "period"], kind="stable")
     df = df.set_index(["policy", "seed", "period", "zone"]).unstack("zone")
-    arrays = {k: df[k][zones].to_numpy(float) for k in COLUMNS}
+    arrays = {k: df[k][zones].to_numpy(float) for k in COLUMNS if k in df.columns.get_level_values(0)}
     t = df.index.get_level_values("period").to_numpy(int)
     assert all(a.shape == (len(t), Z) for a in arrays.values())
-    return Observations(t=t, nhat=arrays["nhat"], d=arrays["requests"], own=arrays["own"], cross=arrays["cross"])
+    moved = arrays.get("moved")  # runs kept before it was recorded have none
+    return Observations(t=t, nhat=arrays["nhat"], d=arrays["requests"], own=arrays["own"], cross=arrays["cross"],
+                        moved=None if moved is None or np.isnan(moved).any() else moved)
 
 
 # ---------------------------------------------------------------------- running
@@ -304,7 +308,7 @@ def run_calibrate(args) -> int:
     head = (f"{scen.name}: calibrated on {fit_rows.groupby(['policy', 'seed']).ngroups} SUMO runs "
             f"(policies {', '.join(args.policies)}; seeds {' '.join(map(str, args.fit_seeds))}); "
             f"kappa {cal.kappa.min():.2f}..{cal.kappa.max():.2f} trips per taxi and period, "
-            f"beta {cal.beta.min():.2f}..{cal.beta.max():.2f}")
+            f"beta {cal.beta.min():.2f}..{cal.beta.max():.2f}, rho {cal.rho:.2f} (a mover's share of a stayer's capacity)")
     text = [head]
     rides = collected_rides(list(args.policies), list(args.fit_seeds), out / "runs")
     if len(rides):
