@@ -265,6 +265,10 @@ def main(argv=None) -> int:
             split = [kendall_tau(a[ok], b[ok]) for i, a in enumerate(by_seed) for b in by_seed[i + 1:]]
             print(f"{name:<12}Kendall's tau of SUMO's ranking on one test seed against another (how far SUMO's own "
                   f"noise lets a ranking agree): {np.mean(split):+.2f}")
+    if rows:
+        r = max(rows, key=lambda r: abs(r["served_err_after"]))
+        print(f"largest |served error| after calibration: {r['scenario']} {r['policy']} seed {r['seed']} "
+              f"({r['served_err_after']:+.1%}; before {r['served_err_before']:+.1%})")
     print(f"served_err_max_before={worst['before']:.3f} served_err_max_after={worst['after']:.3f} "
           f"ns_tv_after={max(tv_after) if tv_after else math.nan:.3f} "
           f"rank_tau_after={min(taus) if taus else math.nan:.2f}")
