@@ -2,8 +2,8 @@
 
 The thesis model lets a taxi that ends its move in zone z serve at most one passenger of z per
 period. In SUMO a taxi serves as many short trips as the period allows, and a passenger whose
-zone has no free taxi gets one from a neighbour zone (``dispatch_scope = "neighbours"``).
-Two fitted parameters per zone put that into the model, from the counts alone, so it stays a
+zone has no free taxi gets one from a neighbour zone (``dispatch_scope = "neighbours"``), and
+a move takes time. Fitted parameters put that into the model, from the counts alone, so it stays a
 count model (transitions and rewards depend on ``n_sa`` and ``d`` only; the collective sampler
 stays exact; every learner runs unchanged):
 
