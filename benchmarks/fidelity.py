@@ -143,7 +143,7 @@ def tv_floor(name: str, calibration: Path, seeds: list[int], episodes: int) -> f
     """Mean n_s total variation of one episode of the calibrated model against the model's own
     mean, under stay: what sampling noise alone gives (one SUMO run is one draw, the model side
     a mean)."""
-    from cdec_sumo.sumo.validate import _zone_counts
+    from cdec_sumo.sumo.validate import ns_tv
 
     scen = load_scenario(ROOT / "scenarios" / name)
     dom = TaxiDomain(dataclasses.replace(scen, calibration=calibration))
@@ -151,19 +151,18 @@ def tv_floor(name: str, calibration: Path, seeds: list[int], episodes: int) -> f
     for seed in seeds:
         setup = dataclasses.replace(prepare(scen, seed), domain=dom)
         ro = model_rollout(setup, make_policy("stay", scen, dom), max(episodes, 8))
-        z = _zone_counts(dom, ro.counts.n_s[:, : dom.horizon].astype(float))  # [E, H, Z]
-        vals.append(float((np.abs(z - z.mean(0)).sum(-1) / (2 * dom.fleet_size)).mean()))
+        n_s = ro.counts.n_s[:, : dom.horizon].astype(float)  # [E, H, S]
+        vals.append(float(ns_tv(dom, n_s, n_s.mean(0)).mean()))
     return float(np.mean(vals))
 
 
 def sumo_tv(a: dict, b: dict) -> float:
     """Mean per-period n_s total variation between two SUMO runs of one scenario."""
-    from cdec_sumo.sumo.validate import _zone_counts
+    from cdec_sumo.sumo.validate import ns_tv
 
     dom = TaxiDomain(load_scenario(ROOT / "scenarios" / a["scenario"]))
     h = min(a["periods_done"], b["periods_done"])
-    za, zb = (_zone_counts(dom, np.asarray(r["n_s"], float)[:h]) for r in (a, b))
-    return float((np.abs(za - zb).sum(-1) / (2 * dom.fleet_size)).mean())
+    return float(ns_tv(dom, np.asarray(a["n_s"])[:h], np.asarray(b["n_s"])[:h]).mean())
 
 
 def kendall_tau(a: list[float], b: list[float]) -> float:

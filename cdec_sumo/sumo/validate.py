@@ -224,26 +224,30 @@ def compare(setup: Setup, result, rollout: Rollout) -> pd.DataFrame:
     dom = setup.domain
     res = result
     h = res.periods_done
-    M = dom.fleet_size
     served_m = np.zeros(h)
     revenue_m = np.zeros(h)
     for t in range(h):
         k = dom.period_kpis(rollout.counts.n_sa[:, t], rollout.demand[:, t], t)
         served_m[t], revenue_m[t] = k["served"].mean(), k["revenue"].mean()
-    zone_model = _zone_counts(dom, rollout.counts.n_s[:, :h].mean(0))  # [h, Z]
-    zone_sumo = _zone_counts(dom, res.counts.n_s[0, :h].astype(float))
     kp = res.kpis
     df = pd.DataFrame({
         "period": np.arange(h),
         "requests": kp["requests"].to_numpy(),
         "served_sumo": kp["served"].to_numpy(), "served_model": served_m,
         "revenue_sumo": kp["revenue"].to_numpy(), "revenue_model": revenue_m,
-        "ns_tv": np.abs(zone_sumo - zone_model).sum(1) / (2 * M) if h else np.zeros(0),
+        "ns_tv": ns_tv(dom, res.counts.n_s[0, :h].astype(float), rollout.counts.n_s[:, :h].mean(0)),
     })
     df["served_err"] = _rel(served_m, df["served_sumo"].to_numpy())
     df["revenue_err"] = _rel(revenue_m, df["revenue_sumo"].to_numpy())
     return df[["period", "requests", "served_sumo", "served_model", "served_err", "revenue_sumo",
                "revenue_model", "revenue_err", "ns_tv"]]
+
+
+def ns_tv(domain, n_s_a: np.ndarray, n_s_b: np.ndarray) -> np.ndarray:
+    """Per period, the share of the fleet two state-count series [..., S] put in different
+    zones (free and busy together): ``sum_z |a_z - b_z| / 2M``, [...]."""
+    za, zb = _zone_counts(domain, np.asarray(n_s_a, float)), _zone_counts(domain, np.asarray(n_s_b, float))
+    return np.abs(za - zb).sum(-1) / (2 * domain.fleet_size)
 
 
 def _zone_counts(domain, n_s: np.ndarray) -> np.ndarray:
@@ -278,5 +282,5 @@ def format_comparison(cmp: pd.DataFrame) -> str:
     return "\n".join(lines)
 
 
-__all__ = ["Setup", "SumoOutcome", "prepare", "make_runner", "run_in_sumo", "model_rollout", "compare", "total_errors",
+__all__ = ["Setup", "SumoOutcome", "prepare", "make_runner", "run_in_sumo", "model_rollout", "compare", "ns_tv", "total_errors",
            "format_comparison", "NATIVE", "EXIT_OK", "EXIT_TELEPORTS", "EXIT_CRASHED", "EXIT_GRIDLOCK"]
