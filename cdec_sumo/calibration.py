@@ -13,12 +13,17 @@ stays exact; every learner runs unchanged):
   zones serves.
 - ``rho``: the service capacity of a taxi that moved into the zone this period, as a share of
   one that stayed (a move takes time; 1: the same).
+- ``sharpness`` (p): how abruptly service saturates. Passengers and free taxis arrive through
+  the period, so a zone whose capacity only just covers its demand still loses some (a
+  passenger who finds no free taxi in time gives up): served is the smooth minimum
+  ``m_p(d, c) = min(d, c) (1 + r^p)^(-1/p)``, ``r = min / max``, which is ``min`` at
+  ``p = inf`` (the thesis model) and ``d c / (d + c)`` at ``p = 1``.
 
 One period, per zone (``nhat`` taxis arriving, ``d`` passengers, ``N(n)`` neighbours of n)::
 
-    cap = kappa * (nhat - (1 - rho) moved);  own = min(d, cap);  unmet = d - own;  spare = cap - own
+    cap = kappa * (nhat - (1 - rho) moved);  own = m_p(d, cap);  unmet = d - own;  spare = cap - own
     offer[z] = sum_{n : z in N(n)} spare[n] / |N(n)|
-    cross[z] = beta[z] * min(unmet[z], offer[z])
+    cross[z] = beta[z] * m_p(unmet[z], offer[z])
     used[n, z] = cross[z] * (spare[n] / |N(n)|) / offer[z]        (taxis of n serving z)
 
 SUMO's own dispatch (``[native]``) matches city-wide, not only with neighbours: a third stage
@@ -30,7 +35,7 @@ with ``gamma[z]``, the share of what is still unmet that the spare taxis of the 
 
 A taxi in n serves ``(own[n] + sum_z used[n, z]) / nhat[n]`` trips; it has had work with
 probability ``min(1, that)`` and then ends in the destination of one of those trips (drawn in
-proportion). With ``kappa = 1``, ``beta = 0`` (and ``rho = 1``) this is eq. A.1 exactly; a scenario with no
+proportion). With ``kappa = 1``, ``beta = 0`` (and ``rho = 1``, ``p = inf``) this is eq. A.1 exactly; a scenario with no
 ``[calibration]`` does not use this module at all.
 
 The file (``calibration.toml``, written by ``cdec-sumo calibrate``, named by a scenario's
@@ -66,6 +71,7 @@ class Calibration:
     native: "Calibration | None" = None  # the same fitted to runs of SUMO's own dispatch, if any
     gamma: np.ndarray | None = None  # [Z] city-wide matching share ([native] only); None: none
     rho: float = 1.0  # capacity of a taxi that moved this period, as a share of one that stayed
+    sharpness: float = math.inf  # p of the smooth minimum of demand and capacity (inf: min)
 
     @classmethod
     def thesis(cls, zones: list[str], horizon: int) -> "Calibration":
@@ -105,21 +111,33 @@ class Service:
         return self.own + self.cross
 
 
+def smooth_min(a: np.ndarray, b: np.ndarray, p: float | np.ndarray = math.inf) -> np.ndarray:
+    """``min(a, b) (1 + r^p)^(-1/p)`` with ``r = min / max`` (a, b >= 0): ``min`` at ``p = inf``,
+    never above it, and 0 where either is 0."""
+    lo, hi = np.minimum(a, b), np.maximum(a, b)
+    if np.all(np.isinf(p)):
+        return lo
+    with np.errstate(divide="ignore", invalid="ignore"):
+        r = np.where(hi > 0, lo / hi, 0.0)
+        return lo * (1.0 + r ** p) ** (-1.0 / p)
+
+
 def service(nhat: np.ndarray, dz: np.ndarray, kappa: np.ndarray, beta: np.ndarray, W: np.ndarray,
             gamma: np.ndarray | None = None, pairs: bool = True, moved: np.ndarray | None = None,
-            rho: float | np.ndarray = 1.0) -> Service:
+            rho: float | np.ndarray = 1.0, sharpness: float | np.ndarray = math.inf) -> Service:
     """The calibrated service of one period from ``nhat`` and zone demand ``dz`` (both [B, Z]);
     ``gamma`` [Z] adds the city-wide stage (SUMO's own dispatch); ``moved`` [B, Z]: how many of
-    ``nhat`` moved in this period, each with ``rho`` of a stayer's capacity. ``pairs=False``
-    leaves out ``used`` (the [B, Z, Z] zone pairs), which the fit does not need."""
+    ``nhat`` moved in this period, each with ``rho`` of a stayer's capacity; ``sharpness``: p of
+    the smooth minimum (:func:`smooth_min`). ``pairs=False`` leaves out ``used`` (the [B, Z, Z]
+    zone pairs), which the fit does not need."""
     nhat = np.asarray(nhat, float)
     dz = np.asarray(dz, float)
     cap = kappa * (nhat if moved is None else nhat - (1.0 - rho) * np.asarray(moved, float))
-    own = np.minimum(dz, cap)
+    own = smooth_min(dz, cap, sharpness)
     unmet = dz - own
     spare = cap - own
     offer = spare @ W  # [B, z]: spare of the neighbours offered to z
-    cross = beta * np.minimum(unmet, offer)
+    cross = beta * smooth_min(unmet, offer, sharpness)
     with np.errstate(divide="ignore", invalid="ignore"):
         frac = np.where(offer > 0, cross / offer, 0.0)  # share of each offer taken
     taken = spare * (frac @ W.T)  # [B, n]: trips the taxis of n serve in neighbour zones
@@ -161,6 +179,8 @@ def save_calibration(cal: Calibration, path: Path) -> None:
     lines.append(f"beta = [{', '.join(num(v) for v in cal.beta)}]")
     lines.append("# rho: capacity of a taxi that moved into its zone this period, as a share of one that stayed")
     lines.append(f"rho = {num(cal.rho)}")
+    lines.append("# sharpness: p of the smooth minimum of demand and capacity (inf: the thesis model's min)")
+    lines.append(f"sharpness = {num(cal.sharpness)}")
     if cal.native is not None:
         lines.append("")
         lines.append("[native]  # fitted to runs of SUMO's own dispatch: the model's stand-in for it (stay)")
@@ -168,6 +188,7 @@ def save_calibration(cal: Calibration, path: Path) -> None:
         lines += [f"  [{', '.join(num(v) for v in row)}]," for row in cal.native.kappa]
         lines.append("]")
         lines.append(f"beta = [{', '.join(num(v) for v in cal.native.beta)}]")
+        lines.append(f"sharpness = {num(cal.native.sharpness)}")
         if cal.native.gamma is not None:
             lines.append("# gamma: share of what is still unmet that the spare taxis of the whole city serve")
             lines.append(f"gamma = [{', '.join(num(v) for v in cal.native.gamma)}]")
@@ -205,11 +226,21 @@ def load_calibration(path: Path, zone_ids: list[str], horizon: int) -> Calibrati
                                                                       (gamma >= 0).all() and (gamma <= 1).all()):
                 raise InputError(str(path), "native.gamma", f"must be {len(zone_ids)} numbers in [0, 1]")
             native.gamma = gamma
+        native.sharpness = _sharpness(raw["native"], path, "native.")
     rho = raw.get("rho", 1.0)
     if isinstance(rho, bool) or not isinstance(rho, (int, float)) or not 0.0 <= rho <= 1.0:
         raise InputError(str(path), "rho", "must be a number in [0, 1]")
-    meta = {k: v for k, v in raw.items() if k not in ("format", "version", "zones", "kappa", "beta", "native", "rho")}
-    return Calibration(list(zones), kappa, beta, meta, native, rho=float(rho))
+    meta = {k: v for k, v in raw.items()
+            if k not in ("format", "version", "zones", "kappa", "beta", "native", "rho", "sharpness")}
+    return Calibration(list(zones), kappa, beta, meta, native, rho=float(rho), sharpness=_sharpness(raw, path, ""))
+
+
+def _sharpness(raw: dict, path: Path, prefix: str) -> float:
+    """``sharpness`` of a calibration table (files without one: inf, the hard minimum)."""
+    p = raw.get("sharpness", math.inf)
+    if isinstance(p, bool) or not isinstance(p, (int, float)) or not p >= 0.1:  # also NaN
+        raise InputError(str(path), f"{prefix}sharpness", "must be a number >= 0.1 (inf: the hard minimum)")
+    return float(p)
 
 
 def _parameters(raw: dict, path: Path, prefix: str, Z: int, horizon: int) -> tuple[np.ndarray, np.ndarray]:
@@ -262,19 +293,23 @@ class Observations:
 
 BETA_GRID = np.linspace(0.0, 1.0, 41)
 RHO_GRID = np.linspace(0.0, 1.0, 21)
+SHARPNESS_GRID = np.array([0.5, 0.75, 1.0, 1.5, 2.0, 3.0, 4.0, 6.0, 8.0, 16.0, math.inf])
 FACTOR_GRID = np.exp(np.linspace(math.log(0.25), math.log(4.0), 81))
 
 
 def _served_loss(obs: Observations, kappa: np.ndarray, beta: np.ndarray, W: np.ndarray,
-                 gamma: np.ndarray | None = None, rho: float | np.ndarray = 1.0) -> np.ndarray:
+                 gamma: np.ndarray | None = None, rho: float | np.ndarray = 1.0,
+                 sharpness: float | np.ndarray = math.inf) -> np.ndarray:
     """Squared error of the served passengers per record and zone, for candidate parameters
-    ``kappa`` [K, R, Z] (or broadcastable), ``beta`` and ``gamma`` [K, 1, Z], ``rho`` [K, 1, 1]: [K]."""
-    sv = service(obs.nhat[None], obs.d[None], kappa, beta, W, gamma, pairs=False, moved=obs.movers()[None], rho=rho)
+    ``kappa`` [K, R, Z] (or broadcastable), ``beta`` and ``gamma`` [K, 1, Z], ``rho`` and
+    ``sharpness`` [K, 1, 1]: [K]."""
+    sv = service(obs.nhat[None], obs.d[None], kappa, beta, W, gamma, pairs=False, moved=obs.movers()[None],
+                 rho=rho, sharpness=sharpness)
     return ((sv.served - (obs.own + obs.cross)[None]) ** 2).sum((1, 2))
 
 
 def fit(obs: Observations, horizon: int, W: np.ndarray, zones: list[str], sweeps: int = 6,
-        ridge: float = 1.0, citywide: bool = False) -> Calibration:
+        ridge: float = 1.0, citywide: bool = False, sharpness: float | None = None) -> Calibration:
     """Least-squares fit of ``kappa[h, z] = g[h] k[z]`` and ``beta[z]`` to the passengers served
     per record and zone (own zone's taxis and neighbours' together), by coordinate descent on
     grids: each zone's ``k`` (``KAPPA_GRID``), then each zone's ``beta`` (``BETA_GRID``), then each
@@ -287,14 +322,25 @@ def fit(obs: Observations, horizon: int, W: np.ndarray, zones: list[str], sweeps
     ``citywide``: also each zone's ``gamma`` (``BETA_GRID``), the city-wide stage of SUMO's own
     dispatch. Where the records have taxis that moved in, also ``rho`` (``RHO_GRID``), after
     the factors in each round.
+
+    ``sharpness`` is held fixed through the descent (the other parameters adapt to it, so a
+    descent step on it alone stalls): ``None`` tries each of ``SHARPNESS_GRID`` for two
+    sweeps, then fits the best one (least squared error; ties: the sharper) for ``sweeps``.
     """
+    if sharpness is None:
+        sse = [fit(obs, horizon, W, zones, 2, ridge, citywide, float(p)).meta["fit_sse"] for p in SHARPNESS_GRID]
+        best = np.flatnonzero(np.asarray(sse) <= min(sse) * (1 + 1e-9))
+        sharpness = float(SHARPNESS_GRID[best[-1]])
     Z = obs.nhat.shape[1]
     served = obs.own + obs.cross
     rho = 1.0
     fit_rho = obs.moved is not None and obs.moved.sum() > 0
 
-    def loss(kappa, beta_, gamma_=None, rho_=None):
-        return _served_loss(obs, kappa, beta_, W, gamma_, rho if rho_ is None else rho_)
+    sharp = float(sharpness)
+
+    def loss(kappa, beta_, gamma_=None, rho_=None, sharp_=None):
+        return _served_loss(obs, kappa, beta_, W, gamma_, rho if rho_ is None else rho_,
+                            sharp if sharp_ is None else sharp_)
 
     tot_nhat = obs.nhat.sum()
     k0 = float(served.sum() / tot_nhat) if tot_nhat > 0 else 1.0
@@ -342,7 +388,7 @@ def fit(obs: Observations, horizon: int, W: np.ndarray, zones: list[str], sweeps
     kappa = np.clip(g[:, None] * k[None, :], 0.0, 1e3)
     sse = float(loss(kappa[t][None], beta[None, None], _grid(gamma))[0])
     meta = {"records": int(len(obs)), "fit_sse": sse, "served_per_taxi": k0}
-    return Calibration(list(zones), kappa, beta, meta, gamma=gamma, rho=float(rho))
+    return Calibration(list(zones), kappa, beta, meta, gamma=gamma, rho=float(rho), sharpness=sharp)
 
 
 def _grid(gamma: np.ndarray | None) -> np.ndarray | None:
@@ -352,8 +398,10 @@ def _grid(gamma: np.ndarray | None) -> np.ndarray | None:
 def predict(cal: Calibration, obs: Observations, W: np.ndarray) -> Service:
     """The calibrated model's service for each observation record (its ``nhat`` and ``d``)."""
     kappa = cal.kappa[np.minimum(obs.t, len(cal.kappa) - 1)]
-    return service(obs.nhat, obs.d, kappa, cal.beta, W, cal.gamma, moved=obs.moved, rho=cal.rho)
+    return service(obs.nhat, obs.d, kappa, cal.beta, W, cal.gamma, moved=obs.moved, rho=cal.rho,
+                   sharpness=cal.sharpness)
 
 
 __all__ = ["Calibration", "Observations", "Service", "service", "neighbour_shares", "fit", "predict",
-           "load_calibration", "save_calibration", "KAPPA_GRID", "BETA_GRID", "FACTOR_GRID", "RHO_GRID"]
+           "load_calibration", "save_calibration", "smooth_min", "KAPPA_GRID", "BETA_GRID", "FACTOR_GRID",
+           "RHO_GRID", "SHARPNESS_GRID"]

@@ -4,13 +4,14 @@ kappa = 1 and beta = 0, and ``fit`` recovers parameters from data the model made
 from __future__ import annotations
 
 import dataclasses
+import math
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from cdec_sumo.calibration import (Calibration, Observations, fit, load_calibration, neighbour_shares,
-                                   save_calibration, service)
+                                   save_calibration, service, smooth_min)
 from cdec_sumo.domains.taxi import TaxiDomain
 from cdec_sumo.errors import InputError
 from cdec_sumo.policies import Greedy, Mixture, Uniform
@@ -20,10 +21,10 @@ from cdec_sumo.scenario import load_scenario
 from test_sampler import _agreement_pvalues
 
 
-def _calibrated(tmp_path, kappa, beta, rho=1.0, **overrides) -> TaxiDomain:
+def _calibrated(tmp_path, kappa, beta, rho=1.0, sharpness=math.inf, **overrides) -> TaxiDomain:
     scen = load_scenario("scenarios/tiny", **overrides)
     cal = Calibration(list(scen.zone_ids), np.broadcast_to(np.asarray(kappa, float), (scen.horizon, scen.n_zones)).copy(),
-                      np.broadcast_to(np.asarray(beta, float), (scen.n_zones,)).copy(), rho=rho)
+                      np.broadcast_to(np.asarray(beta, float), (scen.n_zones,)).copy(), rho=rho, sharpness=sharpness)
     path = tmp_path / "calibration.toml"
     save_calibration(cal, path)
     return TaxiDomain(dataclasses.replace(scen, calibration=path))
@@ -33,12 +34,13 @@ def test_file_round_trip_and_bad_files(tmp_path):
     scen = load_scenario("scenarios/tiny")
     rng = np.random.default_rng(0)
     cal = Calibration(list(scen.zone_ids), rng.uniform(0.5, 3, (scen.horizon, scen.n_zones)),
-                      rng.uniform(0, 1, scen.n_zones), {"scenario": "tiny", "fit_seeds": [0, 1]}, rho=0.35)
+                      rng.uniform(0, 1, scen.n_zones), {"scenario": "tiny", "fit_seeds": [0, 1]}, rho=0.35,
+                      sharpness=1.5)
     save_calibration(cal, tmp_path / "c.toml")
     back = load_calibration(tmp_path / "c.toml", list(scen.zone_ids), scen.horizon)
     np.testing.assert_allclose(back.kappa, cal.kappa, rtol=1e-5)
     np.testing.assert_allclose(back.beta, cal.beta, rtol=1e-5)
-    assert back.rho == pytest.approx(0.35)
+    assert back.rho == pytest.approx(0.35) and back.sharpness == 1.5
     assert back.meta["fit_seeds"] == [0, 1]
     with pytest.raises(InputError, match="zones"):
         load_calibration(tmp_path / "c.toml", list(scen.zone_ids)[::-1], scen.horizon)
@@ -51,6 +53,11 @@ def test_file_round_trip_and_bad_files(tmp_path):
     (tmp_path / "rho.toml").write_text(text.replace("rho = 0.35", "rho = 1.5"))
     with pytest.raises(InputError, match="rho"):
         load_calibration(tmp_path / "rho.toml", list(scen.zone_ids), scen.horizon)
+    (tmp_path / "p.toml").write_text(text.replace("sharpness = 1.5", "sharpness = 0"))
+    with pytest.raises(InputError, match="sharpness"):
+        load_calibration(tmp_path / "p.toml", list(scen.zone_ids), scen.horizon)
+    (tmp_path / "hard.toml").write_text(text.replace("sharpness = 1.5", "sharpness = inf"))
+    assert load_calibration(tmp_path / "hard.toml", list(scen.zone_ids), scen.horizon).sharpness == math.inf
     (tmp_path / "junk.toml").write_text("kappa = [")
     with pytest.raises(InputError, match="cannot read"):
         load_calibration(tmp_path / "junk.toml", list(scen.zone_ids), scen.horizon)
@@ -87,7 +94,8 @@ def test_calibration_changes_the_model(tmp_path):
 def test_calibrated_sampler_matches_agent_based_in_distribution(tmp_path, busy):
     kw = dict(max_busy_periods=2, period_s=240.0) if busy else {}
     rng = np.random.default_rng(1)
-    domain = _calibrated(tmp_path, rng.uniform(0.8, 2.5, 9), rng.uniform(0.2, 0.9, 9), rho=0.5, fleet_size=30, **kw)
+    domain = _calibrated(tmp_path, rng.uniform(0.8, 2.5, 9), rng.uniform(0.2, 0.9, 9), rho=0.5, sharpness=1.5,
+                         fleet_size=30, **kw)
     pvals = _agreement_pvalues(domain, Greedy(), episodes=600, seed=11)
     assert pvals.min() > 1e-3 / len(pvals), f"min p = {pvals.min():.2g} over {len(pvals)} tests"
 
@@ -105,6 +113,28 @@ def test_calibrated_episodes_are_in_omega(tmp_path):
         np.testing.assert_allclose(P.sum(-1)[:, domain.valid], 1.0, atol=1e-9)
         served = domain._pickup(ro.counts.n_sa[:, t].astype(float), ro.demand[:, t], t)[4]
         assert (served <= domain.zone_demand(ro.demand[:, t]) + 1e-9).all()
+
+
+def test_smooth_min_is_the_minimum_at_infinite_sharpness_and_never_above_it():
+    rng = np.random.default_rng(3)
+    a, b = rng.poisson(4, 200).astype(float), rng.poisson(4, 200).astype(float)
+    np.testing.assert_array_equal(smooth_min(a, b), np.minimum(a, b))
+    with np.errstate(divide="ignore", invalid="ignore"):  # p = 1: a b / (a + b), 0 where both are 0
+        np.testing.assert_allclose(smooth_min(a, b, 1.0), np.where(a + b > 0, a * b / (a + b), 0.0))
+    for p in (0.5, 2.0, 8.0):
+        m = smooth_min(a, b, p)
+        assert (m <= np.minimum(a, b) + 1e-12).all() and (m >= 0).all() and (m[(a == 0) | (b == 0)] == 0).all()
+    # sharper is closer to the minimum
+    assert (smooth_min(a, b, 8.0) >= smooth_min(a, b, 2.0) - 1e-12).all()
+    # a calibrated service with a finite sharpness still conserves trips
+    scen = load_scenario("scenarios/tiny")
+    W = neighbour_shares(scen.neighbors, scen.n_zones)
+    nhat, dz = rng.poisson(5, (50, scen.n_zones)).astype(float), rng.poisson(7, (50, scen.n_zones)).astype(float)
+    kappa = rng.uniform(0.5, 2, scen.n_zones)
+    sv = service(nhat, dz, kappa, rng.uniform(0, 1, scen.n_zones), W, sharpness=1.0)
+    np.testing.assert_allclose(sv.served_by.sum(-1), sv.served.sum(-1))
+    np.testing.assert_allclose(sv.used.sum(-1), sv.served_by - sv.own)
+    assert (sv.served_by <= kappa * nhat + 1e-9).all() and (sv.served <= dz + 1e-9).all()
 
 
 def test_service_conserves_trips():
@@ -219,8 +249,34 @@ def test_fit_recovers_known_parameters_from_the_models_own_data(tmp_path):
     sse = float(((service(obs.nhat, obs.d, cal.kappa[obs.t], cal.beta, W, moved=obs.moved, rho=cal.rho).served
                   - seen) ** 2).sum())
     thesis = float(((service(obs.nhat, obs.d, np.ones(Z), np.zeros(Z), W).served - seen) ** 2).sum())
-    blind = fit(dataclasses.replace(obs, moved=None), domain.horizon, W, list(domain.scenario.zone_ids), ridge=0.0)
+    blind = fit(dataclasses.replace(obs, moved=None), domain.horizon, W, list(domain.scenario.zone_ids), ridge=0.0,
+                sharpness=cal.sharpness)
     assert blind.rho == 1.0 and thesis > 20 * sse and blind.meta["fit_sse"] > 3 * sse
+    assert cal.sharpness >= 8.0  # data made with the hard minimum
+
+
+def test_fit_recovers_a_smooth_saturation(tmp_path):
+    """Data made with a smooth minimum (sharpness 1) give back a sharpness near 1, and the
+    fit held to the hard minimum (the model without it) has a much larger error."""
+    rng = np.random.default_rng(8)
+    Z = 9
+    k_true, b_true = rng.uniform(0.6, 2.5, Z), rng.uniform(0.2, 0.9, Z)
+    domain = _calibrated(tmp_path, k_true, b_true, sharpness=1.0, fleet_size=25)
+    W = neighbour_shares(domain.scenario.neighbors, Z)
+    parts = []
+    for policy in (Uniform(), Greedy()):
+        ro = sample_episodes(domain, policy, 20, rng)
+        for t in range(domain.horizon):
+            nhat = domain.incoming(ro.counts.n_sa[:, t].astype(float))
+            dz = domain.zone_demand(ro.demand[:, t]).astype(float)
+            sv = service(nhat, dz, domain.calibration.kappa_at(t), domain.calibration.beta, W, sharpness=1.0)
+            parts.append(Observations(np.full(len(nhat), t), nhat, dz, sv.own, sv.cross))
+    obs = Observations.concat(parts)
+    zones = list(domain.scenario.zone_ids)
+    cal = fit(obs, domain.horizon, W, zones, ridge=0.0)
+    hard = fit(obs, domain.horizon, W, zones, ridge=0.0, sharpness=math.inf)
+    assert 0.75 <= cal.sharpness <= 1.5
+    assert hard.meta["fit_sse"] > 3 * cal.meta["fit_sse"]
 
 
 def test_calibrate_command_on_a_small_grid(tmp_path, capsys):

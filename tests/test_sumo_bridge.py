@@ -7,6 +7,7 @@ every period, Omega, passenger bookkeeping against SUMO's own tripinfo, and repo
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -212,6 +213,18 @@ def test_a_busy_taxi_counts_where_its_passenger_gets_off(setup, tmp_path):
         np.testing.assert_array_equal(res.counts.n_s[0, t, :Z], seen.free[t] + seen.busy[t])
         moved += int(np.abs(seen.busy[t] - seen.busy_road[t]).sum())
     assert sum(b.sum() for b in seen.busy.values()) > 0 and moved > 0  # busy taxis, some not yet in their zone
+
+
+def test_a_passenger_who_got_a_taxi_is_delivered_after_a_short_drain(setup, tmp_path):
+    """With a drain far shorter than a ride, the taxis still deliver the passengers they have
+    (the model counts a trip as served when it gets a taxi): nobody assigned is left pending."""
+    short = dataclasses.replace(setup, settings=dataclasses.replace(setup.settings, drain_s=5.0))
+    res = run_in_sumo(short, "greedy", tmp_path).result
+    trips = res.trips
+    late = trips[trips["request_s"] > (setup.domain.horizon * setup.scenario.period_s) - 120]
+    assert len(late) > 0 and late["assigned_s"].notna().any()  # some got a taxi just before the end
+    assert (trips.loc[trips["assigned_s"].notna(), "status"] == "served").all()
+    assert (trips.loc[trips["status"] == "pending", "assigned_s"].isna()).all()
 
 
 def test_without_busy_states_a_busy_taxi_moves_once_it_has_dropped_off(setup, tmp_path):

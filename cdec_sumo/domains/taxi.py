@@ -126,7 +126,8 @@ class TaxiDomain(Domain):
                 return dz, nhat, p_pick, q, np.minimum(dz, nhat), None
             cal = self.calibration
             moved = None if cal.rho == 1.0 else nhat - n_sa[:, : self.n_zones, 0]  # arrived by a move
-            sv = service(nhat, dz, cal.kappa_at(t), cal.beta, self._shares, cal.gamma, moved=moved, rho=cal.rho)
+            sv = service(nhat, dz, cal.kappa_at(t), cal.beta, self._shares, cal.gamma, moved=moved, rho=cal.rho,
+                         sharpness=cal.sharpness)
             trips = np.where(nhat > 0, sv.served_by / nhat, 0.0)  # trips per taxi of each zone
             # A taxi with work ends where one of its trips (own zone's or a neighbour's) ends.
             dest = sv.own[..., None] * q + np.einsum("bnz,bzk->bnk", sv.used, q)

@@ -19,7 +19,8 @@ passengers not in a taxi ``patience_s`` after their request give up (see
 :class:`~cdec_sumo.sumo.fleet.Fleet`). A *native* run (the SUMO peer) leaves dispatch and
 idling to SUMO (patience stays the bridge's) and records the same counts with every taxi on
 slot 0. After the last period the run drains (``drain_s``): no more decisions, dispatch goes
-on, so late passengers of the last period can still be served.
+on, so late passengers of the last period can still be served, and then every taxi that has a
+passenger delivers them (at most ``RIDE_OUT_S``): a passenger who got a taxi counts as served.
 
 Fares are booked per delivered passenger (``fare[origin, destination]`` of the scenario, to
 the period of the request), empty driving from SUMO's odometers (distance minus occupied
@@ -51,6 +52,7 @@ from .runner import SumoRunner, SumoTrouble
 
 PENDING, SERVED, LOST = 0, 1, 2
 STATUS_NAMES = ("pending", "served", "lost")
+RIDE_OUT_S = 3600.0  # after the drain: the longest a taxi has to deliver the passengers it has
 KPI_COLUMNS = ("requests", "served", "unserved", "revenue", "move_cost", "qos_penalty", "objective")
 
 
@@ -236,10 +238,17 @@ class Bridge:
                 nxt["check"] = now + 60.0
 
     def _drain(self) -> None:
-        """After the horizon: no decisions, dispatch goes on until every passenger is done."""
+        """After the horizon: no decisions; dispatch goes on for ``drain_s`` or until every
+        passenger is done, then taxis that still have a passenger (to pick up or on board) take
+        them where they are going, for at most ``RIDE_OUT_S`` more. A passenger who got a taxi
+        is served, however long their ride: the model's ``served`` counts trips that got a taxi."""
         run = self.runner
         end = run.time_s + self.settings.drain_s
         while (self.pax_status == PENDING).any() and run.time_s < end:
+            self._simulate_until(min(end, run.time_s + 60.0))
+        end += RIDE_OUT_S
+        while ((self.pax_status == PENDING).any() and run.time_s < end
+               and len(self.api.vehicle.getTaxiFleet(-1)) > len(self.api.vehicle.getTaxiFleet(0))):  # one has a passenger
             self._simulate_until(min(end, run.time_s + 60.0))
 
     # ------------------------------------------------------------------ period start

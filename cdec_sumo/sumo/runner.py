@@ -75,7 +75,8 @@ class SumoSettings:
     gridlock_s: float = 900.0
     """No taxi moved for this long while some were busy: the run stops as gridlocked."""
     drain_s: float = 900.0
-    """After the last period: seconds to let waiting and riding passengers finish (no decisions)."""
+    """After the last period: seconds of dispatch for the passengers still waiting (no decisions);
+    then the taxis that have passengers deliver them (at most an hour more)."""
     taxi_speed_factor: float = 1.0
     """Speed factor of the taxi vehicle type."""
     pickup_s: float = 10.0
