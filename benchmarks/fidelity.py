@@ -134,8 +134,8 @@ def calibrate(name: str, scen, args, cache: Path) -> Path:
     path = cache / name / "calibration.toml"
     save_calibration(cal, path)
     print(f"{name}: calibrated on {len(explore) * len(args.fit_seeds)} SUMO runs ({', '.join(explore)}): kappa "
-          f"{cal.kappa.min():.2f}..{cal.kappa.max():.2f}, beta {cal.beta.min():.2f}..{cal.beta.max():.2f}, rho {cal.rho:.2f} "
-          f"({path})", flush=True)
+          f"{cal.kappa.min():.2f}..{cal.kappa.max():.2f}, beta {cal.beta.min():.2f}..{cal.beta.max():.2f}, rho {cal.rho:.2f}, "
+          f"sharpness {cal.sharpness:g} ({path})", flush=True)
     return path
 
 

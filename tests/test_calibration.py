@@ -310,6 +310,13 @@ def test_calibrate_command_on_a_small_grid(tmp_path, capsys):
     assert times["rides"].sum() == (fit_rows["own"] + fit_rows["cross"]).sum() > 0
     assert (times["ride_s_median"] > 0).all() and (times["wait_s_mean"] >= 0).all()
     assert "median ride" in printed
+    # the moves of the fit runs (mix0.5 moves half the free taxis): each timed one took time
+    moves = pd.read_parquet(out / "move_times.parquet")
+    assert moves["moves"].sum() > 0 and (moves["origin"] != moves["target"]).all()
+    assert ((moves["arrived"] >= 0) & (moves["arrived"] <= 1)).all()
+    assert (moves["arrived"] * moves["moves"]).sum() > 0.5 * moves["moves"].sum()  # most get there
+    assert (moves.loc[moves["arrived"] > 0, "duration_s_median"] > 0).all()
+    assert "got to their target zone" in printed
     # A scenario naming the file: the calibrated model runs (simulate, in-process).
     toml = Path("scenarios/grid3/scenario.toml").read_text().replace("../../networks", str(Path("networks").resolve()))
     (tmp_path / "s.toml").write_text(toml + f'\n[calibration]\nfile = "{out / "calibration.toml"}"\n')

@@ -251,6 +251,19 @@ def test_repositioned_idle_taxis_arrive_in_their_target_zone_without_teleporting
     t, i, j, i2 = np.nonzero(res.counts.n_sas[0])
     assert len(t) > 0
     np.testing.assert_array_equal(dom.zone_of_state[i2], dom.target[i, j])  # landed where sent
+    # every move is timed: sent at its period's start (free taxis), in the target zone within the period
+    mv = res.moves
+    assert len(mv) == res.kpis["moves"].sum() and (mv["origin"] != mv["target"]).all()
+    P = empty.scenario.period_s
+    since = mv["sent_s"] - mv["period"] * P
+    assert ((since >= 0) & (since <= 5)).all()  # (the fleet enters the network in the first second)
+    assert mv["duration_s"].notna().all() and (mv["duration_s"] > 0).all() and (mv["duration_s"] < P).all()
+    # the taxi is in the target zone at its next period start (the counts), and a move's
+    # origin is where the counts had the taxi
+    per = mv.groupby(["period", "origin", "target"]).size()
+    zid = list(empty.zmap.zone_ids)
+    for (t_, a, b), n in per.items():
+        assert res.counts.n_sa[0, t_, zid.index(a), list(dom.target[zid.index(a)]).index(zid.index(b))] >= n
 
 
 def test_same_seed_same_run(greedy, setup, tmp_path):

@@ -89,6 +89,7 @@ class BridgeResult:
     wall_sumo_s: float  # inside SUMO's simulation steps
     wall_routing_s: float = 0.0  # inside the commands SUMO answers by routing a taxi (dispatch, moves)
     collisions: int = 0  # vehicles SUMO reported colliding (counted, not teleported: --collision.action warn)
+    moves: pd.DataFrame | None = None  # every move sent (Bridge.move_table): zones, period, sent and arrival times
 
 
 def move_cost_per_km(scenario) -> float:
@@ -222,6 +223,7 @@ class Bridge:
             if now >= nxt["dispatch"]:
                 self._expire(now)
                 if not self.native:
+                    self.fleet.note_arrivals(now)
                     self._after_drop_off(now)
                     self.fleet.dispatch(now)
                 self.unstuck[min(int(now // self.period_s), self.H - 1)] += self.fleet.unstick()
@@ -255,6 +257,8 @@ class Bridge:
     def _read_states(self, t: int) -> None:
         """``n_s[t]``; for t > 0 also closes ``n_sas[t-1]`` and the period's empty distance."""
         fleet, domain = self.fleet, self.domain
+        if not self.native:
+            fleet.note_arrivals(self.runner.time_s)
         zone = fleet.read_zones()
         arrived = fleet.target == zone
         fleet.target[arrived] = -1
@@ -314,7 +318,7 @@ class Bridge:
                     if target[k] != domain.zone_of_state[state[k]]:
                         self.pending[k] = target[k]
                 elif target[k] != fleet.zone[k]:
-                    fleet.send(int(k), int(target[k]))
+                    fleet.send(int(k), int(target[k]), now_s=self.runner.time_s)
                 else:
                     fleet.hold(int(k))
             self.moves[t] = fleet.stats.moves - moves0
@@ -334,7 +338,7 @@ class Bridge:
         t = min(int(now // self.period_s), self.H - 1)
         moves0, failed0 = fleet.stats.moves, fleet.stats.move_failed
         for k in waiting[empty[waiting]]:
-            fleet.send(int(k), int(self.pending[k]))
+            fleet.send(int(k), int(self.pending[k]), now_s=now)
             self.pending[k] = -1
         self.moves[t] += fleet.stats.moves - moves0
         self.move_failed[t] += fleet.stats.move_failed - failed0
@@ -411,6 +415,20 @@ class Bridge:
             "status": np.asarray(STATUS_NAMES, dtype=object)[self.pax_status],
         })
 
+    def move_table(self) -> pd.DataFrame:
+        """Every move sent so far: taxi, zones, the period it was sent in, when, and when the
+        taxi was in its target zone (checked every dispatch tick; NaN: it got a passenger or a
+        new move first, or the run ended), and the duration in seconds."""
+        log = self.fleet.move_records()
+        zid = np.asarray(self.zmap.zone_ids, dtype=object)
+        arr = np.array([r[1:] for r in log], float).reshape(-1, 4)
+        sent, got = arr[:, 2], arr[:, 3]
+        return pd.DataFrame({
+            "taxi": np.asarray([self.fleet.ids[r[0]] for r in log], dtype=object),
+            "origin": zid[arr[:, 0].astype(int)], "target": zid[arr[:, 1].astype(int)],
+            "period": np.minimum(sent // self.period_s, self.H - 1).astype(int), "sent_s": sent,
+            "arrived_s": got, "duration_s": got - sent})
+
     def kpis(self, trips: pd.DataFrame | None = None) -> pd.DataFrame:
         """Per-period KPIs of the finished periods (the abstract simulator's columns first).
 
@@ -436,7 +454,7 @@ class Bridge:
             status=self.status, message=self.message, teleports=self.runner.stats.teleports,
             sim_s=self._sim_time(),
             wall_s=time.perf_counter() - self._wall0, wall_sumo_s=self.runner.stats.wall_step_s,
-            wall_routing_s=self.fleet.stats.routing_s, collisions=self.runner.stats.collisions)
+            wall_routing_s=self.fleet.stats.routing_s, collisions=self.runner.stats.collisions, moves=self.move_table())
 
 
 def period_kpis(bridge: Bridge, trips: pd.DataFrame) -> pd.DataFrame:

@@ -15,8 +15,12 @@ Writes to ``DIR``:
 - ``fit.png``: predicted against observed served per zone and period, test runs.
 - ``ride_times.parquet``: per zone pair, SUMO's rides (fit seeds): count, mean and median ride
   (pickup to drop-off) and mean wait (request to pickup) in seconds.
+- ``move_times.parquet``: per zone pair, the bridge's repositioning moves (fit seeds): count,
+  share that got to the target zone (a taxi may get a passenger or a new move first), mean and
+  median duration in seconds of those that got there.
 - ``runs/<policy>-<seed>.parquet``: each run's rows (and ``.rides.parquet``: its served
-  passengers' waits and rides), so that an interrupted calibration resumes.
+  passengers' waits and rides; ``.moves.parquet``: its moves), so that an interrupted
+  calibration resumes.
 
 Each SUMO run takes what one ``validate`` run takes (Luxembourg: ~2 minutes); ``--workers N``
 runs N at once on a local Ray (``--address``: a Ray cluster), each SUMO in its own process.
@@ -123,6 +127,22 @@ def ride_rows(domain, result, policy: str, seed: int) -> pd.DataFrame:
                          "ride_s": (trips["dropoff_s"] - trips["pickup_s"]).to_numpy(float)})
 
 
+def move_rows(result, policy: str, seed: int) -> pd.DataFrame:
+    """Every repositioning move of one SUMO run (the bridge's ``moves``): zones, period, duration."""
+    mv = result.moves if result.moves is not None else pd.DataFrame(
+        columns=["origin", "target", "period", "duration_s"])
+    return pd.DataFrame({"policy": policy, "seed": seed, "period": mv["period"].to_numpy(int),
+                         "origin": mv["origin"].to_numpy(object), "target": mv["target"].to_numpy(object),
+                         "duration_s": mv["duration_s"].to_numpy(float)})
+
+
+def move_times(moves: pd.DataFrame) -> pd.DataFrame:
+    """Per zone pair: moves, the share that got there, mean and median duration (s) of those."""
+    g = moves.groupby(["origin", "target"], sort=True)["duration_s"]
+    return pd.DataFrame({"moves": g.size(), "arrived": g.count() / g.size(), "duration_s_mean": g.mean(),
+                         "duration_s_median": g.median()}).reset_index()
+
+
 def ride_times(rides: pd.DataFrame) -> pd.DataFrame:
     """Per zone pair: rides, mean and median ride and wait in seconds."""
     g = rides.groupby(["origin", "destination"], sort=True)
@@ -146,15 +166,16 @@ def observations(df: pd.DataFrame, zones: list[str]):
 
 
 # ---------------------------------------------------------------------- running
-def one_run(name: str, seed: int, policy, setup) -> tuple[pd.DataFrame, pd.DataFrame, str]:
-    """One exploration run in SUMO: its rows, its rides, and a note where SUMO stopped early."""
+def one_run(name: str, seed: int, policy, setup) -> tuple[pd.DataFrame, pd.DataFrame, pd.DataFrame, str]:
+    """One exploration run in SUMO: its rows, rides and moves, and a note where SUMO stopped early."""
     from .validate import run_in_sumo
 
     with tempfile.TemporaryDirectory(prefix="cdec-calibrate-") as tmp:
         outcome = run_in_sumo(setup, name, Path(tmp), policy=policy, native=policy is None, write=False)
     res = outcome.result
     note = "" if res.status == "ok" else f"{res.status}: {res.message}"
-    return run_rows(setup.domain, res, name, seed), ride_rows(setup.domain, res, name, seed), note
+    return (run_rows(setup.domain, res, name, seed), ride_rows(setup.domain, res, name, seed),
+            move_rows(res, name, seed), note)
 
 
 def collect(scen, policies: list[str], seeds: list[int], runs_dir: Path, workers: int = 1,
@@ -173,23 +194,26 @@ def collect(scen, policies: list[str], seeds: list[int], runs_dir: Path, workers
                 frames.append(pd.read_parquet(path))
                 continue
             todo.append((name, seed, exploration_policy(name, scen, setups[seed].domain), setups[seed]))
-    for i, (rows, rides, note) in map_jobs(one_run, todo, workers=min(workers, len(todo)), address=address,
+    for i, (rows, rides, moves, note) in map_jobs(one_run, todo, workers=min(workers, len(todo)), address=address,
                                            label=f"calibrate {scen.name}"):
         name, seed = todo[i][:2]
         if note:
             print(f"  {name} seed {seed}: {note} (its finished periods are used)", flush=True)
         write_table(rides, runs_dir / f"{name}-{seed}.rides.parquet")
+        write_table(moves, runs_dir / f"{name}-{seed}.moves.parquet")
         write_table(rows, runs_dir / f"{name}-{seed}.parquet")  # last: its presence marks the run done
         frames.append(rows)
     return pd.concat(frames, ignore_index=True) if frames else pd.DataFrame()
 
 
-def collected_rides(policies: list[str], seeds: list[int], runs_dir: Path) -> pd.DataFrame:
-    """The rides of the runs :func:`collect` kept (runs kept before rides were recorded have none)."""
+def collected(kind: str, policies: list[str], seeds: list[int], runs_dir: Path) -> pd.DataFrame:
+    """The ``kind`` ("rides" or "moves") records of the runs :func:`collect` kept (runs kept
+    before they were recorded have none)."""
     parts = [pd.read_parquet(p) for seed in seeds for name in policies
-             if (p := runs_dir / f"{name}-{seed}.rides.parquet").exists()]
-    return pd.concat(parts, ignore_index=True) if parts else pd.DataFrame(
-        columns=["policy", "seed", "period", "origin", "destination", "wait_s", "ride_s"])
+             if (p := runs_dir / f"{name}-{seed}.{kind}.parquet").exists()]
+    columns = {"rides": ["policy", "seed", "period", "origin", "destination", "wait_s", "ride_s"],
+               "moves": ["policy", "seed", "period", "origin", "target", "duration_s"]}[kind]
+    return pd.concat(parts, ignore_index=True) if parts else pd.DataFrame(columns=columns)
 
 
 def fit_scenario(rows: pd.DataFrame, horizon: int, W: np.ndarray, zones: list[str]):
@@ -308,9 +332,10 @@ def run_calibrate(args) -> int:
     head = (f"{scen.name}: calibrated on {fit_rows.groupby(['policy', 'seed']).ngroups} SUMO runs "
             f"(policies {', '.join(args.policies)}; seeds {' '.join(map(str, args.fit_seeds))}); "
             f"kappa {cal.kappa.min():.2f}..{cal.kappa.max():.2f} trips per taxi and period, "
-            f"beta {cal.beta.min():.2f}..{cal.beta.max():.2f}, rho {cal.rho:.2f} (a mover's share of a stayer's capacity)")
+            f"beta {cal.beta.min():.2f}..{cal.beta.max():.2f}, rho {cal.rho:.2f} (a mover's share of a stayer's capacity), "
+            f"sharpness {cal.sharpness:g} (inf: service saturates abruptly)")
     text = [head]
-    rides = collected_rides(list(args.policies), list(args.fit_seeds), out / "runs")
+    rides = collected("rides", list(args.policies), list(args.fit_seeds), out / "runs")
     if len(rides):
         write_table(ride_times(rides), out / "ride_times.parquet")
         long = float((rides["ride_s"] > scen.period_s).mean())
@@ -318,6 +343,15 @@ def run_calibrate(args) -> int:
                     f"median ride {rides['ride_s'].median():.0f} s, {long:.1%} of rides longer than a period of "
                     f"{scen.period_s:.0f} s (per zone pair: ride_times.parquet; a large share wants "
                     f"[busy] max_periods >= 1)")
+    moves = collected("moves", list(args.policies), list(args.fit_seeds), out / "runs")
+    if len(moves):
+        write_table(move_times(moves), out / "move_times.parquet")
+        got = moves["duration_s"].dropna()
+        within = float((got < scen.period_s).sum() / len(moves))
+        text.append(f"moves in SUMO (fit seeds, {len(moves)} moves): {len(got) / len(moves):.1%} got to their "
+                    f"target zone (the others got a passenger or a new move first), median "
+                    f"{got.median():.0f} s; {within:.1%} within a period of {scen.period_s:.0f} s "
+                    f"(per zone pair: move_times.parquet)")
     if not test.empty:
         report, _ = fit_report(cal, test, zones, W)
         text += [f"served per test run (seeds {' '.join(map(str, args.test_seeds))}; model given SUMO's nhat "
@@ -334,5 +368,5 @@ def run_calibrate(args) -> int:
 
 
 __all__ = ["add_calibrate_args", "run_calibrate", "run_rows", "ride_rows", "ride_times", "observations", "collect",
-           "collected_rides", "exploration_policy",
+           "collected", "move_rows", "move_times", "exploration_policy",
            "fit_scenario", "DEFAULT_POLICIES", "NATIVE_MAX_TAXIS"]

@@ -17,6 +17,7 @@ numpy only; the count model is the bridge's business.
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 from itertools import chain
@@ -45,6 +46,8 @@ class DispatchStats:
     unstuck: int = 0  # stuck vehicles moved to a lane that leads on, rerouted around a turn, or forced in (Fleet.unstick)
     routing_s: float = 0.0  # wall time of the commands SUMO answers by routing a taxi (dispatch, new stop)
     assignment: dict[str, tuple[str, float, int]] = field(default_factory=dict)  # person -> (taxi, time_s, taxi's zone)
+    move_log: list[tuple[int, int, int, float, float]] = field(default_factory=list)  # every move sent:
+    # (taxi, from zone, to zone, sent at s, in the target zone at s; NaN: did not get there)
 
 
 class Fleet:
@@ -64,6 +67,7 @@ class Fleet:
         self.stats = DispatchStats()
         self._res_xy: dict[str, tuple[float, float]] = {}
         self._helped: dict[str, str] = {}  # stuck vehicle -> _REROUTED | _FORCING, until it has moved
+        self._moving: dict[int, tuple[int, int, float]] = {}  # taxi -> (from zone, to zone, sent at s)
 
     # ------------------------------------------------------------------ reading
     def _edge_zone(self, v: str) -> int:
@@ -149,14 +153,18 @@ class Fleet:
         return total, occupied
 
     # ------------------------------------------------------------------ commands
-    def send(self, k: int, zone: int, near: bool = False) -> bool:
+    def send(self, k: int, zone: int, near: bool = False, now_s: float = math.nan) -> bool:
         """Send free taxi k to an edge of ``zone`` and park it there; False if SUMO refused.
 
         The edge is random (``near``: the one starting closest to the taxi), never its own.
+        A move sent at ``now_s`` is timed until the taxi is in ``zone`` (:meth:`note_arrivals`).
         """
         api, v = self.api, self.ids[k]
         veh = api.vehicle
         here = veh.getRoadID(v)
+        src = self._edge_zone(v)
+        if src >= 0:
+            self.zone[k] = src  # where it sets off from (a taxi that was busy has moved since)
         edges = [e for e in self.zmap.usable[zone] if e != here] or self.zmap.usable[zone]
         if near:
             x, y = veh.getPosition(v)
@@ -181,12 +189,37 @@ class Fleet:
             self.stats.routing_s += time.perf_counter() - t0
         self.target[k] = zone
         self.stats.moves += 1
+        self._end_move(k, math.nan)  # a move it was still on did not get there
+        self._moving[k] = (int(self.zone[k]), int(zone), float(now_s))
         return True
 
     def hold(self, k: int) -> None:
         """Free taxi k stays in its current zone: a repositioning taxi outside its target turns back."""
         if self.target[k] >= 0 and self.target[k] != self.zone[k]:
             self.send(k, int(self.zone[k]))
+            self._moving.pop(k, None)  # turning back is not a move (the one it was on is logged)
+
+    def _end_move(self, k: int, arrived_s: float) -> None:
+        if k in self._moving:
+            src, dst, t0 = self._moving.pop(k)
+            self.stats.move_log.append((k, src, dst, t0, arrived_s))
+
+    def move_records(self) -> list[tuple[int, int, int, float, float]]:
+        """``stats.move_log`` and the moves still under way (not there yet: NaN)."""
+        return self.stats.move_log + [(k, a, b, t0, math.nan) for k, (a, b, t0) in self._moving.items()]
+
+    def note_arrivals(self, now_s: float) -> None:
+        """Time the moves whose taxi is in its target zone now (``stats.move_log``; call it
+        before :meth:`dispatch`); a move whose taxi got a new one first is logged as not there."""
+        if not self._moving:
+            return
+        present = set(self.api.vehicle.getIDList())
+        for k in list(self._moving):
+            dst = self._moving[k][1]
+            if self.target[k] != dst:
+                self._end_move(k, math.nan)
+            elif self.ids[k] in present and self._edge_zone(self.ids[k]) == dst:
+                self._end_move(k, float(now_s))
 
     def give_up(self, persons) -> list[str]:
         """Remove those of ``persons`` (patience ran out) that no taxi is assigned to; returns them.
