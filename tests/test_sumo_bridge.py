@@ -315,3 +315,27 @@ def test_taxis_and_passengers_only_use_edges_long_enough_for_a_taxi():
     assert all(length[e] >= MIN_EDGE_M for e in drt.passengers["from_edge"])
     assert all(length[e] >= MIN_EDGE_M for e in drt.passengers["to_edge"])
     assert ((drt.taxis["pos"] > 0) & (drt.taxis["pos"] < drt.taxis["edge"].map(length))).all()
+
+
+class MoveThenStay(Policy):
+    """Every free taxi drives to slot 1 in even periods and stays in odd ones."""
+
+    def probs(self, domain, obs, n_s, d_t, t):
+        pi = np.zeros((n_s.shape[0], domain.n_states, domain.n_actions))
+        pi[..., 1 if t % 2 == 0 else 0] = 1.0
+        return pi
+
+
+def test_a_taxi_told_to_stay_while_still_on_its_move_turns_back_and_that_is_not_a_move(setup, tmp_path):
+    """Periods shorter than a move: at an odd period start many taxis are still on the way and
+    are told to stay; they drive back into their zone, and the moves KPI counts only the moves
+    their actions asked for (the logged ones), none in the stay periods."""
+    scen = setup.scenario.with_overrides(demand_mean=np.zeros_like(setup.scenario.demand_mean), period_s=40.0)
+    short = prepare(scen, seed=0)
+    res = run_in_sumo(short, "move-then-stay", tmp_path, policy=MoveThenStay(), write=False).result
+    assert res.status == "ok"
+    moves = res.kpis["moves"].to_numpy()
+    assert moves[0::2].sum() > 0 and moves[1::2].sum() == 0
+    assert moves.sum() == len(res.moves)
+    late = res.moves[res.moves["duration_s"].isna()]  # turned back before they got there
+    assert len(late) > 0 and (late["period"] % 2 == 0).all()

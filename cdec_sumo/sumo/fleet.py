@@ -43,6 +43,7 @@ class DispatchStats:
     failed: int = 0
     moves: int = 0
     move_failed: int = 0
+    turned_back: int = 0  # repositioning taxis told to stay, driving back into their zone (not moves)
     unstuck: int = 0  # stuck vehicles moved to a lane that leads on, rerouted around a turn, or forced in (Fleet.unstick)
     routing_s: float = 0.0  # wall time of the commands SUMO answers by routing a taxi (dispatch, new stop)
     assignment: dict[str, tuple[str, float, int]] = field(default_factory=dict)  # person -> (taxi, time_s, taxi's zone)
@@ -159,12 +160,34 @@ class Fleet:
         The edge is random (``near``: the one starting closest to the taxi), never its own.
         A move sent at ``now_s`` is timed until the taxi is in ``zone`` (:meth:`note_arrivals`).
         """
+        src = self._edge_zone(self.ids[k])
+        if src >= 0:
+            self.zone[k] = src  # where it sets off from (a taxi that was busy has moved since)
+        if not self._route_to(k, zone, near):
+            self.stats.move_failed += 1
+            return False
+        self.stats.moves += 1
+        self._end_move(k, math.nan)  # a move it was still on did not get there
+        self._moving[k] = (int(self.zone[k]), int(zone), float(now_s))
+        return True
+
+    def hold(self, k: int) -> None:
+        """Free taxi k stays in its current zone: a repositioning taxi outside its target turns
+        back (not a move: its action is to stay; the move it was on is logged as not there)."""
+        if self.target[k] >= 0 and self.target[k] != self.zone[k]:
+            home = int(self.zone[k])
+            src = self._edge_zone(self.ids[k])
+            if src >= 0:
+                self.zone[k] = src
+            if self._route_to(k, home):
+                self.stats.turned_back += 1
+                self._end_move(k, math.nan)
+
+    def _route_to(self, k: int, zone: int, near: bool = False) -> bool:
+        """Give taxi k a parking stop on an edge of ``zone`` (see :meth:`send`); False if SUMO refused."""
         api, v = self.api, self.ids[k]
         veh = api.vehicle
         here = veh.getRoadID(v)
-        src = self._edge_zone(v)
-        if src >= 0:
-            self.zone[k] = src  # where it sets off from (a taxi that was busy has moved since)
         edges = [e for e in self.zmap.usable[zone] if e != here] or self.zmap.usable[zone]
         if near:
             x, y = veh.getPosition(v)
@@ -183,21 +206,11 @@ class Fleet:
             else:
                 veh.insertStop(v, 0, edge, pos=pos, duration=1e6, flags=1)
         except Exception:  # e.g. no route to the edge: the taxi stays where it is
-            self.stats.move_failed += 1
             return False
         finally:
             self.stats.routing_s += time.perf_counter() - t0
         self.target[k] = zone
-        self.stats.moves += 1
-        self._end_move(k, math.nan)  # a move it was still on did not get there
-        self._moving[k] = (int(self.zone[k]), int(zone), float(now_s))
         return True
-
-    def hold(self, k: int) -> None:
-        """Free taxi k stays in its current zone: a repositioning taxi outside its target turns back."""
-        if self.target[k] >= 0 and self.target[k] != self.zone[k]:
-            self.send(k, int(self.zone[k]))
-            self._moving.pop(k, None)  # turning back is not a move (the one it was on is logged)
 
     def _end_move(self, k: int, arrived_s: float) -> None:
         if k in self._moving:
