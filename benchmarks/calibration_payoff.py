@@ -12,7 +12,8 @@ learned policies, all on the same passengers and initial fleet.
 
 Prints served passengers per seed and policy, means with 95% t-intervals over the seeds, and
 whether the best learned policy trained on the calibrated model beats every non-learned one in
-every seed and the same learner trained on the thesis model. Last line:
+every seed and the same learner trained on the thesis model, and how many passengers the best
+non-learned policy leaves unserved in each seed (the most any policy can gain over it). Last line:
 ``scenario=<s> cal_wins=<k>/<n> best_cal=<x> best_rule=<y> uncal_same=<z>`` (x: mean served of
 the best calibrated learner; y: of the best non-learned policy; z: the same learner trained on
 the thesis model).
@@ -105,6 +106,7 @@ def main(argv=None) -> int:
                     name=sumo_validate.run_name)
     served = {n: [next(r["served"] for r in rows if r["policy"] == n and r["seed"] == s) for s in args.seeds]
               for n in names}
+    requests = [next(r["served"] / r["rate"] for r in rows if r["seed"] == s and r["rate"] > 0) for s in args.seeds]
 
     print()
     print(f"served passengers in SUMO ({name}, seeds {' '.join(map(str, args.seeds))}):")
@@ -121,6 +123,10 @@ def main(argv=None) -> int:
     over_same = sum(served[best_cal][k] > served[same][k] for k in range(len(args.seeds)))
     diff = [served[best_cal][k] - served[best_rule][k] for k in range(len(args.seeds))]
     m, h = mean_ci(diff)
+    print(f"{'requests':<16}" + "".join(f"{v:>10.0f}" for v in requests))
+    left = [requests[k] - max(served[p][k] for p in peers) for k in range(len(args.seeds))]
+    print(f"the best non-learned policy of each seed leaves {', '.join(f'{v:.0f}' for v in left)} passengers unserved: "
+          f"the most a learned policy can gain there" + (" (none: it cannot beat it in that seed)" if min(left) < 0.5 else ""))
     print(f"best learned on the calibrated model: {best_cal} ({np.mean(served[best_cal]):.1f}); best non-learned: "
           f"{best_rule} ({np.mean(served[best_rule]):.1f}); gain {m:+.1f} ± {h:.1f} passengers (95% CI over seeds)")
     print(f"{best_cal} beats every non-learned policy ({', '.join(peers)}) in {wins}/{len(args.seeds)} seeds, "
