@@ -110,11 +110,11 @@ def main(argv=None) -> int:
 
     print()
     print(f"served passengers in SUMO ({name}, seeds {' '.join(map(str, args.seeds))}):")
-    print(f"{'policy':<16}" + "".join(f"{'seed ' + str(s):>10}" for s in args.seeds) + f"{'mean':>10}{'95% CI':>10}")
+    print(f"{'policy':<19}" + "".join(f"{'seed ' + str(s):>10}" for s in args.seeds) + f"{'mean':>10}{'95% CI':>10}")
     for n in names:
         m, h = mean_ci(served[n])
         label = n if not n.endswith("-cal") else n.replace("-cal", " (calibrated)")
-        print(f"{label:<16}" + "".join(f"{v:>10.0f}" for v in served[n]) + f"{m:>10.1f}{'±' + format(h, '.1f'):>10}")
+        print(f"{label:<19}" + "".join(f"{v:>10.0f}" for v in served[n]) + f"{m:>10.1f}{'±' + format(h, '.1f'):>10}")
     peers = [n for n in names if n in RULES or n == NATIVE]
     best_rule = max(peers, key=lambda n: np.mean(served[n]))
     best_cal = max([a + "-cal" for a in LEARNERS], key=lambda n: np.mean(served[n]))
@@ -123,7 +123,7 @@ def main(argv=None) -> int:
     over_same = sum(served[best_cal][k] > served[same][k] for k in range(len(args.seeds)))
     diff = [served[best_cal][k] - served[best_rule][k] for k in range(len(args.seeds))]
     m, h = mean_ci(diff)
-    print(f"{'requests':<16}" + "".join(f"{v:>10.0f}" for v in requests))
+    print(f"{'requests':<19}" + "".join(f"{v:>10.0f}" for v in requests))
     left = [requests[k] - max(served[p][k] for p in peers) for k in range(len(args.seeds))]
     print(f"the best non-learned policy of each seed leaves {', '.join(f'{v:.0f}' for v in left)} passengers unserved: "
           f"the most a learned policy can gain there" + (" (none: it cannot beat it in that seed)" if min(left) < 0.5 else ""))
