@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 from pathlib import Path
 
 import numpy as np
@@ -291,6 +292,9 @@ def test_calibrate_command_on_a_small_grid(tmp_path, capsys):
     assert main(args) == 0
     printed = capsys.readouterr().out
     assert "largest |error|" in printed and "[calibration]" in printed
+    # each test run's line ends with the share served by another zone's taxis, SUMO's and the model's
+    report = printed[printed.index("cross SUMO"):].splitlines()[1:3]
+    assert len(report) == 2 and all(re.fullmatch(r".* \d+\.\d% +\d+\.\d%", line) for line in report)
     scen = load_scenario("scenarios/grid3")
     cal = load_calibration(out / "calibration.toml", list(scen.zone_ids), scen.horizon)
     assert (cal.kappa > 0).all() and cal.meta["fit_seeds"] == [0]

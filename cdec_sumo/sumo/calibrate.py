@@ -233,11 +233,13 @@ def fit_scenario(rows: pd.DataFrame, horizon: int, W: np.ndarray, zones: list[st
 
 # ---------------------------------------------------------------------- report
 def fit_report(cal, test: pd.DataFrame, zones: list[str], W: np.ndarray) -> tuple[str, dict]:
-    """Served passengers per test run: SUMO, the thesis model and the calibrated one."""
+    """Served passengers per test run: SUMO, the thesis model and the calibrated one, and the
+    share of them served by taxis of another zone (SUMO's, the calibrated model's)."""
     from ..calibration import Calibration, predict
 
     thesis = Calibration.thesis(zones, len(cal.kappa))
-    lines = [f"{'policy':>14} {'seed':>4} {'served':>8} {'thesis':>8} {'err':>7} {'calibrated':>10} {'err':>7}"]
+    lines = [f"{'policy':>14} {'seed':>4} {'served':>8} {'thesis':>8} {'err':>7} {'calibrated':>10} {'err':>7}"
+             f" {'cross SUMO':>10} {'calibrated':>10}"]
     worst = {"thesis": 0.0, "calibrated": 0.0}
     from .validate import NATIVE
 
@@ -245,11 +247,15 @@ def fit_report(cal, test: pd.DataFrame, zones: list[str], W: np.ndarray) -> tupl
         obs = observations(df, zones)
         sumo = float((obs.own + obs.cross).sum())
         a = float(predict(thesis, obs, W).served.sum())
-        b = float(predict(cal.native if policy == NATIVE and cal.native else cal, obs, W).served.sum())
+        sv = predict(cal.native if policy == NATIVE and cal.native else cal, obs, W)
+        b = float(sv.served.sum())
+        cross_s = float(obs.cross.sum()) / sumo if sumo and policy != NATIVE else math.nan  # (native: not known)
+        cross_m = float(sv.cross.sum()) / b if b else math.nan
         ea, eb = (a - sumo) / sumo if sumo else math.nan, (b - sumo) / sumo if sumo else math.nan
         worst["thesis"] = max(worst["thesis"], abs(ea))
         worst["calibrated"] = max(worst["calibrated"], abs(eb))
-        lines.append(f"{policy:>14} {seed:>4d} {sumo:>8.0f} {a:>8.0f} {ea:>+7.1%} {b:>10.0f} {eb:>+7.1%}")
+        lines.append(f"{policy:>14} {seed:>4d} {sumo:>8.0f} {a:>8.0f} {ea:>+7.1%} {b:>10.0f} {eb:>+7.1%}"
+                     + "".join(f" {'-' if math.isnan(v) else format(v, '.1%'):>10}" for v in (cross_s, cross_m)))
     lines.append(f"largest |error|: thesis model {worst['thesis']:.1%}, calibrated {worst['calibrated']:.1%}")
     return "\n".join(lines), worst
 
