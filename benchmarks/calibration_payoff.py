@@ -33,7 +33,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-from cdec_sumo.calibration import neighbour_shares, save_calibration  # noqa: E402
+from cdec_sumo.calibration import save_calibration  # noqa: E402
 from cdec_sumo.domains import make_domain  # noqa: E402
 from cdec_sumo.scenario import load_scenario  # noqa: E402
 from cdec_sumo.sumo.calibrate import DEFAULT_POLICIES, NATIVE_MAX_TAXIS, collect, fit_scenario  # noqa: E402
@@ -51,11 +51,10 @@ def calibrated_scenario(name: str, scen, args, cache: Path) -> Path:
     folder = cache / name
     cal_path = folder / "calibration.toml"
     if not cal_path.exists():
-        zones = list(scen.zone_ids)
         explore = list(DEFAULT_POLICIES) + ([NATIVE] if scen.fleet_size <= NATIVE_MAX_TAXIS else [])
         rows = collect(scen, explore, list(args.fit_seeds), folder / "calibration-runs", workers=args.workers,
                        address=args.address)
-        cal = fit_scenario(rows, scen.horizon, neighbour_shares(scen.neighbors, len(zones)), zones)
+        cal = fit_scenario(rows, scen)
         cal.meta.update({"scenario": name, "policies": explore, "fit_seeds": list(args.fit_seeds)})
         save_calibration(cal, cal_path)
     src = Path(scen.source)

@@ -50,7 +50,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-from cdec_sumo.calibration import neighbour_shares, save_calibration  # noqa: E402
+from cdec_sumo.calibration import save_calibration  # noqa: E402
 from cdec_sumo.parallel import add_parallel_args, job_name, run_jobs  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 from cdec_sumo.domains.taxi import TaxiDomain  # noqa: E402
@@ -123,13 +123,11 @@ def model_errors(row: dict, spec: str, calibration: Path, episodes: int) -> dict
 def calibrate(name: str, scen, args, cache: Path) -> Path:
     """The scenario's calibration file, fitted on the fit seeds (runs cached as calibrate keeps
     them), with a ``[native]`` part fitted on SUMO's own dispatch where the fleet allows."""
-    zones = list(scen.zone_ids)
     explore = list(args.explore) + ([NATIVE] if scen.fleet_size <= min(args.native_max_taxis, NATIVE_MAX_TAXIS)
                                     and NATIVE in args.policies else [])
     rows = collect(scen, explore, list(args.fit_seeds), cache / name / "calibration-runs", workers=args.workers,
                    address=args.address)
-    W = neighbour_shares(scen.neighbors, len(zones))
-    cal = fit_scenario(rows, scen.horizon, W, zones)
+    cal = fit_scenario(rows, scen)
     cal.meta.update({"scenario": name, "policies": explore, "fit_seeds": list(args.fit_seeds)})
     path = cache / name / "calibration.toml"
     save_calibration(cal, path)

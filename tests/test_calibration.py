@@ -298,6 +298,9 @@ def test_calibrate_command_on_a_small_grid(tmp_path, capsys):
     scen = load_scenario("scenarios/grid3")
     cal = load_calibration(out / "calibration.toml", list(scen.zone_ids), scen.horizon)
     assert (cal.kappa > 0).all() and cal.meta["fit_seeds"] == [0]
+    # grid3's bridge dispatches within the zone: no passenger gets another zone's taxi, in SUMO or the fit
+    assert (cal.beta == 0).all()
+    assert all(line.endswith(("0.0%       0.0%")) for line in report)
     assert (out / "fit.png").read_bytes()[:4] == b"\x89PNG"
     import pandas as pd
 

@@ -216,18 +216,26 @@ def collected(kind: str, policies: list[str], seeds: list[int], runs_dir: Path) 
     return pd.concat(parts, ignore_index=True) if parts else pd.DataFrame(columns=columns)
 
 
-def fit_scenario(rows: pd.DataFrame, horizon: int, W: np.ndarray, zones: list[str]):
-    """The calibration of the bridged runs in ``rows``, with a ``native`` one fitted to the runs
-    of SUMO's own dispatch where there are any."""
-    from ..calibration import fit
+def fit_scenario(rows: pd.DataFrame, scen):
+    """The calibration of scenario ``scen``'s bridged runs in ``rows``, with a ``native`` one
+    fitted to the runs of SUMO's own dispatch where there are any. Where the bridge dispatches
+    within a zone only (``[sumo] dispatch_scope = "zone"``) no passenger gets a taxi of another
+    zone, and ``beta`` is 0."""
+    from ..calibration import fit, neighbour_shares
+    from .runner import SumoSettings
     from .validate import NATIVE
 
+    zones = list(scen.zone_ids)
+    W = neighbour_shares(scen.neighbors, len(zones))
+    neighbours = SumoSettings.from_scenario(scen).dispatch_scope == "neighbours"
     bridged, native = rows[rows["policy"] != NATIVE], rows[rows["policy"] == NATIVE]
     if bridged.empty:
         raise InputError("--policies", None, "needs at least one policy besides sumo-native")
-    cal = fit(observations(bridged, zones), horizon, W, zones)
+    cal = fit(observations(bridged, zones), scen.horizon, W if neighbours else np.zeros_like(W), zones)
+    if not neighbours:
+        cal.beta = np.zeros(len(zones))  # (with no neighbours' offer, any beta served the same)
     if not native.empty:
-        cal.native = fit(observations(native, zones), horizon, W, zones, citywide=True)  # it matches city-wide
+        cal.native = fit(observations(native, zones), scen.horizon, W, zones, citywide=True)  # it matches city-wide
     return cal
 
 
@@ -329,7 +337,7 @@ def run_calibrate(args) -> int:
     fit_rows = rows[rows["split"] == "fit"]
     if fit_rows.empty:
         raise InputError("calibrate", None, "no finished SUMO period to fit on")
-    cal = fit_scenario(fit_rows, scen.horizon, W, zones)
+    cal = fit_scenario(fit_rows, scen)
     cal.meta.update({"scenario": scen.name, "policies": list(args.policies), "fit_seeds": list(args.fit_seeds),
                      "test_seeds": list(args.test_seeds), "period_s": float(scen.period_s),
                      "fleet_size": int(scen.fleet_size)})
