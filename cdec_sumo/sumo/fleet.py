@@ -160,9 +160,7 @@ class Fleet:
         The edge is random (``near``: the one starting closest to the taxi), never its own.
         A move sent at ``now_s`` is timed until the taxi is in ``zone`` (:meth:`note_arrivals`).
         """
-        src = self._edge_zone(self.ids[k])
-        if src >= 0:
-            self.zone[k] = src  # where it sets off from (a taxi that was busy has moved since)
+        self._refresh_zone(k)  # where it sets off from (a taxi that was busy has moved since)
         if not self._route_to(k, zone, near):
             self.stats.move_failed += 1
             return False
@@ -176,12 +174,16 @@ class Fleet:
         back (not a move: its action is to stay; the move it was on is logged as not there)."""
         if self.target[k] >= 0 and self.target[k] != self.zone[k]:
             home = int(self.zone[k])
-            src = self._edge_zone(self.ids[k])
-            if src >= 0:
-                self.zone[k] = src
+            self._refresh_zone(k)
             if self._route_to(k, home):
                 self.stats.turned_back += 1
                 self._end_move(k, math.nan)
+
+    def _refresh_zone(self, k: int) -> None:
+        """``zone[k]`` from the road taxi k is on (kept where the road is in no zone)."""
+        src = self._edge_zone(self.ids[k])
+        if src >= 0:
+            self.zone[k] = src
 
     def _route_to(self, k: int, zone: int, near: bool = False) -> bool:
         """Give taxi k a parking stop on an edge of ``zone`` (see :meth:`send`); False if SUMO refused."""
