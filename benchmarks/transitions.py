@@ -117,12 +117,13 @@ def main(argv=None) -> int:
         models = {"thesis": TaxiDomain(scen)}
         if cal_path.exists():
             models["calibrated"] = TaxiDomain(dataclasses.replace(scen, calibration=cal_path))
+        demand = {seed: np.asarray(prepare(scen, seed).demand, float) for seed in args.seeds}  # the realisations
         for policy in args.policies:
-            runs = [r for r in rows if r["scenario"] == name and r["policy"] == policy]
+            runs = [(np.asarray(r["n_sas"]), demand[r["seed"]]) for r in rows
+                    if r["scenario"] == name and r["policy"] == policy]
             tv, change, corr = {}, {}, {}
             for side, dom in models.items():
-                parts = [one_step(dom, np.asarray(r["n_sas"]), np.asarray(prepare(scen, r["seed"]).demand, float))
-                         for r in runs]
+                parts = [one_step(dom, n_sas, d) for n_sas, d in runs]
                 tv[side] = float(np.mean(np.concatenate([ns_tv(dom, p["pred"], p["seen"]) for p in parts])))
                 keep_m = np.concatenate([p["keep_model"].ravel() for p in parts])  # [periods x Z]
                 keep_s = np.concatenate([p["keep_sumo"].ravel() for p in parts])
