@@ -184,6 +184,8 @@ def main(argv=None) -> int:
     ap.add_argument("--cache", default=str(ROOT / "benchmarks" / "_cache" / "fidelity"),
                     help="SUMO runs, calibrations and checkpoints; delete its sumo-runs and calibration-runs after "
                          "changing the SUMO side (the bridge, a network)")
+    ap.add_argument("--rows", default=None, help="also write every run's errors (one row per policy, seed and "
+                                                   "scenario) to this CSV file")
     args = ap.parse_args(argv)
     if set(args.fit_seeds) & set(args.test_seeds):
         ap.error("--test-seeds must differ from --fit-seeds")
@@ -222,6 +224,10 @@ def main(argv=None) -> int:
     rows = [model_errors(r, job[3], calibrations[job[0]], args.episodes)
             for r, job in zip(tqdm(runs, desc="count models", leave=False), todo)]
 
+    if args.rows:
+        cols = ["scenario", "policy", "seed", "served", "requests"] + [
+            f"{k}_{side}" for k in ("served_err", "revenue_err", "ns_tv") for side in ("before", "after")]
+        pd.DataFrame(rows)[cols].to_csv(args.rows, index=False, float_format="%.5g")
     print()
     print(f"{'scenario':<12}{'policy':<15}{'served':>8}{'|served err|':>22}{'|revenue err|':>22}{'n_s TV':>18}")
     print(f"{'':<35}{'before':>11}{'after':>11}{'before':>11}{'after':>11}{'before':>9}{'after':>9}")

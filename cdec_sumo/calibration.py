@@ -33,10 +33,16 @@ with ``gamma[z]``, the share of what is still unmet that the spare taxis of the 
     unmet2 = unmet - cross;  spare2[n] = spare[n] - sum_z used[n, z];  U = sum_z gamma[z] unmet2[z]
     far[z] = gamma[z] unmet2[z] min(1, sum spare2 / U);  used[n, z] += far[z] spare2[n] / sum spare2
 
-A taxi in n serves ``(own[n] + sum_z used[n, z]) / nhat[n]`` trips; it has had work with
-probability ``min(1, that)`` and then ends in the destination of one of those trips (drawn in
-proportion). With ``kappa = 1``, ``beta = 0`` (and ``rho = 1``, ``p = inf``) this is eq. A.1 exactly; a scenario with no
-``[calibration]`` does not use this module at all.
+Who drives the trips (:func:`drivers`): the capacity may let a zone's taxis serve more trips
+than it has taxis; in SUMO those trips are mostly driven by other free taxis nearby. So each
+taxi drives at most one trip, zone n's taxis a share ``min(1, nhat / served_by)`` of each of
+theirs; what is left of zone z's trips goes to the taxis without a trip in z and its neighbours,
+as far as there are any; the rest stays with the taxis that served them (several trips each).
+A taxi has had work with probability (its zone's taxis that drive a trip) / ``nhat`` and ends
+in the destination of one of its zone's driven trips (drawn in proportion), earning its fare.
+This moves no passenger: what is served is the service's. With ``kappa = 1``, ``beta = 0`` (and
+``rho = 1``, ``p = inf``) this is eq. A.1 exactly; a scenario with no ``[calibration]`` does not
+use this module at all.
 
 The file (``calibration.toml``, written by ``cdec-sumo calibrate``, named by a scenario's
 ``[calibration] file``) holds ``zones``, ``kappa`` (one row per period) and ``beta``, plus how
@@ -154,6 +160,47 @@ def service(nhat: np.ndarray, dz: np.ndarray, kappa: np.ndarray, beta: np.ndarra
             used = used + share[..., :, None] * far[..., None, :]
         cross = cross + far
     return Service(own=own, cross=cross, used=used, served_by=own + taken)
+
+
+def drivers(nhat: np.ndarray, sv: Service, W: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Which taxis drive the served trips, one trip per taxi where there are taxis for it:
+    ``(trips, work)``: ``trips[b, n, z]`` [B, Z, Z], the trips of zone z whose passengers the
+    taxis of zone n drive (``sum_n trips[n, z]`` is the service's ``served[z]``, so what is
+    served and earned is the service's), and ``work[b, n]`` [B, Z], the taxis of n that drive
+    one (``<= nhat[n]``; those taxis drive all of n's trips, some of them several).
+
+    The service's capacity may let a zone's taxis serve more trips than it has taxis; in SUMO
+    those trips are mostly driven by other free taxis nearby. So: the taxis of n drive their
+    share ``min(1, nhat / served_by)`` of each of their trips; what is left of zone z's trips is
+    offered to the taxis without a trip in z and its neighbours (each such taxi offered
+    equally to its zone and each neighbour), who drive what they can (in proportion); the rest
+    stays with the taxis that served it, as extra trips. Where no zone's taxis serve more trips
+    than it has taxis (the thesis model), ``trips`` is the service's own and used, and ``work``
+    its ``served_by``."""
+    Z = nhat.shape[-1]
+    P = np.array(sv.used, float) if sv.used is not None else np.zeros(nhat.shape + (Z,))
+    P[..., np.arange(Z), np.arange(Z)] += sv.own
+    with np.errstate(divide="ignore", invalid="ignore"):
+        extra = np.where(sv.served_by > nhat, 1.0 - nhat / sv.served_by, 0.0)  # share of n's trips beyond its taxis
+    driven = sv.served_by * (1.0 - extra)  # = min(served_by, nhat)
+    left = np.einsum("...n,...nz->...z", extra, P)  # [B, z]: trips of z the serving taxis have no taxi for
+    if not (left > 1e-12).any():
+        return P, driven
+    reach = (W > 0) | np.eye(Z, dtype=bool)
+    V = reach / reach.sum(-1, keepdims=True)  # [m, z]: an idle taxi of m offered to z
+    idle = np.maximum(nhat - driven, 0.0)  # [B, m]
+    offer = idle @ V
+    with np.errstate(divide="ignore", invalid="ignore"):
+        take = np.minimum(left, offer)
+        frac = np.where(offer > 0, take / offer, 0.0)  # share of each offer taken
+        kept = np.where(left > 0, 1.0 - take / left, 0.0)  # share of what is left that stays
+    stays = extra[..., :, None] * P  # (in place from here: [B, Z, Z] arrays are the cost)
+    stays *= (1.0 - kept)[..., None, :]  # trips handed to idle taxis nearby
+    trips = P - stays
+    taken = idle[..., :, None] * V
+    taken *= frac[..., None, :]
+    trips += taken
+    return trips, driven + idle * (frac @ V.T)
 
 
 # ---------------------------------------------------------------------- file
@@ -402,6 +449,6 @@ def predict(cal: Calibration, obs: Observations, W: np.ndarray) -> Service:
                    sharpness=cal.sharpness)
 
 
-__all__ = ["Calibration", "Observations", "Service", "service", "neighbour_shares", "fit", "predict",
+__all__ = ["Calibration", "Observations", "Service", "service", "drivers", "neighbour_shares", "fit", "predict",
            "load_calibration", "save_calibration", "smooth_min", "KAPPA_GRID", "BETA_GRID", "FACTOR_GRID",
            "RHO_GRID", "SHARPNESS_GRID"]

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cdec_sumo.calibration import (Calibration, Observations, fit, load_calibration, neighbour_shares,
+from cdec_sumo.calibration import (Calibration, Observations, drivers, fit, load_calibration, neighbour_shares,
                                    save_calibration, service, smooth_min)
 from cdec_sumo.domains.taxi import TaxiDomain
 from cdec_sumo.errors import InputError
@@ -150,6 +150,46 @@ def test_service_conserves_trips():
     sv = service(nhat, dz, kappa, rng.uniform(0, 1, scen.n_zones), W)
     np.testing.assert_allclose(sv.served_by.sum(-1), sv.served.sum(-1))
     assert (sv.served_by <= kappa * nhat + 1e-9).all() and (sv.served <= dz + 1e-9).all()
+
+
+def test_trips_a_zone_has_no_taxis_for_are_driven_by_idle_taxis_nearby():
+    """Two neighbour zones: A has 2 taxis and 10 passengers, and capacity for them all
+    (kappa 5); B has 10 idle taxis. A's 2 taxis drive one trip each; B's idle taxis are offered
+    half to A (half to B, which has no passengers) and drive 5 more; A's taxis serve the other
+    3 as extra trips. So 7 taxis end where A's passengers go, not 2 (as when A's taxis had all
+    10 trips), and the passengers served are the service's 10."""
+    W = np.array([[0.0, 1.0], [1.0, 0.0]])
+    nhat, dz = np.array([[2.0, 10.0]]), np.array([[10.0, 0.0]])
+    sv = service(nhat, dz, np.array([5.0, 5.0]), np.zeros(2), W)
+    assert sv.served.tolist() == [[10.0, 0.0]]
+    trips, work = drivers(nhat, sv, W)
+    np.testing.assert_allclose(trips[0], [[5.0, 0.0], [5.0, 0.0]])  # A's 2 taxis drive 5 trips, B's 5 taxis 5
+    np.testing.assert_allclose(work[0], [2.0, 5.0])
+
+
+def test_drivers_keep_every_served_trip_and_one_taxi_per_trip():
+    """Random periods: the trips driven add up to the service's (per passenger zone and per taxi
+    zone), no zone's taxis drive more trips than it has taxis (beyond ``R``, which only a zone
+    whose every taxi drives has), and the thesis parameters give the service itself."""
+    rng = np.random.default_rng(7)
+    scen = load_scenario("scenarios/tiny")
+    Z = scen.n_zones
+    W = neighbour_shares(scen.neighbors, Z)
+    nhat, dz = rng.poisson(3, (200, Z)).astype(float), rng.poisson(6, (200, Z)).astype(float)
+    sv = service(nhat, dz, rng.uniform(0.5, 4, Z), rng.uniform(0, 1, Z), W, rng.uniform(0, 1, Z), sharpness=2.0)
+    trips, work = drivers(nhat, sv, W)
+    assert (trips >= -1e-12).all()
+    np.testing.assert_allclose(trips.sum(-2), sv.served, atol=1e-9)
+    np.testing.assert_allclose(trips.sum((-1, -2)), sv.served_by.sum(-1), atol=1e-9)
+    assert (work <= nhat + 1e-9).all() and (work <= trips.sum(-1) + 1e-9).all()
+    several = trips.sum(-1) > work + 1e-9  # taxis that drive extra trips: only where every taxi drives
+    np.testing.assert_allclose(work[several], nhat[several])
+    assert several.any()
+    assert (work > np.minimum(sv.served_by, nhat) + 1e-6).any()  # some idle taxis drove a neighbour's trip
+    thesis = service(nhat, dz, np.ones(Z), np.zeros(Z), W)
+    trips1, work1 = drivers(nhat, thesis, W)
+    np.testing.assert_allclose(trips1, np.eye(Z) * np.minimum(nhat, dz)[..., None])
+    np.testing.assert_allclose(work1, np.minimum(nhat, dz))
 
 
 def test_citywide_stage_conserves_trips_and_matches_what_the_city_can_serve():

@@ -14,8 +14,9 @@ Local reward A.4 (trip revenue A.5 minus move cost), global QoS reward A.6.
 
 A scenario with ``[calibration]`` replaces A.1 by the service fitted from SUMO
 (:mod:`cdec_sumo.calibration`: several trips per taxi and period, passengers served by
-neighbour zones' spare taxis, less service from a taxi that moved this period); transitions
-and rewards still depend on the counts only.
+neighbour zones' spare taxis, less service from a taxi that moved this period, and trips a
+zone has no taxis for driven by idle taxis nearby); transitions and rewards still depend on
+the counts only.
 
 Knows nothing about learning or SUMO; imports numpy and scipy only.
 """
@@ -25,7 +26,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.stats import truncnorm
 
-from ..calibration import load_calibration, neighbour_shares, service
+from ..calibration import drivers, load_calibration, neighbour_shares, service
 from ..domain import Domain
 from ..scenario import Scenario, busy_periods, qos_weights
 
@@ -114,9 +115,11 @@ class TaxiDomain(Domain):
         return np.bincount(code.ravel(), weights=free.ravel(), minlength=B * self.n_zones).reshape(B, -1)
 
     def _pickup(self, n_sa: np.ndarray, d_t: np.ndarray, t: int | None = None):
-        """(dz, nhat, p_pick, q, served, sv): zone demand, arriving taxis, the chance that a taxi
-        in z' gets work (eq. A.1), where it then ends (``q[b, z', z'']``, eq. A.2), the passengers
-        served by zone (all [B, Z] but q), and the calibrated service (None: the thesis model)."""
+        """(dz, nhat, p_pick, q, served, trips): zone demand, arriving taxis, the chance that a
+        taxi in z' gets work (eq. A.1), where it then ends (``q[b, z', z'']``, eq. A.2), the
+        passengers served by zone (all [B, Z] but q), and under calibration the trips of each
+        zone z that the taxis of each zone n drive (``trips[b, n, z]``, :func:`drivers`; None:
+        the thesis model)."""
         dz = self.zone_demand(d_t).astype(float)
         nhat = self.incoming(n_sa)
         with np.errstate(divide="ignore", invalid="ignore"):
@@ -128,11 +131,13 @@ class TaxiDomain(Domain):
             moved = None if cal.rho == 1.0 else nhat - n_sa[:, : self.n_zones, 0]  # arrived by a move
             sv = service(nhat, dz, cal.kappa_at(t), cal.beta, self._shares, cal.gamma, moved=moved, rho=cal.rho,
                          sharpness=cal.sharpness)
-            trips = np.where(nhat > 0, sv.served_by / nhat, 0.0)  # trips per taxi of each zone
-            # A taxi with work ends where one of its trips (own zone's or a neighbour's) ends.
-            dest = sv.own[..., None] * q + np.einsum("bnz,bzk->bnk", sv.used, q)
-            q_mix = np.where(sv.served_by[..., None] > 0, dest / sv.served_by[..., None], 0.0)
-        return dz, nhat, np.minimum(trips, 1.0), q_mix, sv.served, sv
+            # Who drives which trip (one trip per taxi where there are taxis for it): a taxi with
+            # work ends where its trip, or one of its trips, ends.
+            trips, work = drivers(nhat, sv, self._shares)  # [B, Z(n), Z(z)], [B, Z(n)]
+            per_zone = trips.sum(-1)
+            q_mix = np.where(per_zone[..., None] > 0, np.matmul(trips, q) / per_zone[..., None], 0.0)
+            p_pick = np.where(nhat > 0, np.minimum(work / nhat, 1.0), 0.0)
+        return dz, nhat, p_pick, q_mix, sv.served, trips
 
     def mean_fare(self, d_t: np.ndarray) -> np.ndarray:
         """Mean fare of a trip starting in each zone, ``sum_z'' d[z,z'']/d[z] pbar[z,z'']``: [B, Z]."""
@@ -227,13 +232,13 @@ class TaxiDomain(Domain):
 
     def local_reward(self, n_sa: np.ndarray, d_t: np.ndarray, t: int) -> np.ndarray:
         """eq. A.4: ``-cost[z, z'] + min(d[z']/nhat[z'], 1) * mean fare of z'`` per free (z, slot)."""
-        _, nhat, p_pick, _, _, sv = self._pickup(n_sa, d_t, t)
+        _, nhat, p_pick, _, _, trips = self._pickup(n_sa, d_t, t)
         mf = self.mean_fare(d_t)
-        if sv is None:
+        if trips is None:
             gain = p_pick * mf
-        else:  # the fares of its own zone's trips and of the neighbours' it serves, per taxi
+        else:  # the fares of the trips its zone's taxis drive (own zone's and neighbours'), per taxi
             with np.errstate(divide="ignore", invalid="ignore"):
-                gain = np.where(nhat > 0, (sv.own * mf + np.einsum("bnz,bz->bn", sv.used, mf)) / nhat, 0.0)
+                gain = np.where(nhat > 0, np.einsum("bnz,bz->bn", trips, mf) / nhat, 0.0)
         gain = gain[:, self.slot_zone]
         return np.where(self._free_valid, gain, 0.0) - self.slot_cost
 
