@@ -84,6 +84,13 @@ class Calibration:
         """``kappa = 1``, ``beta = 0``: the thesis model's service (eq. A.1)."""
         return cls(list(zones), np.ones((horizon, len(zones))), np.zeros(len(zones)))
 
+    def open_to(self) -> np.ndarray:
+        """[Z] bool: the zones whose passengers taxis of other zones may drive (:func:`drivers`):
+        every zone where the calibration matches across zones at all (some beta or gamma > 0),
+        none where it never does (e.g. fitted to a bridge that dispatches within the zone)."""
+        across = bool(self.beta.any()) or (self.gamma is not None and bool(self.gamma.any()))
+        return np.full(len(self.zones), across)
+
     def kappa_at(self, t) -> np.ndarray:
         """``kappa`` [Z] of period t, [B, Z] of periods t [B] (the mean over periods for ``None``)."""
         if t is None:
@@ -162,7 +169,8 @@ def service(nhat: np.ndarray, dz: np.ndarray, kappa: np.ndarray, beta: np.ndarra
     return Service(own=own, cross=cross, used=used, served_by=own + taken)
 
 
-def drivers(nhat: np.ndarray, sv: Service, W: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def drivers(nhat: np.ndarray, sv: Service, W: np.ndarray,
+            open_to: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Which taxis drive the served trips, one trip per taxi where there are taxis for it:
     ``(trips, work)``: ``trips[b, n, z]`` [B, Z, Z], the trips of zone z whose passengers the
     taxis of zone n drive (``sum_n trips[n, z]`` is the service's ``served[z]``, so what is
@@ -174,9 +182,11 @@ def drivers(nhat: np.ndarray, sv: Service, W: np.ndarray) -> tuple[np.ndarray, n
     share ``min(1, nhat / served_by)`` of each of their trips; what is left of zone z's trips is
     offered to the taxis without a trip in z and its neighbours (each such taxi offered
     equally to its zone and each neighbour), who drive what they can (in proportion); the rest
-    stays with the taxis that served it, as extra trips. Where no zone's taxis serve more trips
-    than it has taxis (the thesis model), ``trips`` is the service's own and used, and ``work``
-    its ``served_by``."""
+    stays with the taxis that served it, as extra trips. ``open_to`` [Z] (bool): the zones whose
+    passengers taxis of other zones may drive at all (None: every zone; :meth:`Calibration.open_to`:
+    those the calibration matches across zones). Where no zone's taxis serve more trips than it
+    has taxis (the thesis model), ``trips`` is the service's own and used, and ``work`` its
+    ``served_by``."""
     Z = nhat.shape[-1]
     P = np.array(sv.used, float) if sv.used is not None else np.zeros(nhat.shape + (Z,))
     P[..., np.arange(Z), np.arange(Z)] += sv.own
@@ -186,7 +196,7 @@ def drivers(nhat: np.ndarray, sv: Service, W: np.ndarray) -> tuple[np.ndarray, n
     left = np.einsum("...n,...nz->...z", extra, P)  # [B, z]: trips of z the serving taxis have no taxi for
     if not (left > 1e-12).any():
         return P, driven
-    reach = (W > 0) | np.eye(Z, dtype=bool)
+    reach = ((W > 0) & (True if open_to is None else np.asarray(open_to, bool)[None, :])) | np.eye(Z, dtype=bool)
     V = reach / reach.sum(-1, keepdims=True)  # [m, z]: an idle taxi of m offered to z
     idle = np.maximum(nhat - driven, 0.0)  # [B, m]
     offer = idle @ V

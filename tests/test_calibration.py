@@ -372,3 +372,24 @@ def test_calibrate_command_on_a_small_grid(tmp_path, capsys):
     before = (out / "calibration.toml").read_text()
     assert main(args) == 0
     assert (out / "calibration.toml").read_text() == before
+
+
+def test_no_taxi_drives_another_zones_trip_where_the_calibration_never_matches_across_zones(tmp_path):
+    """beta = 0 everywhere (a bridge that dispatches within the zone): trips a zone's capacity
+    serves beyond its taxis stay with its own taxis, however many idle taxis its neighbours have;
+    with some beta > 0 the neighbours' idle taxis drive them."""
+    scen = load_scenario("scenarios/tiny")
+    Z = scen.n_zones
+    W = neighbour_shares(scen.neighbors, Z)
+    nhat = np.zeros((1, Z))
+    nhat[0, 0], nhat[0, scen.neighbors[0][0]] = 1.0, 20.0
+    dz = np.zeros((1, Z))
+    dz[0, 0] = 6.0
+    kappa = np.full(Z, 8.0)
+    closed = Calibration(list(scen.zone_ids), np.broadcast_to(kappa, (scen.horizon, Z)).copy(), np.zeros(Z))
+    sv = service(nhat, dz, kappa, closed.beta, W)
+    trips, work = drivers(nhat, sv, W, closed.open_to())
+    assert not closed.open_to().any() and trips[0, 0, 0] == 6.0 and work[0, 0] == 1.0 and work.sum() == 1.0
+    opened = dataclasses.replace(closed, beta=np.full(Z, 0.5))
+    trips, work = drivers(nhat, sv, W, opened.open_to())
+    assert opened.open_to().all() and work.sum() > 1.0 and trips[0, scen.neighbors[0][0], 0] > 0

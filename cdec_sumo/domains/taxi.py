@@ -133,7 +133,7 @@ class TaxiDomain(Domain):
                          sharpness=cal.sharpness)
             # Who drives which trip (one trip per taxi where there are taxis for it): a taxi with
             # work ends where its trip, or one of its trips, ends.
-            trips, work = drivers(nhat, sv, self._shares)  # [B, Z(n), Z(z)], [B, Z(n)]
+            trips, work = drivers(nhat, sv, self._shares, cal.open_to())  # [B, Z(n), Z(z)], [B, Z(n)]
             per_zone = trips.sum(-1)
             q_mix = np.where(per_zone[..., None] > 0, np.matmul(trips, q) / per_zone[..., None], 0.0)
             p_pick = np.where(nhat > 0, np.minimum(work / nhat, 1.0), 0.0)

@@ -242,8 +242,9 @@ def fit_scenario(rows: pd.DataFrame, scen):
 # ---------------------------------------------------------------------- report
 def fit_report(cal, test: pd.DataFrame, zones: list[str], W: np.ndarray) -> tuple[str, dict]:
     """Served passengers per test run: SUMO, the thesis model and the calibrated one, and the
-    share of them served by taxis of another zone (SUMO's, the calibrated model's)."""
-    from ..calibration import Calibration, predict
+    share of them driven by taxis of another zone (SUMO's, the calibrated model's: its service
+    and who drives it, :func:`~cdec_sumo.calibration.drivers`)."""
+    from ..calibration import Calibration, drivers, predict
 
     thesis = Calibration.thesis(zones, len(cal.kappa))
     lines = [f"{'policy':>14} {'seed':>4} {'served':>8} {'thesis':>8} {'err':>7} {'calibrated':>10} {'err':>7}"
@@ -255,10 +256,13 @@ def fit_report(cal, test: pd.DataFrame, zones: list[str], W: np.ndarray) -> tupl
         obs = observations(df, zones)
         sumo = float((obs.own + obs.cross).sum())
         a = float(predict(thesis, obs, W).served.sum())
-        sv = predict(cal.native if policy == NATIVE and cal.native else cal, obs, W)
+        model = cal.native if policy == NATIVE and cal.native else cal
+        sv = predict(model, obs, W)
         b = float(sv.served.sum())
         cross_s = float(obs.cross.sum()) / sumo if sumo and policy != NATIVE else math.nan  # (native: not known)
-        cross_m = float(sv.cross.sum()) / b if b else math.nan
+        trips, _ = drivers(obs.nhat, sv, W, model.open_to())  # who drives them: [R, Z(n), Z(z)]
+        across = float(trips.sum() - np.trace(trips, axis1=-2, axis2=-1).sum())
+        cross_m = max(across, 0.0) / b if b else math.nan
         ea, eb = (a - sumo) / sumo if sumo else math.nan, (b - sumo) / sumo if sumo else math.nan
         worst["thesis"] = max(worst["thesis"], abs(ea))
         worst["calibrated"] = max(worst["calibrated"], abs(eb))
@@ -275,7 +279,7 @@ def fit_plot(cal, test: pd.DataFrame, zones: list[str], W: np.ndarray, path: Pat
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from ..calibration import Calibration, predict
+    from ..calibration import Calibration, drivers, predict
 
     from .validate import NATIVE
 
