@@ -13,7 +13,9 @@ learned policies, all on the same passengers and initial fleet.
 Prints served passengers per seed and policy, means with 95% t-intervals over the seeds, and
 whether the best learned policy trained on the calibrated model beats every non-learned one in
 every seed and the same learner trained on the thesis model, and how many passengers the best
-non-learned policy leaves unserved in each seed (the most any policy can gain over it). Last line:
+non-learned policy leaves unserved in each seed (the most any policy can gain over it), and
+beside SUMO's figures what the calibrated count model says each policy serves on the same
+demand (is it the learner that falls short, or the model that misleads it?). Last line:
 ``scenario=<s> cal_wins=<k>/<n> best_cal=<x> best_rule=<y> uncal_same=<z>`` (x: mean served of
 the best calibrated learner; y: of the best non-learned policy; z: the same learner trained on
 the thesis model).
@@ -68,6 +70,28 @@ def calibrated_scenario(name: str, scen, args, cache: Path) -> Path:
 
 
 
+def model_served(cal_toml: Path, name: str, spec: str, seed: int, episodes: int,
+                 policy_scenario: str | None = None) -> float:
+    """What the calibrated count model says ``name`` (a policy; ``spec``: what make_policy
+    reads, made for ``policy_scenario``, default the calibrated one) serves on seed ``seed``'s
+    demand and initial fleet: the mean over ``episodes``."""
+    import dataclasses
+
+    from cdec_sumo.domains.taxi import TaxiDomain
+    from cdec_sumo.registry import make_policy
+    from cdec_sumo.sumo.validate import model_rollout, prepare
+
+    scen = load_scenario(cal_toml)
+    setup = prepare(scen, seed)
+    native = name == NATIVE
+    dom = TaxiDomain(scen, native=native) if native else setup.domain
+    own = load_scenario(policy_scenario) if policy_scenario else scen
+    policy = make_policy("stay" if native else spec, own, dom if own is scen else TaxiDomain(own))  # native: stay
+    ro = model_rollout(dataclasses.replace(setup, domain=dom), policy, episodes)
+    return float(sum(dom.period_kpis(ro.counts.n_sa[:, t].astype(float), ro.demand[:, t], t)["served"].mean()
+                     for t in range(dom.horizon)))
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scenario", default="grid9", help="scenario folder under scenarios/")
@@ -107,13 +131,20 @@ def main(argv=None) -> int:
               for n in names}
     requests = [next(r["served"] / r["rate"] for r in rows if r["seed"] == s and r["rate"] > 0) for s in args.seeds]
 
+    modelled = {n: np.mean([model_served(cal_toml, n, specs.get(n, n), s, args.episodes,
+                                         plain_path if n in LEARNERS else None) for s in args.seeds])
+                for n in names}
+
     print()
-    print(f"served passengers in SUMO ({name}, seeds {' '.join(map(str, args.seeds))}):")
-    print(f"{'policy':<19}" + "".join(f"{'seed ' + str(s):>10}" for s in args.seeds) + f"{'mean':>10}{'95% CI':>10}")
+    print(f"served passengers in SUMO ({name}, seeds {' '.join(map(str, args.seeds))}), and what the calibrated "
+          f"count model says the same policy serves there (its mean over the seeds):")
+    print(f"{'policy':<19}" + "".join(f"{'seed ' + str(s):>10}" for s in args.seeds) + f"{'mean':>10}{'95% CI':>10}"
+          f"{'model':>10}")
     for n in names:
         m, h = mean_ci(served[n])
         label = n if not n.endswith("-cal") else n.replace("-cal", " (calibrated)")
-        print(f"{label:<19}" + "".join(f"{v:>10.0f}" for v in served[n]) + f"{m:>10.1f}{'±' + format(h, '.1f'):>10}")
+        print(f"{label:<19}" + "".join(f"{v:>10.0f}" for v in served[n]) + f"{m:>10.1f}{'±' + format(h, '.1f'):>10}"
+              f"{modelled[n]:>10.1f}")
     peers = [n for n in names if n in RULES or n == NATIVE]
     best_rule = max(peers, key=lambda n: np.mean(served[n]))
     best_cal = max([a + "-cal" for a in LEARNERS], key=lambda n: np.mean(served[n]))
@@ -130,6 +161,9 @@ def main(argv=None) -> int:
           f"{best_rule} ({np.mean(served[best_rule]):.1f}); gain {m:+.1f} ± {h:.1f} passengers (95% CI over seeds)")
     print(f"{best_cal} beats every non-learned policy ({', '.join(peers)}) in {wins}/{len(args.seeds)} seeds, "
           f"and {same} trained on the thesis model ({np.mean(served[same]):.1f}) in {over_same}/{len(args.seeds)}")
+    best_model = max(names, key=lambda n: modelled[n])
+    print(f"the calibrated model ranks {best_model} first ({modelled[best_model]:.1f}); {best_cal} "
+          f"{modelled[best_cal]:.1f}, {best_rule} {modelled[best_rule]:.1f}")
     print(f"scenario={name} cal_wins={wins}/{len(args.seeds)} best_cal={np.mean(served[best_cal]):.1f} "
           f"best_rule={np.mean(served[best_rule]):.1f} uncal_same={np.mean(served[same]):.1f}")
     return 0
