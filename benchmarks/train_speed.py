@@ -8,17 +8,25 @@ simulated agent-steps per second (batch x horizon x fleet per iteration). The la
     python benchmarks/train_speed.py [--iters 3] [--batch 16] [--threads 1] [--scenario DIR]
 
 ``--batch`` defaults to the training default (16 episodes); the thesis's B.1 uses 48.
+``--calibration FILE`` trains on the scenario calibrated with FILE (a ``cdec-sumo calibrate``
+output) and times it twice in the same process, with the calibrated model's cache of its
+last answers (``TaxiDomain._pickup``) and without it; then the last line is
+``fafc_iters_per_s=<a> mcac_iters_per_s=<b> fafc_cache_speedup=<c> mcac_cache_speedup=<d>``.
+
+    python benchmarks/train_speed.py --scenario scenarios/grid9 --calibration benchmarks/_cache/fidelity/grid9/calibration.toml
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import time
 from pathlib import Path
 
 import torch
 
 from cdec_sumo.domains import make_domain
+from cdec_sumo.domains import taxi
 from cdec_sumo.learn.algorithms import make_learner
 from cdec_sumo.learn.hparams import HyperParams
 from cdec_sumo.scenario import load_scenario
@@ -46,9 +54,12 @@ def main() -> None:
     ap.add_argument("--batch", type=int, default=None,
                     help=f"episodes per iteration (default {HyperParams().batch}, as in training; the thesis uses 48)")
     ap.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
+    ap.add_argument("--calibration", default=None, help="a calibration file for the scenario (see above)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     scen = load_scenario(args.scenario)
+    if args.calibration:
+        scen = dataclasses.replace(scen, calibration=Path(args.calibration).resolve())
     domain = make_domain(scen)
     hp = HyperParams() if args.batch is None else HyperParams(batch=args.batch)
     steps = hp.batch * scen.horizon * scen.fleet_size
@@ -60,7 +71,17 @@ def main() -> None:
         rates[algo] = rate
         print(f"{algo:<5} {rate:8.3f} iterations/s  {rate * steps:12.4g} agent-steps/s  "
               f"(per iteration: sampling {parts['sample_s']:.2f} s, learning {parts['update_s']:.2f} s)")
-    print(f"fafc_iters_per_s={rates['fafc']:.4f} mcac_iters_per_s={rates['mcac']:.4f}")
+    last = f"fafc_iters_per_s={rates['fafc']:.4f} mcac_iters_per_s={rates['mcac']:.4f}"
+    if args.calibration:
+        keep, taxi.CACHE_BYTES = taxi.CACHE_BYTES, 0  # the same model answering every call afresh
+        for algo in ("fafc", "mcac"):
+            rate, parts = iters_per_second(make_domain(scen), algo, hp, args.iters)
+            print(f"{algo:<5} {rate:8.3f} iterations/s without the calibrated model's cache (per iteration: "
+                  f"sampling {parts['sample_s']:.2f} s, learning {parts['update_s']:.2f} s): "
+                  f"the cache makes it x{rates[algo] / rate:.2f}")
+            last += f" {algo}_cache_speedup={rates[algo] / rate:.3f}"
+        taxi.CACHE_BYTES = keep
+    print(last)
 
 
 if __name__ == "__main__":

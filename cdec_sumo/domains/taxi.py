@@ -31,6 +31,9 @@ from ..domain import Domain
 from ..scenario import Scenario, busy_periods, qos_weights
 
 
+CACHE_BYTES = 256 * 2**20  # the most the calibrated model keeps of its last answers (see TaxiDomain._pickup)
+
+
 class TaxiDomain(Domain):
     """The taxi city of a :class:`~cdec_sumo.scenario.Scenario` as a collective domain."""
 
@@ -98,6 +101,10 @@ class TaxiDomain(Domain):
             if native and self.calibration.native is not None:
                 self.calibration = self.calibration.native
             self._shares = neighbour_shares(scen.neighbors, Z)
+        self._served_cache: dict = {}  # t -> (n_sa, d_t, _pickup's result): see _pickup
+
+    def __getstate__(self) -> dict:
+        return {**self.__dict__, "_served_cache": {}}  # (a copy for another process starts empty)
 
     # ------------------------------------------------------------------ helpers
     def state_index(self, zone: np.ndarray, busy: np.ndarray | int = 0) -> np.ndarray:
@@ -120,6 +127,14 @@ class TaxiDomain(Domain):
         passengers served by zone (all [B, Z] but q), and under calibration the trips of each
         zone z that the taxis of each zone n drive (``trips[b, n, z]``, :func:`drivers`; None:
         the thesis model)."""
+        if self.calibration is not None:
+            # The calibrated service costs [B, Z, Z] arrays, and a learner asks for the same period
+            # twice (its transitions while sampling, then its rewards): the last answer of each
+            # period is kept and given again for the very same counts and demand (read-only).
+            hit = self._served_cache.get(t)
+            if hit is not None and hit[0].shape == n_sa.shape and hit[1].shape == d_t.shape and \
+                    np.array_equal(hit[0], n_sa) and np.array_equal(hit[1], d_t):
+                return hit[2]
         dz = self.zone_demand(d_t).astype(float)
         nhat = self.incoming(n_sa)
         with np.errstate(divide="ignore", invalid="ignore"):
@@ -137,7 +152,14 @@ class TaxiDomain(Domain):
             per_zone = trips.sum(-1)
             q_mix = np.where(per_zone[..., None] > 0, np.matmul(trips, q) / per_zone[..., None], 0.0)
             p_pick = np.where(nhat > 0, np.minimum(work / nhat, 1.0), 0.0)
-        return dz, nhat, p_pick, q_mix, sv.served, trips
+        out = dz, nhat, p_pick, q_mix, sv.served, trips
+        for v in out:
+            v.setflags(write=False)  # shared by the calls the cache answers
+        if sum(v.nbytes for hit in self._served_cache.values() for v in hit[2]) + trips.nbytes < CACHE_BYTES:
+            self._served_cache[t] = (np.array(n_sa), np.array(d_t), out)
+        else:
+            self._served_cache.clear()
+        return out
 
     def mean_fare(self, d_t: np.ndarray) -> np.ndarray:
         """Mean fare of a trip starting in each zone, ``sum_z'' d[z,z'']/d[z] pbar[z,z'']``: [B, Z]."""
