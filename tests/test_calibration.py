@@ -393,3 +393,31 @@ def test_no_taxi_drives_another_zones_trip_where_the_calibration_never_matches_a
     opened = dataclasses.replace(closed, beta=np.full(Z, 0.5))
     trips, work = drivers(nhat, sv, W, opened.open_to())
     assert opened.open_to().all() and work.sum() > 1.0 and trips[0, scen.neighbors[0][0], 0] > 0
+
+
+def test_the_calibrated_models_kept_answers_are_the_fresh_ones(tmp_path, monkeypatch):
+    """The calibrated model keeps its last answer per period: asked again with the very same
+    counts and demand it gives the same (read-only) arrays; other counts get a fresh answer; and
+    episodes and rewards are the same as with nothing kept."""
+    from cdec_sumo.domains import taxi
+
+    rng = np.random.default_rng(4)
+    domain = _calibrated(tmp_path, rng.uniform(1.0, 4.0, 9), rng.uniform(0.2, 0.9, 9), fleet_size=30)
+    ro = sample_episodes(domain, Uniform(), 6, np.random.default_rng(1))
+    n_sa, d = ro.counts.n_sa[:, 1].astype(float), ro.demand[:, 1]
+    first = domain._pickup(n_sa, d, 1)
+    assert domain._pickup(n_sa.copy(), d.copy(), 1)[5] is first[5]
+    with pytest.raises(ValueError):
+        first[2][0, 0] = 0.5  # shared with later calls: not writable
+    other = n_sa[::-1].copy()  # the episodes' counts in the other order
+    assert not np.array_equal(other, n_sa)
+    again = domain._pickup(other, d, 1)
+    assert again[5] is not first[5] and not np.array_equal(again[2], first[2])
+    kept = [sample_episodes(domain, Greedy(), 8, np.random.default_rng(2)) for _ in range(2)]
+    monkeypatch.setattr(taxi, "CACHE_BYTES", 0)
+    domain._served_cache.clear()
+    fresh = sample_episodes(domain, Greedy(), 8, np.random.default_rng(2))
+    for ro in kept:
+        np.testing.assert_array_equal(ro.counts.n_sas, fresh.counts.n_sas)
+        np.testing.assert_array_equal(ro.reward_local, fresh.reward_local)
+    assert not domain._served_cache
