@@ -367,7 +367,9 @@ def test_calibrate_command_on_a_small_grid(tmp_path, capsys):
     # A scenario naming the file: the calibrated model runs (simulate, in-process).
     toml = Path("scenarios/grid3/scenario.toml").read_text().replace("../../networks", str(Path("networks").resolve()))
     (tmp_path / "s.toml").write_text(toml + f'\n[calibration]\nfile = "{out / "calibration.toml"}"\n')
-    assert main(["simulate", str(tmp_path / "s.toml"), "--episodes", "2", "--out", str(tmp_path / "sim")]) == 0
+    assert main(["simulate", str(tmp_path / "s.toml"), "--episodes", "2", "--out", str(tmp_path / "sim"),
+                 "--rerun", str(tmp_path / "sim.rrd")]) == 0  # (the recording asks for all periods at once)
+    assert (tmp_path / "sim.rrd").stat().st_size > 0
     # Resume: the saved runs are used, nothing is rerun; the same parameters come out.
     before = (out / "calibration.toml").read_text()
     assert main(args) == 0

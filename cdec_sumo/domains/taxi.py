@@ -127,10 +127,12 @@ class TaxiDomain(Domain):
         passengers served by zone (all [B, Z] but q), and under calibration the trips of each
         zone z that the taxis of each zone n drive (``trips[b, n, z]``, :func:`drivers`; None:
         the thesis model)."""
-        if self.calibration is not None:
+        keep = self.calibration is not None and (t is None or isinstance(t, (int, np.integer)))
+        if keep:
             # The calibrated service costs [B, Z, Z] arrays, and a learner asks for the same period
             # twice (its transitions while sampling, then its rewards): the last answer of each
             # period is kept and given again for the very same counts and demand (read-only).
+            t = None if t is None else int(t)
             hit = self._served_cache.get(t)
             if hit is not None and hit[0].shape == n_sa.shape and hit[1].shape == d_t.shape and \
                     np.array_equal(hit[0], n_sa) and np.array_equal(hit[1], d_t):
@@ -153,6 +155,8 @@ class TaxiDomain(Domain):
             q_mix = np.where(per_zone[..., None] > 0, np.matmul(trips, q) / per_zone[..., None], 0.0)
             p_pick = np.where(nhat > 0, np.minimum(work / nhat, 1.0), 0.0)
         out = dz, nhat, p_pick, q_mix, sv.served, trips
+        if not keep:  # (periods given per episode, [B])
+            return out
         for v in out:
             v.setflags(write=False)  # shared by the calls the cache answers
         if sum(v.nbytes for hit in self._served_cache.values() for v in hit[2]) + trips.nbytes < CACHE_BYTES:
