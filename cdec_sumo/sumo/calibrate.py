@@ -357,10 +357,11 @@ def run_calibrate(args) -> int:
     if len(rides):
         write_table(ride_times(rides), out / "ride_times.parquet")
         long = float((rides["ride_s"] > scen.period_s).mean())
+        busy = float((rides["ride_s"] + rides["wait_s"] > scen.period_s).mean())  # a taxi's pickup drive is in the wait
         text.append(f"rides in SUMO (fit seeds, {len(rides)} passengers): median wait {rides['wait_s'].median():.0f} s, "
-                    f"median ride {rides['ride_s'].median():.0f} s, {long:.1%} of rides longer than a period of "
-                    f"{scen.period_s:.0f} s (per zone pair: ride_times.parquet; a large share wants "
-                    f"[busy] max_periods >= 1)")
+                    f"median ride {rides['ride_s'].median():.0f} s; longer than a period of {scen.period_s:.0f} s: "
+                    f"{long:.1%} of rides, {busy:.1%} of waits + rides (the taxi's drive to the passenger is in "
+                    f"the wait) (per zone pair: ride_times.parquet; a large share wants [busy] max_periods >= 1)")
     moves = collected("moves", list(args.policies), list(args.fit_seeds), out / "runs")
     if len(moves):
         write_table(move_times(moves), out / "move_times.parquet")
