@@ -176,7 +176,10 @@ def main(argv=None) -> int:
     ap.add_argument("--explore", nargs="+", default=list(DEFAULT_POLICIES), help="calibration's exploration policies")
     ap.add_argument("--fit-seeds", type=int, nargs="+", default=[0, 1])
     ap.add_argument("--test-seeds", type=int, nargs="+", default=[2, 3])
-    ap.add_argument("--episodes", type=int, default=8, help="count-model episodes per SUMO run")
+    ap.add_argument("--episodes", type=int, default=32,
+                    help="count-model episodes per SUMO run (SUMO's run is set against their mean: with few, the "
+                         "mean's own sampling noise adds to n_s TV and moves the rankings; 8 gave TV up to 1.6 points "
+                         "higher on grid9)")
     ap.add_argument("--train-minutes", type=float, default=2.0, help="CPU minutes per learner and scenario")
     ap.add_argument("--checkpoints", default=None, help="folder of <scenario>-<algo>.pt checkpoints to use")
     ap.add_argument("--native-max-taxis", type=int, default=500)
