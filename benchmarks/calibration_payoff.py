@@ -124,9 +124,14 @@ def main(argv=None) -> int:
     plain_path = str(ROOT / "scenarios" / name)  # the scenario the thesis-model learners were trained for
     jobs = [(str(cal_toml), seed, n, specs.get(n, n), args.episodes, False, plain_path if n in LEARNERS else None)
             for seed in args.seeds for n in names]
+    def run_name(job: tuple) -> str:  # a learner's runs are its checkpoint's (training time and seed)
+        spec = Path(job[3])
+        return sumo_validate.run_name(job) + (f"-{args.train_minutes:g}min-seed{args.train_seed}"
+                                              if spec.suffix == ".pt" else "")
+
     rows = run_jobs(sumo_validate.run_one, jobs, cache / name / "payoff-runs", workers=args.workers,
                     address=args.address, describe=lambda r: f"served {r['served']:.0f}, status {r['status']}",
-                    name=sumo_validate.run_name)
+                    name=run_name)
     served = {n: [next(r["served"] for r in rows if r["policy"] == n and r["seed"] == s) for s in args.seeds]
               for n in names}
     requests = [next(r["served"] / r["rate"] for r in rows if r["seed"] == s and r["rate"] > 0) for s in args.seeds]
