@@ -104,6 +104,13 @@ def cached_learner(algo: str, label: str, scenario, domain, ckpt: Path, minutes:
     return policy
 
 
+def policy_for(spec: str, scen, domain, policy_scenario: str | None = None):
+    """The policy ``spec`` (a name or checkpoint) made for ``policy_scenario`` (default ``scen``,
+    whose domain is ``domain``), to run on ``scen``."""
+    own = load_scenario(policy_scenario) if policy_scenario else scen
+    return make_policy(spec, own, domain if own is scen else TaxiDomain(own))
+
+
 def run_one(scenario_path: str, seed: int, name: str, spec: str, episodes: int, traci: bool,
             policy_scenario: str | None = None) -> dict:
     """One policy (``spec``: its name or checkpoint, made for ``policy_scenario``, default the
@@ -112,8 +119,7 @@ def run_one(scenario_path: str, seed: int, name: str, spec: str, episodes: int, 
     scen = load_scenario(scenario_path)
     setup = prepare(scen, seed)
     native = name == NATIVE
-    own = load_scenario(policy_scenario) if policy_scenario else scen
-    policy = None if native else make_policy(spec, own, setup.domain if own is scen else TaxiDomain(own))
+    policy = None if native else policy_for(spec, scen, setup.domain, policy_scenario)
     with tempfile.TemporaryDirectory() as tmp:
         outcome = run_in_sumo(setup, name, Path(tmp) / "run", native=native, use_traci=traci,
                               policy=policy, write=False)
