@@ -13,6 +13,12 @@ stays exact; every learner runs unchanged):
   zones serves.
 - ``rho``: the service capacity of a taxi that moved into the zone this period, as a share of
   one that stayed (a move takes time; 1: the same).
+- ``arrive[h, z]``: the share of the moves out of zone z in period h that get to their target
+  zone (:func:`present`). In SUMO a taxi told to move may still be busy with a passenger (it
+  moves once free, if the period lets it) or get a passenger on its way; such a taxi counts, for
+  the service and where it ends, in the zone it started from. Measured, not fitted: the moves
+  that got there over those the policy made (``cdec-sumo calibrate``'s runs, per period and
+  zone, shrunk to the period's mean where a zone made few). ``None``: every move gets there.
 - ``sharpness`` (p): how abruptly service saturates. Passengers and free taxis arrive through
   the period, so a zone whose capacity only just covers its demand still loses some (a
   passenger who finds no free taxi in time gives up): served is the smooth minimum
@@ -41,12 +47,12 @@ as far as there are any; the rest stays with the taxis that served them (several
 A taxi has had work with probability (its zone's taxis that drive a trip) / ``nhat`` and ends
 in the destination of one of its zone's driven trips (drawn in proportion), earning its fare.
 This moves no passenger: what is served is the service's. With ``kappa = 1``, ``beta = 0`` (and
-``rho = 1``, ``p = inf``) this is eq. A.1 exactly; a scenario with no ``[calibration]`` does not
+``rho = 1``, ``p = inf``, ``arrive`` None) this is eq. A.1 exactly; a scenario with no ``[calibration]`` does not
 use this module at all.
 
 The file (``calibration.toml``, written by ``cdec-sumo calibrate``, named by a scenario's
-``[calibration] file``) holds ``zones``, ``kappa`` (one row per period) and ``beta``, plus how
-they were fitted. :func:`fit` estimates the parameters from per-period, per-zone observations.
+``[calibration] file``) holds ``zones``, ``kappa`` (one row per period) and ``beta`` (and
+optionally ``rho``, ``sharpness``, ``arrive``), plus how they were fitted. :func:`fit` estimates the parameters from per-period, per-zone observations.
 Imports numpy only (and tomllib to read).
 """
 
@@ -78,6 +84,7 @@ class Calibration:
     gamma: np.ndarray | None = None  # [Z] city-wide matching share ([native] only); None: none
     rho: float = 1.0  # capacity of a taxi that moved this period, as a share of one that stayed
     sharpness: float = math.inf  # p of the smooth minimum of demand and capacity (inf: min)
+    arrive: np.ndarray | None = None  # [H, Z] share of a zone's moves in a period that get there; None: all
 
     @classmethod
     def thesis(cls, zones: list[str], horizon: int) -> "Calibration":
@@ -97,6 +104,15 @@ class Calibration:
             return self.kappa.mean(0)
         return self.kappa[np.clip(np.asarray(t, int), 0, len(self.kappa) - 1)]
 
+    def arrive_at(self, t) -> np.ndarray | None:
+        """``arrive`` [Z] of period t, [B, Z] of periods t [B] (the mean for ``None``); None: every
+        move gets there."""
+        if self.arrive is None:
+            return None
+        if t is None:
+            return self.arrive.mean(0)
+        return self.arrive[np.clip(np.asarray(t, int), 0, len(self.arrive) - 1)]
+
 
 # ---------------------------------------------------------------------- the service formula
 def neighbour_shares(neighbors: list[list[int]], n_zones: int) -> np.ndarray:
@@ -107,6 +123,24 @@ def neighbour_shares(neighbors: list[list[int]], n_zones: int) -> np.ndarray:
         if nbs:
             W[n, nbs] = 1.0 / len(nbs)
     return W
+
+
+def present(free_sa: np.ndarray, target: np.ndarray, arrive: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    """The taxis there for the service of one period, ``(nhat, moved)`` (both [B, Z]): of the
+    free taxis' counts ``free_sa`` [B, Z, A] (slot ``j`` of zone z drives to ``target[z, j]``
+    [Z, A]; slot 0 stays; invalid slots hold no taxis), a share ``arrive`` [Z] or [B, Z] of zone
+    z's moves gets to its target (``moved``: those, by target zone), the rest counts in z.
+    ``arrive`` None: every move gets there (``nhat`` is the thesis model's)."""
+    free_sa = np.asarray(free_sa, float)
+    B, Z, A = free_sa.shape
+    e = np.ones((B, Z)) if arrive is None else np.broadcast_to(np.asarray(arrive, float), (B, Z))
+    moving = free_sa[..., 1:] * e[..., None]  # [B, Z, A-1]: moves that get there
+    code = np.arange(B)[:, None] * Z + target[None, :, 1:].reshape(1, -1)
+    valid = (target[:, 1:] >= 0).reshape(-1)
+    moved = np.bincount(code[:, valid].ravel(), weights=moving.reshape(B, -1)[:, valid].ravel(),
+                        minlength=B * Z).reshape(B, Z)
+    nhat = free_sa[..., 0] + (free_sa[..., 1:].sum(-1) - moving.sum(-1)) + moved
+    return nhat, moved
 
 
 @dataclass
@@ -238,6 +272,11 @@ def save_calibration(cal: Calibration, path: Path) -> None:
     lines.append(f"rho = {num(cal.rho)}")
     lines.append("# sharpness: p of the smooth minimum of demand and capacity (inf: the thesis model's min)")
     lines.append(f"sharpness = {num(cal.sharpness)}")
+    if cal.arrive is not None:
+        lines.append("# arrive: share of the moves out of a zone that get to their target zone, one row per period")
+        lines.append("arrive = [")
+        lines += [f"  [{', '.join(num(v) for v in row)}]," for row in cal.arrive]
+        lines.append("]")
     if cal.native is not None:
         lines.append("")
         lines.append("[native]  # fitted to runs of SUMO's own dispatch: the model's stand-in for it (stay)")
@@ -287,9 +326,18 @@ def load_calibration(path: Path, zone_ids: list[str], horizon: int) -> Calibrati
     rho = raw.get("rho", 1.0)
     if isinstance(rho, bool) or not isinstance(rho, (int, float)) or not 0.0 <= rho <= 1.0:
         raise InputError(str(path), "rho", "must be a number in [0, 1]")
+    arrive = None
+    if "arrive" in raw:
+        try:
+            arrive = np.asarray(raw["arrive"], float)
+        except (TypeError, ValueError):
+            arrive = np.full(0, np.nan)
+        if arrive.shape != kappa.shape or not (np.isfinite(arrive).all() and (arrive >= 0).all() and (arrive <= 1).all()):
+            raise InputError(str(path), "arrive", f"must be {horizon} rows of {len(zone_ids)} numbers in [0, 1]")
     meta = {k: v for k, v in raw.items()
-            if k not in ("format", "version", "zones", "kappa", "beta", "native", "rho", "sharpness")}
-    return Calibration(list(zones), kappa, beta, meta, native, rho=float(rho), sharpness=_sharpness(raw, path, ""))
+            if k not in ("format", "version", "zones", "kappa", "beta", "native", "rho", "sharpness", "arrive")}
+    return Calibration(list(zones), kappa, beta, meta, native, rho=float(rho), sharpness=_sharpness(raw, path, ""),
+                       arrive=arrive)
 
 
 def _sharpness(raw: dict, path: Path, prefix: str) -> float:
@@ -326,7 +374,9 @@ class Observations:
     """Per-period, per-zone measurements of R (run, period) records, each [R, Z] but ``t`` [R]:
     taxis arriving (``nhat``), passengers (``d``), served by taxis of their own zone (``own``)
     and by taxis of a neighbour zone (``cross``), and how many of ``nhat`` moved there this
-    period (``moved``; None: not recorded, i.e. none)."""
+    period (``moved``; None: not recorded, i.e. none); where the moves were recorded, ``out``
+    (taxis of the zone told to move away) and ``got_out`` (of those, the moves that got to their
+    target zone), and then ``nhat`` counts the taxis there (:func:`present`)."""
 
     t: np.ndarray
     nhat: np.ndarray
@@ -334,6 +384,8 @@ class Observations:
     own: np.ndarray
     cross: np.ndarray
     moved: np.ndarray | None = None
+    out: np.ndarray | None = None
+    got_out: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.t)
@@ -345,7 +397,10 @@ class Observations:
     def concat(parts: list["Observations"]) -> "Observations":
         cols = [np.concatenate([getattr(p, f) for p in parts]) for f in ("t", "nhat", "d", "own", "cross")]
         moved = None if all(p.moved is None for p in parts) else np.concatenate([p.movers() for p in parts])
-        return Observations(*cols, moved=moved)
+        moves = {}
+        if all(p.out is not None and p.got_out is not None for p in parts):
+            moves = {k: np.concatenate([getattr(p, k) for p in parts]) for k in ("out", "got_out")}
+        return Observations(*cols, moved=moved, **moves)
 
 
 BETA_GRID = np.linspace(0.0, 1.0, 41)
@@ -383,6 +438,7 @@ def fit(obs: Observations, horizon: int, W: np.ndarray, zones: list[str], sweeps
     ``sharpness`` is held fixed through the descent (the other parameters adapt to it, so a
     descent step on it alone stalls): ``None`` tries each of ``SHARPNESS_GRID`` for two
     sweeps, then fits the best one (least squared error; ties: the sharper) for ``sweeps``.
+    ``arrive`` is measured, not fitted (:func:`fit_arrive`).
     """
     if sharpness is None:
         sse = [fit(obs, horizon, W, zones, 2, ridge, citywide, float(p)).meta["fit_sse"] for p in SHARPNESS_GRID]
@@ -445,7 +501,29 @@ def fit(obs: Observations, horizon: int, W: np.ndarray, zones: list[str], sweeps
     kappa = np.clip(g[:, None] * k[None, :], 0.0, 1e3)
     sse = float(loss(kappa[t][None], beta[None, None], _grid(gamma))[0])
     meta = {"records": int(len(obs)), "fit_sse": sse, "served_per_taxi": k0}
-    return Calibration(list(zones), kappa, beta, meta, gamma=gamma, rho=float(rho), sharpness=sharp)
+    return Calibration(list(zones), kappa, beta, meta, gamma=gamma, rho=float(rho), sharpness=sharp,
+                       arrive=fit_arrive(obs, horizon))
+
+
+ARRIVE_PRIOR = 10.0  # moves: how many a zone's own share needs to count as much as its period's
+
+
+def fit_arrive(obs: Observations, horizon: int, prior: float = ARRIVE_PRIOR) -> np.ndarray | None:
+    """``arrive[h, z]``: the share of zone z's moves in period h that got to their target zone,
+    ``(got + prior a_h) / (moves + prior)`` with ``a_h`` the share over all zones in period h
+    (over all periods where h has no moves, 1 where there are none at all). None where the
+    records have no moves recorded (every move gets there)."""
+    if obs.out is None or obs.got_out is None or obs.out.sum() <= 0:
+        return None
+    t = np.minimum(obs.t, horizon - 1)
+    Z = obs.out.shape[1]
+    out, got = np.zeros((horizon, Z)), np.zeros((horizon, Z))
+    np.add.at(out, t, obs.out)
+    np.add.at(got, t, np.minimum(obs.got_out, obs.out))
+    overall = got.sum() / out.sum()
+    with np.errstate(divide="ignore", invalid="ignore"):
+        a_h = np.where(out.sum(1) > 0, got.sum(1) / out.sum(1), overall)
+    return np.clip((got + prior * a_h[:, None]) / (out + prior), 0.0, 1.0)
 
 
 def _grid(gamma: np.ndarray | None) -> np.ndarray | None:
@@ -456,9 +534,9 @@ def predict(cal: Calibration, obs: Observations, W: np.ndarray) -> Service:
     """The calibrated model's service for each observation record (its ``nhat`` and ``d``)."""
     kappa = cal.kappa[np.minimum(obs.t, len(cal.kappa) - 1)]
     return service(obs.nhat, obs.d, kappa, cal.beta, W, cal.gamma, moved=obs.moved, rho=cal.rho,
-                   sharpness=cal.sharpness)
+                   sharpness=cal.sharpness)  # (nhat: the taxis there, see Observations)
 
 
-__all__ = ["Calibration", "Observations", "Service", "service", "drivers", "neighbour_shares", "fit", "predict",
+__all__ = ["Calibration", "Observations", "Service", "service", "present", "drivers", "fit_arrive", "neighbour_shares", "fit", "predict",
            "load_calibration", "save_calibration", "smooth_min", "KAPPA_GRID", "BETA_GRID", "FACTOR_GRID",
            "RHO_GRID", "SHARPNESS_GRID"]

@@ -15,8 +15,9 @@ Local reward A.4 (trip revenue A.5 minus move cost), global QoS reward A.6.
 A scenario with ``[calibration]`` replaces A.1 by the service fitted from SUMO
 (:mod:`cdec_sumo.calibration`: several trips per taxi and period, passengers served by
 neighbour zones' spare taxis, less service from a taxi that moved this period, and trips a
-zone has no taxis for driven by idle taxis nearby); transitions and rewards still depend on
-the counts only.
+zone has no taxis for driven by idle taxis nearby, and moves that do not get to their target
+zone, whose taxis count where they started); transitions and rewards still depend on the counts
+only.
 
 Knows nothing about learning or SUMO; imports numpy and scipy only.
 """
@@ -26,7 +27,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.stats import truncnorm
 
-from ..calibration import drivers, load_calibration, neighbour_shares, service
+from ..calibration import drivers, load_calibration, neighbour_shares, present, service
 from ..domain import Domain
 from ..scenario import Scenario, busy_periods, qos_weights
 
@@ -138,14 +139,17 @@ class TaxiDomain(Domain):
                     np.array_equal(hit[0], n_sa) and np.array_equal(hit[1], d_t):
                 return hit[2]
         dz = self.zone_demand(d_t).astype(float)
-        nhat = self.incoming(n_sa)
+        cal = self.calibration
+        if cal is None or cal.arrive is None:
+            nhat = self.incoming(n_sa)
+            moved = None if cal is None or cal.rho == 1.0 else nhat - n_sa[:, : self.n_zones, 0]  # arrived by a move
+        else:  # the taxis there: a move that does not get to its target counts where it started
+            nhat, moved = present(n_sa[:, : self.n_zones], self.target[: self.n_zones], cal.arrive_at(t))
         with np.errstate(divide="ignore", invalid="ignore"):
             q = np.where(dz[..., None] > 0, d_t / dz[..., None], 0.0)  # destination split, eq. A.2
-            if self.calibration is None:
+            if cal is None:
                 p_pick = np.where(nhat > 0, np.minimum(dz / nhat, 1.0), (dz > 0).astype(float))  # eq. A.1
                 return dz, nhat, p_pick, q, np.minimum(dz, nhat), None
-            cal = self.calibration
-            moved = None if cal.rho == 1.0 else nhat - n_sa[:, : self.n_zones, 0]  # arrived by a move
             sv = service(nhat, dz, cal.kappa_at(t), cal.beta, self._shares, cal.gamma, moved=moved, rho=cal.rho,
                          sharpness=cal.sharpness)
             # Who drives which trip (one trip per taxi where there are taxis for it): a taxi with
@@ -250,7 +254,18 @@ class TaxiDomain(Domain):
         land[:, :Z] = free
         busy = np.arange(Z, S)
         land[:, busy, busy - Z] = 1.0  # a busy taxi has one period less to go
-        return land, self._group
+        e = None if self.calibration is None else self.calibration.arrive_at(t)
+        if e is None:
+            return land, self._group
+        # Moves that may not get there (calibrated arrive): one group per free (zone, slot),
+        # "got to the target" with probability arrive[z], else as if it had stayed in z.
+        e = np.broadcast_to(np.asarray(e, float), (B, Z))[:, :, None, None]
+        moves = e * free[:, self.slot_zone[:Z]] + (1.0 - e) * free[:, :, None]  # [B, Z, A, S]
+        A = self.n_actions
+        groups = np.concatenate([moves.reshape(B, Z * A, S), land[:, Z:]], axis=1)
+        key = np.arange(S * A).reshape(S, A)
+        key[Z:] = Z * A + np.arange(S - Z)[:, None]
+        return groups, key
 
     def transition(self, n_sa: np.ndarray, d_t: np.ndarray, t: int) -> np.ndarray:
         L, key = self.transition_groups(n_sa, d_t, t)
@@ -265,7 +280,13 @@ class TaxiDomain(Domain):
         else:  # the fares of the trips its zone's taxis drive (own zone's and neighbours'), per taxi
             with np.errstate(divide="ignore", invalid="ignore"):
                 gain = np.where(nhat > 0, np.einsum("bnz,bz->bn", trips, mf) / nhat, 0.0)
-        gain = gain[:, self.slot_zone]
+        e = None if self.calibration is None else self.calibration.arrive_at(t)
+        if e is None:
+            gain = gain[:, self.slot_zone]
+        else:  # a move that does not get there earns what a taxi that stayed earns
+            e = np.broadcast_to(np.asarray(e, float), gain.shape)
+            e = np.concatenate([e, np.ones((gain.shape[0], self.n_states - self.n_zones))], axis=1)
+            gain = e[:, :, None] * gain[:, self.slot_zone] + (1.0 - e[:, :, None]) * gain[:, self.zone_of_state][:, :, None]
         return np.where(self._free_valid, gain, 0.0) - self.slot_cost
 
     def global_reward(self, n_sa: np.ndarray, d_t: np.ndarray, t: int) -> np.ndarray:
