@@ -13,12 +13,13 @@ stays exact; every learner runs unchanged):
   zones serves.
 - ``rho``: the service capacity of a taxi that moved into the zone this period, as a share of
   one that stayed (a move takes time; 1: the same).
-- ``arrive[h, z]``: the share of the moves out of zone z in period h that get to their target
-  zone (:func:`present`). In SUMO a taxi told to move may still be busy with a passenger (it
-  moves once free, if the period lets it) or get a passenger on its way; such a taxi counts, for
-  the service and where it ends, in the zone it started from. Measured, not fitted: the moves
-  that got there over those the policy made (``cdec-sumo calibrate``'s runs, per period and
-  zone, shrunk to the period's mean where a zone made few). ``None``: every move gets there.
+- ``made[h, z]``: the share of the moves out of zone z in period h that taxis make. With
+  ``C = 0`` every taxi counts as free at a period start, in the zone of its passenger's
+  destination; in SUMO a taxi still busy with that passenger makes its move once it is free,
+  and one busy all period does not make it at all: it serves no one that period and ends it in
+  z (:func:`present`). Measured, not fitted: the moves the bridge sent over those the policy
+  made, per period and zone (shrunk to the period's share where a zone made few, :func:`fit_made`).
+  ``None``: every move is made.
 - ``sharpness`` (p): how abruptly service saturates. Passengers and free taxis arrive through
   the period, so a zone whose capacity only just covers its demand still loses some (a
   passenger who finds no free taxi in time gives up): served is the smooth minimum
@@ -47,12 +48,12 @@ as far as there are any; the rest stays with the taxis that served them (several
 A taxi has had work with probability (its zone's taxis that drive a trip) / ``nhat`` and ends
 in the destination of one of its zone's driven trips (drawn in proportion), earning its fare.
 This moves no passenger: what is served is the service's. With ``kappa = 1``, ``beta = 0`` (and
-``rho = 1``, ``p = inf``, ``arrive`` None) this is eq. A.1 exactly; a scenario with no ``[calibration]`` does not
+``rho = 1``, ``p = inf``, ``made`` None) this is eq. A.1 exactly; a scenario with no ``[calibration]`` does not
 use this module at all.
 
 The file (``calibration.toml``, written by ``cdec-sumo calibrate``, named by a scenario's
 ``[calibration] file``) holds ``zones``, ``kappa`` (one row per period) and ``beta`` (and
-optionally ``rho``, ``sharpness``, ``arrive``), plus how they were fitted. :func:`fit` estimates the parameters from per-period, per-zone observations.
+optionally ``rho``, ``sharpness``, ``made``), plus how they were fitted. :func:`fit` estimates the parameters from per-period, per-zone observations.
 Imports numpy only (and tomllib to read).
 """
 
@@ -84,7 +85,7 @@ class Calibration:
     gamma: np.ndarray | None = None  # [Z] city-wide matching share ([native] only); None: none
     rho: float = 1.0  # capacity of a taxi that moved this period, as a share of one that stayed
     sharpness: float = math.inf  # p of the smooth minimum of demand and capacity (inf: min)
-    arrive: np.ndarray | None = None  # [H, Z] share of a zone's moves in a period that get there; None: all
+    made: np.ndarray | None = None  # [H, Z] share of a zone's moves in a period that are made; None: all
 
     @classmethod
     def thesis(cls, zones: list[str], horizon: int) -> "Calibration":
@@ -104,14 +105,14 @@ class Calibration:
             return self.kappa.mean(0)
         return self.kappa[np.clip(np.asarray(t, int), 0, len(self.kappa) - 1)]
 
-    def arrive_at(self, t) -> np.ndarray | None:
-        """``arrive`` [Z] of period t, [B, Z] of periods t [B] (the mean for ``None``); None: every
-        move gets there."""
-        if self.arrive is None:
+    def made_at(self, t) -> np.ndarray | None:
+        """``made`` [Z] of period t, [B, Z] of periods t [B] (the mean for ``None``); None: every
+        move is made."""
+        if self.made is None:
             return None
         if t is None:
-            return self.arrive.mean(0)
-        return self.arrive[np.clip(np.asarray(t, int), 0, len(self.arrive) - 1)]
+            return self.made.mean(0)
+        return self.made[np.clip(np.asarray(t, int), 0, len(self.made) - 1)]
 
 
 # ---------------------------------------------------------------------- the service formula
@@ -125,22 +126,21 @@ def neighbour_shares(neighbors: list[list[int]], n_zones: int) -> np.ndarray:
     return W
 
 
-def present(free_sa: np.ndarray, target: np.ndarray, arrive: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+def present(free_sa: np.ndarray, target: np.ndarray, made: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
     """The taxis there for the service of one period, ``(nhat, moved)`` (both [B, Z]): of the
-    free taxis' counts ``free_sa`` [B, Z, A] (slot ``j`` of zone z drives to ``target[z, j]``
-    [Z, A]; slot 0 stays; invalid slots hold no taxis), a share ``arrive`` [Z] or [B, Z] of zone
-    z's moves gets to its target (``moved``: those, by target zone), the rest counts in z.
-    ``arrive`` None: every move gets there (``nhat`` is the thesis model's)."""
+    taxis' counts ``free_sa`` [B, Z, A] (slot ``j`` of zone z drives to ``target[z, j]`` [Z, A];
+    slot 0 stays; invalid slots hold no taxis), a share ``made`` [Z] or [B, Z] of zone z's moves
+    is made (``moved``: those, by target zone); the others' taxis are busy all period and serve
+    no one. ``made`` None: every move is made (``nhat`` is the thesis model's)."""
     free_sa = np.asarray(free_sa, float)
     B, Z, A = free_sa.shape
-    e = np.ones((B, Z)) if arrive is None else np.broadcast_to(np.asarray(arrive, float), (B, Z))
-    moving = free_sa[..., 1:] * e[..., None]  # [B, Z, A-1]: moves that get there
+    e = np.ones((B, Z)) if made is None else np.broadcast_to(np.asarray(made, float), (B, Z))
+    moving = free_sa[..., 1:] * e[..., None]  # [B, Z, A-1]: the moves made
     code = np.arange(B)[:, None] * Z + target[None, :, 1:].reshape(1, -1)
     valid = (target[:, 1:] >= 0).reshape(-1)
     moved = np.bincount(code[:, valid].ravel(), weights=moving.reshape(B, -1)[:, valid].ravel(),
                         minlength=B * Z).reshape(B, Z)
-    nhat = free_sa[..., 0] + (free_sa[..., 1:].sum(-1) - moving.sum(-1)) + moved
-    return nhat, moved
+    return free_sa[..., 0] + moved, moved
 
 
 @dataclass
@@ -272,10 +272,10 @@ def save_calibration(cal: Calibration, path: Path) -> None:
     lines.append(f"rho = {num(cal.rho)}")
     lines.append("# sharpness: p of the smooth minimum of demand and capacity (inf: the thesis model's min)")
     lines.append(f"sharpness = {num(cal.sharpness)}")
-    if cal.arrive is not None:
-        lines.append("# arrive: share of the moves out of a zone that get to their target zone, one row per period")
-        lines.append("arrive = [")
-        lines += [f"  [{', '.join(num(v) for v in row)}]," for row in cal.arrive]
+    if cal.made is not None:
+        lines.append("# made: share of the moves out of a zone that taxis make (the others are busy all period), one row per period")
+        lines.append("made = [")
+        lines += [f"  [{', '.join(num(v) for v in row)}]," for row in cal.made]
         lines.append("]")
     if cal.native is not None:
         lines.append("")
@@ -326,18 +326,18 @@ def load_calibration(path: Path, zone_ids: list[str], horizon: int) -> Calibrati
     rho = raw.get("rho", 1.0)
     if isinstance(rho, bool) or not isinstance(rho, (int, float)) or not 0.0 <= rho <= 1.0:
         raise InputError(str(path), "rho", "must be a number in [0, 1]")
-    arrive = None
-    if "arrive" in raw:
+    made = None
+    if "made" in raw:
         try:
-            arrive = np.asarray(raw["arrive"], float)
+            made = np.asarray(raw["made"], float)
         except (TypeError, ValueError):
-            arrive = np.full(0, np.nan)
-        if arrive.shape != kappa.shape or not (np.isfinite(arrive).all() and (arrive >= 0).all() and (arrive <= 1).all()):
-            raise InputError(str(path), "arrive", f"must be {horizon} rows of {len(zone_ids)} numbers in [0, 1]")
+            made = np.full(0, np.nan)
+        if made.shape != kappa.shape or not (np.isfinite(made).all() and (made >= 0).all() and (made <= 1).all()):
+            raise InputError(str(path), "made", f"must be {horizon} rows of {len(zone_ids)} numbers in [0, 1]")
     meta = {k: v for k, v in raw.items()
-            if k not in ("format", "version", "zones", "kappa", "beta", "native", "rho", "sharpness", "arrive")}
+            if k not in ("format", "version", "zones", "kappa", "beta", "native", "rho", "sharpness", "made")}
     return Calibration(list(zones), kappa, beta, meta, native, rho=float(rho), sharpness=_sharpness(raw, path, ""),
-                       arrive=arrive)
+                       made=made)
 
 
 def _sharpness(raw: dict, path: Path, prefix: str) -> float:
@@ -375,8 +375,8 @@ class Observations:
     taxis arriving (``nhat``), passengers (``d``), served by taxis of their own zone (``own``)
     and by taxis of a neighbour zone (``cross``), and how many of ``nhat`` moved there this
     period (``moved``; None: not recorded, i.e. none); where the moves were recorded, ``out``
-    (taxis of the zone told to move away) and ``got_out`` (of those, the moves that got to their
-    target zone), and then ``nhat`` counts the taxis there (:func:`present`)."""
+    (taxis of the zone told to move away) and ``sent_out`` (of those, the moves the bridge sent:
+    the others' taxis were busy all period), and then ``nhat`` counts the taxis there (:func:`present`)."""
 
     t: np.ndarray
     nhat: np.ndarray
@@ -385,7 +385,7 @@ class Observations:
     cross: np.ndarray
     moved: np.ndarray | None = None
     out: np.ndarray | None = None
-    got_out: np.ndarray | None = None
+    sent_out: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.t)
@@ -398,8 +398,8 @@ class Observations:
         cols = [np.concatenate([getattr(p, f) for p in parts]) for f in ("t", "nhat", "d", "own", "cross")]
         moved = None if all(p.moved is None for p in parts) else np.concatenate([p.movers() for p in parts])
         moves = {}
-        if all(p.out is not None and p.got_out is not None for p in parts):
-            moves = {k: np.concatenate([getattr(p, k) for p in parts]) for k in ("out", "got_out")}
+        if all(p.out is not None and p.sent_out is not None for p in parts):
+            moves = {k: np.concatenate([getattr(p, k) for p in parts]) for k in ("out", "sent_out")}
         return Observations(*cols, moved=moved, **moves)
 
 
@@ -438,7 +438,7 @@ def fit(obs: Observations, horizon: int, W: np.ndarray, zones: list[str], sweeps
     ``sharpness`` is held fixed through the descent (the other parameters adapt to it, so a
     descent step on it alone stalls): ``None`` tries each of ``SHARPNESS_GRID`` for two
     sweeps, then fits the best one (least squared error; ties: the sharper) for ``sweeps``.
-    ``arrive`` is measured, not fitted (:func:`fit_arrive`).
+    ``made`` is measured, not fitted (:func:`fit_made`).
     """
     if sharpness is None:
         sse = [fit(obs, horizon, W, zones, 2, ridge, citywide, float(p)).meta["fit_sse"] for p in SHARPNESS_GRID]
@@ -502,28 +502,28 @@ def fit(obs: Observations, horizon: int, W: np.ndarray, zones: list[str], sweeps
     sse = float(loss(kappa[t][None], beta[None, None], _grid(gamma))[0])
     meta = {"records": int(len(obs)), "fit_sse": sse, "served_per_taxi": k0}
     return Calibration(list(zones), kappa, beta, meta, gamma=gamma, rho=float(rho), sharpness=sharp,
-                       arrive=fit_arrive(obs, horizon))
+                       made=fit_made(obs, horizon))
 
 
-ARRIVE_PRIOR = 10.0  # moves: how many a zone's own share needs to count as much as its period's
+MADE_PRIOR = 10.0  # moves: how many a zone's own share needs to count as much as its period's
 
 
-def fit_arrive(obs: Observations, horizon: int, prior: float = ARRIVE_PRIOR) -> np.ndarray | None:
-    """``arrive[h, z]``: the share of zone z's moves in period h that got to their target zone,
-    ``(got + prior a_h) / (moves + prior)`` with ``a_h`` the share over all zones in period h
+def fit_made(obs: Observations, horizon: int, prior: float = MADE_PRIOR) -> np.ndarray | None:
+    """``made[h, z]``: the share of zone z's moves in period h that the bridge sent,
+    ``(sent + prior a_h) / (moves + prior)`` with ``a_h`` the share over all zones in period h
     (over all periods where h has no moves, 1 where there are none at all). None where the
-    records have no moves recorded (every move gets there)."""
-    if obs.out is None or obs.got_out is None or obs.out.sum() <= 0:
+    records have no moves recorded (every move is made)."""
+    if obs.out is None or obs.sent_out is None or obs.out.sum() <= 0:
         return None
     t = np.minimum(obs.t, horizon - 1)
     Z = obs.out.shape[1]
-    out, got = np.zeros((horizon, Z)), np.zeros((horizon, Z))
+    out, sent = np.zeros((horizon, Z)), np.zeros((horizon, Z))
     np.add.at(out, t, obs.out)
-    np.add.at(got, t, np.minimum(obs.got_out, obs.out))
-    overall = got.sum() / out.sum()
+    np.add.at(sent, t, np.minimum(obs.sent_out, obs.out))
+    overall = sent.sum() / out.sum()
     with np.errstate(divide="ignore", invalid="ignore"):
-        a_h = np.where(out.sum(1) > 0, got.sum(1) / out.sum(1), overall)
-    return np.clip((got + prior * a_h[:, None]) / (out + prior), 0.0, 1.0)
+        a_h = np.where(out.sum(1) > 0, sent.sum(1) / out.sum(1), overall)
+    return np.clip((sent + prior * a_h[:, None]) / (out + prior), 0.0, 1.0)
 
 
 def _grid(gamma: np.ndarray | None) -> np.ndarray | None:
@@ -537,6 +537,6 @@ def predict(cal: Calibration, obs: Observations, W: np.ndarray) -> Service:
                    sharpness=cal.sharpness)  # (nhat: the taxis there, see Observations)
 
 
-__all__ = ["Calibration", "Observations", "Service", "service", "present", "drivers", "fit_arrive", "neighbour_shares", "fit", "predict",
+__all__ = ["Calibration", "Observations", "Service", "service", "present", "drivers", "fit_made", "neighbour_shares", "fit", "predict",
            "load_calibration", "save_calibration", "smooth_min", "KAPPA_GRID", "BETA_GRID", "FACTOR_GRID",
            "RHO_GRID", "SHARPNESS_GRID"]

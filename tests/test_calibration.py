@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cdec_sumo.calibration import (Calibration, Observations, drivers, fit, fit_arrive, load_calibration,
+from cdec_sumo.calibration import (Calibration, Observations, drivers, fit, fit_made, load_calibration,
                                    neighbour_shares, present, save_calibration, service, smooth_min)
 from cdec_sumo.domains.taxi import TaxiDomain
 from cdec_sumo.errors import InputError
@@ -22,12 +22,12 @@ from cdec_sumo.scenario import load_scenario
 from test_sampler import _agreement_pvalues
 
 
-def _calibrated(tmp_path, kappa, beta, rho=1.0, sharpness=math.inf, arrive=None, **overrides) -> TaxiDomain:
+def _calibrated(tmp_path, kappa, beta, rho=1.0, sharpness=math.inf, made=None, **overrides) -> TaxiDomain:
     scen = load_scenario("scenarios/tiny", **overrides)
     shape = (scen.horizon, scen.n_zones)
     cal = Calibration(list(scen.zone_ids), np.broadcast_to(np.asarray(kappa, float), shape).copy(),
                       np.broadcast_to(np.asarray(beta, float), (scen.n_zones,)).copy(), rho=rho, sharpness=sharpness,
-                      arrive=None if arrive is None else np.broadcast_to(np.asarray(arrive, float), shape).copy())
+                      made=None if made is None else np.broadcast_to(np.asarray(made, float), shape).copy())
     path = tmp_path / "calibration.toml"
     save_calibration(cal, path)
     return TaxiDomain(dataclasses.replace(scen, calibration=path))
@@ -43,16 +43,17 @@ def test_file_round_trip_and_bad_files(tmp_path):
     back = load_calibration(tmp_path / "c.toml", list(scen.zone_ids), scen.horizon)
     np.testing.assert_allclose(back.kappa, cal.kappa, rtol=1e-5)
     np.testing.assert_allclose(back.beta, cal.beta, rtol=1e-5)
-    assert back.rho == pytest.approx(0.35) and back.sharpness == 1.5 and back.arrive is None
-    cal.arrive = rng.uniform(0.2, 1.0, (scen.horizon, scen.n_zones))
+    assert back.rho == pytest.approx(0.35) and back.sharpness == 1.5 and back.made is None
+    cal.made = rng.uniform(0.2, 1.0, (scen.horizon, scen.n_zones))
     save_calibration(cal, tmp_path / "a.toml")
-    np.testing.assert_allclose(load_calibration(tmp_path / "a.toml", list(scen.zone_ids), scen.horizon).arrive,
-                               cal.arrive, rtol=1e-5)
-    bad = (tmp_path / "a.toml").read_text().replace("arrive = [\n  [", "arrive = [\n  [1.5, ", 1)
-    (tmp_path / "bad_arrive.toml").write_text(bad)
-    with pytest.raises(InputError, match="arrive"):
-        load_calibration(tmp_path / "bad_arrive.toml", list(scen.zone_ids), scen.horizon)
-    cal.arrive = None
+    np.testing.assert_allclose(load_calibration(tmp_path / "a.toml", list(scen.zone_ids), scen.horizon).made,
+                               cal.made, rtol=1e-5)
+    bad = (tmp_path / "a.toml").read_text().replace("made = [\n  [", "made = [\n  [1.5, ", 1)
+    assert bad != (tmp_path / "a.toml").read_text()
+    (tmp_path / "bad_made.toml").write_text(bad)
+    with pytest.raises(InputError, match="made"):
+        load_calibration(tmp_path / "bad_made.toml", list(scen.zone_ids), scen.horizon)
+    cal.made = None
     assert back.meta["fit_seeds"] == [0, 1]
     with pytest.raises(InputError, match="zones"):
         load_calibration(tmp_path / "c.toml", list(scen.zone_ids)[::-1], scen.horizon)
@@ -102,16 +103,16 @@ def test_calibration_changes_the_model(tmp_path):
     assert served[1] > 1.3 * served[0]
 
 
-@pytest.mark.parametrize("busy, arrive", [(0, False), (2, False), (0, True), (2, True)],
-                         ids=["C=0", "C=2", "C=0-arrive", "C=2-arrive"])
-def test_calibrated_sampler_matches_agent_based_in_distribution(tmp_path, busy, arrive):
-    """(``arrive``: moves that do not all get there, a share per period and zone.)"""
+@pytest.mark.parametrize("busy, made", [(0, False), (2, False), (0, True), (2, True)],
+                         ids=["C=0", "C=2", "C=0-made", "C=2-made"])
+def test_calibrated_sampler_matches_agent_based_in_distribution(tmp_path, busy, made):
+    """(``made``: moves not all made, a share per period and zone.)"""
     kw = dict(max_busy_periods=2, period_s=240.0) if busy else {}
     rng = np.random.default_rng(1)
     kappa, beta = rng.uniform(0.8, 2.5, 9), rng.uniform(0.2, 0.9, 9)
     H = load_scenario("scenarios/tiny").horizon
     domain = _calibrated(tmp_path, kappa, beta, rho=0.5, sharpness=1.5, fleet_size=30,
-                         arrive=rng.uniform(0.3, 1.0, (H, 9)) if arrive else None, **kw)
+                         made=rng.uniform(0.3, 1.0, (H, 9)) if made else None, **kw)
     pvals = _agreement_pvalues(domain, Greedy(), episodes=600, seed=11)
     assert pvals.min() > 1e-3 / len(pvals), f"min p = {pvals.min():.2g} over {len(pvals)} tests"
 
@@ -120,7 +121,7 @@ def test_calibrated_episodes_are_in_omega(tmp_path):
     rng = np.random.default_rng(2)
     kappa, beta = rng.uniform(0.5, 3.0, 9), rng.uniform(0, 1, 9)
     domain = _calibrated(tmp_path, kappa, beta, fleet_size=40, max_busy_periods=1, period_s=600.0,
-                         arrive=rng.uniform(0.2, 1.0, 9))
+                         made=rng.uniform(0.2, 1.0, 9))
     ro = sample_episodes(domain, Mixture(0.5), 8, np.random.default_rng(4))
     ro.counts.validate(40, domain.valid)
     # The transition of every (state, action) is a distribution, and the served trips never
@@ -380,16 +381,16 @@ def test_calibrate_command_on_a_small_grid(tmp_path, capsys):
     assert (moves["arrived"] * moves["moves"]).sum() > 0.5 * moves["moves"].sum()  # most get there
     assert (moves.loc[moves["arrived"] > 0, "duration_s_median"] > 0).all()
     assert "got to their target zone" in printed
-    # Per zone and period, the moves the policy made and those that got there (moves.parquet's,
-    # counted by origin and by target); arrive is their share, measured on the fit runs.
-    assert (rows["got_out"] <= rows["out"]).all() and rows["got_out"].sum() == rows["got_in"].sum() > 0
+    # Per zone and period, the moves the policy made and those the bridge sent (moves.parquet's,
+    # counted by origin and by target); made is their share, measured on the fit runs.
+    assert (rows["sent_out"] <= rows["out"]).all() and rows["sent_out"].sum() == rows["sent_in"].sum() > 0
     kept = pd.concat([pd.read_parquet(out / "runs" / f"mix0.5-{s}.moves.parquet") for s in (0, 1)])
-    assert rows["got_out"].sum() == kept["duration_s"].notna().sum()
+    assert rows["sent_out"].sum() == len(kept)
     assert rows.loc[rows["policy"] == "stay", "out"].sum() == 0
-    assert cal.arrive is not None and ((cal.arrive > 0) & (cal.arrive <= 1)).all()
+    assert cal.made is not None and ((cal.made > 0) & (cal.made <= 1)).all()
     fit_mix = fit_rows[fit_rows["policy"] == "mix0.5"]
-    share = fit_mix["got_out"].sum() / fit_mix["out"].sum()
-    assert cal.arrive.min() - 1e-9 <= share <= cal.arrive.max() + 1e-9
+    share = fit_mix["sent_out"].sum() / fit_mix["out"].sum()
+    assert cal.made.min() - 1e-9 <= share <= cal.made.max() + 1e-9
     # A scenario naming the file: the calibrated model runs (simulate, in-process).
     toml = Path("scenarios/grid3/scenario.toml").read_text().replace("../../networks", str(Path("networks").resolve()))
     (tmp_path / "s.toml").write_text(toml + f'\n[calibration]\nfile = "{out / "calibration.toml"}"\n')
@@ -451,49 +452,53 @@ def test_the_calibrated_models_kept_answers_are_the_fresh_ones(tmp_path, monkeyp
     assert not domain._served_cache
 
 
-def test_a_move_that_does_not_get_there_counts_where_it_started():
-    """Hand-worked: zone 0 has 10 free taxis, 4 told to move to zone 1 and 2 to zone 2; zone 1
-    has 3 that stay. With arrive = (0.75, 1, 1), 3 + 1.5 get there and 1.5 count in zone 0."""
+def test_a_move_not_made_counts_nowhere():
+    """Hand-worked: zone 0 has 10 taxis, 4 told to move to zone 1 and 2 to zone 2; zone 1 has 3
+    that stay. With made = (0.75, 1, 1), 3 + 1.5 moves are made; 1.5 taxis are busy all period."""
     target = np.array([[0, 1, 2], [1, 0, -1], [2, 0, -1]])  # slot 0 stays; -1: no such slot
     free_sa = np.array([[[4.0, 4.0, 2.0], [3.0, 0.0, 0.0], [0.0, 0.0, 0.0]]])
     nhat, moved = present(free_sa, target, np.array([0.75, 1.0, 1.0]))
-    np.testing.assert_allclose(nhat, [[5.5, 6.0, 1.5]])
+    np.testing.assert_allclose(nhat, [[4.0, 6.0, 1.5]])
     np.testing.assert_allclose(moved, [[0.0, 3.0, 1.5]])
-    every, moved1 = present(free_sa, target, None)  # every move gets there: the thesis model's nhat
+    every, moved1 = present(free_sa, target, None)  # every move made: the thesis model's nhat
     np.testing.assert_allclose(every, [[4.0, 7.0, 2.0]])
     np.testing.assert_allclose(moved1, [[0.0, 4.0, 2.0]])
 
 
-def test_arrive_changes_the_model_where_taxis_move_and_only_there(tmp_path):
-    """arrive = 1 is the model without it exactly; arrive < 1 keeps taxis that move where they
-    were (stay is unchanged, the movers' taxis end less often in their targets' zones)."""
+def test_made_changes_the_model_where_taxis_move_and_only_there(tmp_path):
+    """made = 1 is the model without it exactly; made < 1 leaves some of the movers busy all
+    period in their zone (stay is unchanged)."""
     kw = dict(fleet_size=30)
     none = _calibrated(tmp_path / "a", 1.5, 0.5, rho=0.5, **kw)
-    one = _calibrated(tmp_path / "b", 1.5, 0.5, rho=0.5, arrive=1.0, **kw)
-    half = _calibrated(tmp_path / "c", 1.5, 0.5, rho=0.5, arrive=0.3, **kw)
+    one = _calibrated(tmp_path / "b", 1.5, 0.5, rho=0.5, made=1.0, **kw)
+    part = _calibrated(tmp_path / "c", 1.5, 0.5, rho=0.5, made=0.3, **kw)
     for policy in (Uniform(), Mixture(0.0)):
-        a, b, c = (sample_episodes(d, policy, 64, np.random.default_rng(5)) for d in (none, one, half))
+        a, b = (sample_episodes(d, policy, 64, np.random.default_rng(5)) for d in (none, one))
         np.testing.assert_array_equal(a.counts.n_s, b.counts.n_s)
         np.testing.assert_allclose(a.reward_local, b.reward_local, rtol=1e-12)
         if isinstance(policy, Uniform):
             n_sa = a.counts.n_sa[:, 1].astype(float)
-            P1, P3 = one.transition(n_sa, a.demand[:, 1], 1), half.transition(n_sa, a.demand[:, 1], 1)
+            P1, P3 = one.transition(n_sa, a.demand[:, 1], 1), part.transition(n_sa, a.demand[:, 1], 1)
             moving = one.valid & (one.target != np.arange(one.n_states)[:, None])
             assert moving.any() and not np.allclose(P1[:, moving], P3[:, moving])
-            # a move of z to z' ends as a taxi that stayed in z' with 0.3, as one that stayed in z with 0.7
+            # a move of z to z' ends as a taxi that stayed in z' with 0.3, else busy in z all period
             z, j = np.nonzero(moving)
-            np.testing.assert_allclose(P3[:, z, j], 0.3 * P3[:, one.target[z, j], 0] + 0.7 * P3[:, z, 0], atol=1e-12)
+            np.testing.assert_allclose(P3[:, z, j], 0.3 * P3[:, one.target[z, j], 0] + 0.7 * np.eye(one.n_states)[z],
+                                       atol=1e-12)
             np.testing.assert_allclose(P1[:, z, j], P1[:, one.target[z, j], 0], atol=1e-12)
-        else:  # stay: nobody moves, arrive changes nothing (but the sampler groups rows otherwise)
+            # and earns 0.3 of what a taxi that stayed in z' earns (less the move's cost)
+            r3 = part.local_reward(n_sa, a.demand[:, 1], 1) + part.slot_cost
+            np.testing.assert_allclose(r3[:, z, j], 0.3 * r3[:, one.target[z, j], 0], atol=1e-12)
+        else:  # stay: nobody moves, made changes nothing (but the sampler groups rows otherwise)
             for t in range(none.horizon):
                 n_sa, d_t = a.counts.n_sa[:, t].astype(float), a.demand[:, t]
-                np.testing.assert_allclose(half.transition(n_sa, d_t, t)[:, :, 0], none.transition(n_sa, d_t, t)[:, :, 0],
+                np.testing.assert_allclose(part.transition(n_sa, d_t, t)[:, :, 0], none.transition(n_sa, d_t, t)[:, :, 0],
                                            atol=1e-12)
-                np.testing.assert_allclose(half.period_kpis(n_sa, d_t, t)["served"], none.period_kpis(n_sa, d_t, t)["served"])
+                np.testing.assert_allclose(part.period_kpis(n_sa, d_t, t)["served"], none.period_kpis(n_sa, d_t, t)["served"])
 
 
-def test_arrive_is_the_share_of_moves_that_got_there_shrunk_to_the_periods():
-    """fit_arrive recovers a known per-zone share from moves drawn with it; a zone with few
+def test_made_is_the_share_of_moves_sent_shrunk_to_the_periods():
+    """fit_made recovers a known per-zone share from moves drawn with it; a zone with few
     moves is pulled to its period's share."""
     rng = np.random.default_rng(0)
     H, Z, R = 3, 4, 400
@@ -504,10 +509,10 @@ def test_arrive_is_the_share_of_moves_that_got_there_shrunk_to_the_periods():
     out[0, 3] = 2.0  # zone 3: two moves in all
     got = rng.binomial(out.astype(int), true).astype(float)
     zeros = np.zeros((R, Z))
-    obs = Observations(t=t, nhat=zeros, d=zeros, own=zeros, cross=zeros, moved=zeros, out=out, got_out=got)
-    a = fit_arrive(obs, H)
+    obs = Observations(t=t, nhat=zeros, d=zeros, own=zeros, cross=zeros, moved=zeros, out=out, sent_out=got)
+    a = fit_made(obs, H)
     assert a.shape == (H, Z)
     np.testing.assert_allclose(a[:, :3], np.broadcast_to(true[:3], (H, 3)), atol=0.03)
     period0 = got[t == 0].sum() / out[t == 0].sum()
     assert abs(a[0, 3] - period0) < abs(a[0, 3] - got[0, 3] / 2) + 1e-9 and abs(a[0, 3] - period0) < 0.1
-    assert fit_arrive(dataclasses.replace(obs, out=None, got_out=None), H) is None
+    assert fit_made(dataclasses.replace(obs, out=None, sent_out=None), H) is None

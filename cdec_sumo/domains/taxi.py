@@ -15,9 +15,9 @@ Local reward A.4 (trip revenue A.5 minus move cost), global QoS reward A.6.
 A scenario with ``[calibration]`` replaces A.1 by the service fitted from SUMO
 (:mod:`cdec_sumo.calibration`: several trips per taxi and period, passengers served by
 neighbour zones' spare taxis, less service from a taxi that moved this period, and trips a
-zone has no taxis for driven by idle taxis nearby, and moves that do not get to their target
-zone, whose taxis count where they started); transitions and rewards still depend on the counts
-only.
+zone has no taxis for driven by idle taxis nearby, and moves that are not made: their taxis
+are busy all period and end it where they started); transitions and rewards still depend on
+the counts only.
 
 Knows nothing about learning or SUMO; imports numpy and scipy only.
 """
@@ -140,11 +140,11 @@ class TaxiDomain(Domain):
                 return hit[2]
         dz = self.zone_demand(d_t).astype(float)
         cal = self.calibration
-        if cal is None or cal.arrive is None:
+        if cal is None or cal.made is None:
             nhat = self.incoming(n_sa)
             moved = None if cal is None or cal.rho == 1.0 else nhat - n_sa[:, : self.n_zones, 0]  # arrived by a move
-        else:  # the taxis there: a move that does not get to its target counts where it started
-            nhat, moved = present(n_sa[:, : self.n_zones], self.target[: self.n_zones], cal.arrive_at(t))
+        else:  # the taxis there: a move not made (its taxi busy all period) counts nowhere
+            nhat, moved = present(n_sa[:, : self.n_zones], self.target[: self.n_zones], cal.made_at(t))
         with np.errstate(divide="ignore", invalid="ignore"):
             q = np.where(dz[..., None] > 0, d_t / dz[..., None], 0.0)  # destination split, eq. A.2
             if cal is None:
@@ -254,13 +254,16 @@ class TaxiDomain(Domain):
         land[:, :Z] = free
         busy = np.arange(Z, S)
         land[:, busy, busy - Z] = 1.0  # a busy taxi has one period less to go
-        e = None if self.calibration is None else self.calibration.arrive_at(t)
+        e = None if self.calibration is None else self.calibration.made_at(t)
         if e is None:
             return land, self._group
-        # Moves that may not get there (calibrated arrive): one group per free (zone, slot),
-        # "got to the target" with probability arrive[z], else as if it had stayed in z.
+        # Moves that may not be made (calibrated made): one group per (zone, slot), "made" with
+        # probability made[z], else busy all period, ending it in z.
         e = np.broadcast_to(np.asarray(e, float), (B, Z))[:, :, None, None]
-        moves = e * free[:, self.slot_zone[:Z]] + (1.0 - e) * free[:, :, None]  # [B, Z, A, S]
+        stuck = np.zeros((Z, 1, S))
+        stuck[np.arange(Z), 0, np.arange(Z)] = 1.0
+        moves = e * free[:, self.slot_zone[:Z]] + (1.0 - e) * stuck[None]  # [B, Z, A, S]
+        moves[:, :, 0] = free  # staying is always possible
         A = self.n_actions
         groups = np.concatenate([moves.reshape(B, Z * A, S), land[:, Z:]], axis=1)
         key = np.arange(S * A).reshape(S, A)
@@ -280,13 +283,14 @@ class TaxiDomain(Domain):
         else:  # the fares of the trips its zone's taxis drive (own zone's and neighbours'), per taxi
             with np.errstate(divide="ignore", invalid="ignore"):
                 gain = np.where(nhat > 0, np.einsum("bnz,bz->bn", trips, mf) / nhat, 0.0)
-        e = None if self.calibration is None else self.calibration.arrive_at(t)
+        e = None if self.calibration is None else self.calibration.made_at(t)
         if e is None:
             gain = gain[:, self.slot_zone]
-        else:  # a move that does not get there earns what a taxi that stayed earns
+        else:  # a move not made earns nothing (its taxi is busy with a trip already paid)
             e = np.broadcast_to(np.asarray(e, float), gain.shape)
-            e = np.concatenate([e, np.ones((gain.shape[0], self.n_states - self.n_zones))], axis=1)
-            gain = e[:, :, None] * gain[:, self.slot_zone] + (1.0 - e[:, :, None]) * gain[:, self.zone_of_state][:, :, None]
+            e = np.concatenate([e, np.ones((gain.shape[0], self.n_states - self.n_zones))], axis=1)[:, :, None]
+            gain = gain[:, self.slot_zone]
+            gain = np.concatenate([gain[:, :, :1], e * gain[:, :, 1:]], axis=2)
         return np.where(self._free_valid, gain, 0.0) - self.slot_cost
 
     def global_reward(self, n_sa: np.ndarray, d_t: np.ndarray, t: int) -> np.ndarray:

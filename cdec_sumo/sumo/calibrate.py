@@ -10,8 +10,8 @@ Writes to ``DIR``:
 - ``calibration.toml``: the parameters; a scenario uses them with ``[calibration] file = ...``.
 - ``observations.parquet``: one row per run, period and zone (policy, seed, period, zone,
   nhat, requests, own, cross, lost, moved (of nhat: taxis that moved there), out (taxis of the
-  zone told to move away), got_out and got_in (moves out of and into the zone that got to their
-  target zone), split = fit|test).
+  zone told to move away), sent_out and sent_in (moves out of and into the zone that the bridge
+  sent; the others' taxis were busy all period), split = fit|test).
 - ``fit_report.txt`` (also printed): per test run the served passengers of SUMO against the
   thesis model and the calibrated one, each given SUMO's own ``nhat`` and demand.
 - ``fit.png``: predicted against observed served per zone and period, test runs.
@@ -44,7 +44,7 @@ from ..parallel import add_parallel_args, map_jobs
 DEFAULT_POLICIES = ("stay", "uniform", "greedy", "min-cost-flow", "mix0.3")
 DEFAULT_FIT_SEEDS = (0, 1)
 DEFAULT_TEST_SEEDS = (2,)
-COLUMNS = ("nhat", "requests", "own", "cross", "lost", "moved", "out", "got_out", "got_in")
+COLUMNS = ("nhat", "requests", "own", "cross", "lost", "moved", "out", "sent_out", "sent_in")
 NATIVE_MAX_TAXIS = 500  # SUMO's own dispatch compares every idle taxi with every passenger (README)
 
 
@@ -84,9 +84,9 @@ def exploration_policy(name: str, scenario, domain):
 # ---------------------------------------------------------------------- one run's observations
 def run_rows(domain, result, policy: str, seed: int) -> pd.DataFrame:
     """Per finished period and zone of one bridged SUMO run: nhat, requests, own, cross, lost,
-    moved, and the moves: out (taxis told to move away), got_out / got_in (moves out of / into
-    the zone that got to their target zone; the others got a passenger first, or were made by a
-    taxi still busy at the period's end, or not at all)."""
+    moved, and the moves: out (taxis told to move away), sent_out / sent_in (moves out of / into
+    the zone that the bridge sent: a taxi busy at the period start makes its move once free, one
+    busy all period not at all)."""
     h = result.periods_done
     Z = domain.n_zones
     zones = list(domain.scenario.zone_ids)
@@ -95,12 +95,12 @@ def run_rows(domain, result, policy: str, seed: int) -> pd.DataFrame:
     moved = nhat - n_sa[:, :Z, 0] if h else np.zeros((0, Z))  # of nhat: taxis that moved there
     out = n_sa[:, :Z, 1:].sum(-1) if h else np.zeros((0, Z))  # slots >= 1 move to another zone
     index = {z: i for i, z in enumerate(zones)}
-    got_out, got_in = np.zeros((h, Z)), np.zeros((h, Z))
+    sent_out, sent_in = np.zeros((h, Z)), np.zeros((h, Z))
     mv = result.moves
     if mv is not None and len(mv):
-        mv = mv[(mv["period"] < h) & mv["duration_s"].notna()]
-        np.add.at(got_out, (mv["period"].to_numpy(int), mv["origin"].map(index).to_numpy(int)), 1.0)
-        np.add.at(got_in, (mv["period"].to_numpy(int), mv["target"].map(index).to_numpy(int)), 1.0)
+        mv = mv[mv["period"] < h]
+        np.add.at(sent_out, (mv["period"].to_numpy(int), mv["origin"].map(index).to_numpy(int)), 1.0)
+        np.add.at(sent_in, (mv["period"].to_numpy(int), mv["target"].map(index).to_numpy(int)), 1.0)
     trips = result.trips
     trips = trips[trips["period"] < h]
     o = trips["origin"].map(index).to_numpy(int)
@@ -120,7 +120,7 @@ def run_rows(domain, result, policy: str, seed: int) -> pd.DataFrame:
         return out
 
     rows = {"nhat": nhat, "requests": grid(np.ones(len(trips), bool)), "own": grid(own), "cross": grid(cross),
-            "lost": grid(lost), "moved": moved, "out": out, "got_out": got_out, "got_in": got_in}
+            "lost": grid(lost), "moved": moved, "out": out, "sent_out": sent_out, "sent_in": sent_in}
     df = pd.DataFrame({"policy": policy, "seed": seed, "period": np.repeat(np.arange(h), Z),
                        "zone": np.tile(zones, h)})
     for k, v in rows.items():
@@ -177,15 +177,15 @@ def observations(df: pd.DataFrame, zones: list[str]):
         return None if a is None or np.isnan(a).any() else a
 
     nhat, moved = arrays["nhat"], known("moved")
-    out, got_out, got_in = known("out"), known("got_out"), known("got_in")
-    if moved is not None and out is not None and got_out is not None and got_in is not None:
-        # The taxis there for the service: a move that did not get to its target counts where
-        # it started (the count model's arrive, :func:`~cdec_sumo.calibration.fit_arrive`).
-        nhat, moved = nhat - moved + (out - got_out) + got_in, got_in
+    out, sent_out, sent_in = known("out"), known("sent_out"), known("sent_in")
+    if moved is not None and out is not None and sent_out is not None and sent_in is not None:
+        # The taxis there for the service: a move not made (its taxi busy all period) counts
+        # nowhere (the count model's made, :func:`~cdec_sumo.calibration.fit_made`).
+        nhat, moved = nhat - moved + sent_in, sent_in
     else:
-        out = got_out = None
+        out = sent_out = None
     return Observations(t=t, nhat=nhat, d=arrays["requests"], own=arrays["own"], cross=arrays["cross"],
-                        moved=moved, out=out, got_out=got_out)
+                        moved=moved, out=out, sent_out=sent_out)
 
 
 # ---------------------------------------------------------------------- running
@@ -375,8 +375,8 @@ def run_calibrate(args) -> int:
             f"kappa {cal.kappa.min():.2f}..{cal.kappa.max():.2f} trips per taxi and period, "
             f"beta {cal.beta.min():.2f}..{cal.beta.max():.2f}, rho {cal.rho:.2f} (a mover's share of a stayer's capacity), "
             f"sharpness {cal.sharpness:g} (inf: service saturates abruptly)"
-            + ("" if cal.arrive is None else f", arrive {cal.arrive.min():.2f}..{cal.arrive.max():.2f} (the share of "
-               f"a zone's moves that get to their target zone; the others count where they started)"))
+            + ("" if cal.made is None else f", made {cal.made.min():.2f}..{cal.made.max():.2f} (the share of "
+               f"a zone's moves that taxis make; the others are busy all period)"))
     text = [head]
     rides = collected("rides", list(args.policies), list(args.fit_seeds), out / "runs")
     if len(rides):
@@ -399,7 +399,7 @@ def run_calibrate(args) -> int:
     if not test.empty:
         report, _ = fit_report(cal, test, zones, W)
         text += [f"served per test run (seeds {' '.join(map(str, args.test_seeds))}; model given SUMO's nhat "
-                 f"(the taxis there: a move that did not get to its target counts where it started) "
+                 f"(the taxis there: a move not made counts nowhere) "
                  f"and demand; err = (model - SUMO) / SUMO):", report]
         fit_plot(cal, test, zones, W, out / "fit.png")
     rel = Path(out / "calibration.toml").resolve()
