@@ -70,6 +70,13 @@ def calibrated_scenario(name: str, scen, args, cache: Path) -> Path:
 
 
 
+def digest(path: Path) -> str:
+    """The first 10 hex digits of the file's SHA-256: a retrained checkpoint's SUMO runs are its own."""
+    import hashlib
+
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:10]
+
+
 def model_served(cal_toml: Path, name: str, spec: str, seed: int, episodes: int,
                  policy_scenario: str | None = None) -> float:
     """What the calibrated count model says ``name`` (a policy; ``spec``: what make_policy
@@ -122,9 +129,9 @@ def main(argv=None) -> int:
     plain_path = str(ROOT / "scenarios" / name)  # the scenario the thesis-model learners were trained for
     jobs = [(str(cal_toml), seed, n, specs.get(n, n), args.episodes, False, plain_path if n in LEARNERS else None)
             for seed in args.seeds for n in names]
-    def run_name(job: tuple) -> str:  # a learner's runs are its checkpoint's (training time and seed)
+    def run_name(job: tuple) -> str:  # a learner's runs are its checkpoint's (its training time, seed, bytes)
         spec = Path(job[3])
-        return sumo_validate.run_name(job) + (f"-{args.train_minutes:g}min-seed{args.train_seed}"
+        return sumo_validate.run_name(job) + (f"-{args.train_minutes:g}min-seed{args.train_seed}-{digest(spec)}"
                                               if spec.suffix == ".pt" else "")
 
     rows = run_jobs(sumo_validate.run_one, jobs, cache / name / "payoff-runs", workers=args.workers,
