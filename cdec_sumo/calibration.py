@@ -85,6 +85,7 @@ class Calibration:
     gamma: np.ndarray | None = None  # [Z] city-wide matching share ([native] only); None: none
     rho: float = 1.0  # capacity of a taxi that moved this period, as a share of one that stayed
     sharpness: float = math.inf  # p of the smooth minimum of demand and capacity (inf: min)
+    smooth: str = "all"  # which capacity saturates smoothly: "all", or "arrivals" (the taxis that moved in)
     made: np.ndarray | None = None  # [H, Z] share of a zone's moves in a period that are made; None: all
 
     @classmethod
@@ -171,16 +172,27 @@ def smooth_min(a: np.ndarray, b: np.ndarray, p: float | np.ndarray = math.inf) -
 
 def service(nhat: np.ndarray, dz: np.ndarray, kappa: np.ndarray, beta: np.ndarray, W: np.ndarray,
             gamma: np.ndarray | None = None, pairs: bool = True, moved: np.ndarray | None = None,
-            rho: float | np.ndarray = 1.0, sharpness: float | np.ndarray = math.inf) -> Service:
+            rho: float | np.ndarray = 1.0, sharpness: float | np.ndarray = math.inf,
+            smooth: str = "all") -> Service:
     """The calibrated service of one period from ``nhat`` and zone demand ``dz`` (both [B, Z]);
     ``gamma`` [Z] adds the city-wide stage (SUMO's own dispatch); ``moved`` [B, Z]: how many of
     ``nhat`` moved in this period, each with ``rho`` of a stayer's capacity; ``sharpness``: p of
-    the smooth minimum (:func:`smooth_min`). ``pairs=False`` leaves out ``used`` (the [B, Z, Z]
-    zone pairs), which the fit does not need."""
+    the smooth minimum (:func:`smooth_min`); ``smooth``: which capacity saturates smoothly,
+    ``"all"`` or only the taxis that moved in (``"arrivals"``: the zone's passengers are served
+    first by the taxis already there, up to the hard minimum, then by those arriving through the
+    period, whom a passenger may miss). ``pairs=False`` leaves out ``used`` (the [B, Z, Z] zone
+    pairs), which the fit does not need."""
     nhat = np.asarray(nhat, float)
     dz = np.asarray(dz, float)
-    cap = kappa * (nhat if moved is None else nhat - (1.0 - rho) * np.asarray(moved, float))
-    own = smooth_min(dz, cap, sharpness)
+    if smooth == "arrivals":
+        m = np.zeros_like(nhat) if moved is None else np.asarray(moved, float)
+        cap_here, cap_in = kappa * (nhat - m), kappa * rho * m
+        own = np.minimum(dz, cap_here)
+        own = own + smooth_min(dz - own, cap_in, sharpness)
+        cap = cap_here + cap_in
+    else:
+        cap = kappa * (nhat if moved is None else nhat - (1.0 - rho) * np.asarray(moved, float))
+        own = smooth_min(dz, cap, sharpness)
     unmet = dz - own
     spare = cap - own
     offer = spare @ W  # [B, z]: spare of the neighbours offered to z
@@ -272,6 +284,8 @@ def save_calibration(cal: Calibration, path: Path) -> None:
     lines.append(f"rho = {num(cal.rho)}")
     lines.append("# sharpness: p of the smooth minimum of demand and capacity (inf: the thesis model's min)")
     lines.append(f"sharpness = {num(cal.sharpness)}")
+    lines.append('# smooth: which capacity saturates smoothly: "all", or "arrivals" (only the taxis that moved in)')
+    lines.append(f"smooth = {_toml_str(cal.smooth)}")
     if cal.made is not None:
         lines.append("# made: share of the moves out of a zone that taxis make (the others are busy all period), one row per period")
         lines.append("made = [")
@@ -335,9 +349,12 @@ def load_calibration(path: Path, zone_ids: list[str], horizon: int) -> Calibrati
         if made.shape != kappa.shape or not (np.isfinite(made).all() and (made >= 0).all() and (made <= 1).all()):
             raise InputError(str(path), "made", f"must be {horizon} rows of {len(zone_ids)} numbers in [0, 1]")
     meta = {k: v for k, v in raw.items()
-            if k not in ("format", "version", "zones", "kappa", "beta", "native", "rho", "sharpness", "made")}
+            if k not in ("format", "version", "zones", "kappa", "beta", "native", "rho", "sharpness", "made", "smooth")}
+    smooth = raw.get("smooth", "all")
+    if smooth not in SMOOTH:
+        raise InputError(str(path), "smooth", f"must be one of {', '.join(map(repr, SMOOTH))}")
     return Calibration(list(zones), kappa, beta, meta, native, rho=float(rho), sharpness=_sharpness(raw, path, ""),
-                       made=made)
+                       made=made, smooth=smooth)
 
 
 def _sharpness(raw: dict, path: Path, prefix: str) -> float:
@@ -403,6 +420,7 @@ class Observations:
         return Observations(*cols, moved=moved, **moves)
 
 
+SMOOTH = ("all", "arrivals")
 BETA_GRID = np.linspace(0.0, 1.0, 41)
 RHO_GRID = np.linspace(0.0, 1.0, 21)
 SHARPNESS_GRID = np.array([0.5, 0.75, 1.0, 1.5, 2.0, 3.0, 4.0, 6.0, 8.0, 16.0, math.inf])
@@ -411,17 +429,18 @@ FACTOR_GRID = np.exp(np.linspace(math.log(0.25), math.log(4.0), 81))
 
 def _served_loss(obs: Observations, kappa: np.ndarray, beta: np.ndarray, W: np.ndarray,
                  gamma: np.ndarray | None = None, rho: float | np.ndarray = 1.0,
-                 sharpness: float | np.ndarray = math.inf) -> np.ndarray:
+                 sharpness: float | np.ndarray = math.inf, smooth: str = "all") -> np.ndarray:
     """Squared error of the served passengers per record and zone, for candidate parameters
     ``kappa`` [K, R, Z] (or broadcastable), ``beta`` and ``gamma`` [K, 1, Z], ``rho`` and
     ``sharpness`` [K, 1, 1]: [K]."""
     sv = service(obs.nhat[None], obs.d[None], kappa, beta, W, gamma, pairs=False, moved=obs.movers()[None],
-                 rho=rho, sharpness=sharpness)
+                 rho=rho, sharpness=sharpness, smooth=smooth)
     return ((sv.served - (obs.own + obs.cross)[None]) ** 2).sum((1, 2))
 
 
 def fit(obs: Observations, horizon: int, W: np.ndarray, zones: list[str], sweeps: int = 6,
-        ridge: float = 1.0, citywide: bool = False, sharpness: float | None = None) -> Calibration:
+        ridge: float = 1.0, citywide: bool = False, sharpness: float | None = None,
+        smooth: str | None = None) -> Calibration:
     """Least-squares fit of ``kappa[h, z] = g[h] k[z]`` and ``beta[z]`` to the passengers served
     per record and zone (own zone's taxis and neighbours' together), by coordinate descent on
     grids: each zone's ``k`` (``KAPPA_GRID``), then each zone's ``beta`` (``BETA_GRID``), then each
@@ -438,12 +457,19 @@ def fit(obs: Observations, horizon: int, W: np.ndarray, zones: list[str], sweeps
     ``sharpness`` is held fixed through the descent (the other parameters adapt to it, so a
     descent step on it alone stalls): ``None`` tries each of ``SHARPNESS_GRID`` for two
     sweeps, then fits the best one (least squared error; ties: the sharper) for ``sweeps``.
-    ``made`` is measured, not fitted (:func:`fit_made`).
+    So is ``smooth`` (``None``: each of ``SMOOTH`` with each p, where the records have taxis
+    that moved in; ties: ``"all"``). ``made`` is measured, not fitted (:func:`fit_made`).
     """
-    if sharpness is None:
-        sse = [fit(obs, horizon, W, zones, 2, ridge, citywide, float(p)).meta["fit_sse"] for p in SHARPNESS_GRID]
-        best = np.flatnonzero(np.asarray(sse) <= min(sse) * (1 + 1e-9))
-        sharpness = float(SHARPNESS_GRID[best[-1]])
+    movers = obs.moved is not None and obs.moved.sum() > 0
+    if smooth is None:
+        smooth = "all" if not movers else None
+    if sharpness is None or smooth is None:
+        cands = [(float(p), sm) for sm in ((smooth,) if smooth else SMOOTH)
+                 for p in ((sharpness,) if sharpness is not None else SHARPNESS_GRID)]
+        sse = np.asarray([fit(obs, horizon, W, zones, 2, ridge, citywide, p, sm).meta["fit_sse"] for p, sm in cands])
+        best = np.flatnonzero(sse <= sse.min() * (1 + 1e-9))
+        pick_ = [i for i in best if cands[i][1] == cands[best[0]][1]][-1]  # the first form; in it the sharpest p
+        sharpness, smooth = cands[pick_]
     Z = obs.nhat.shape[1]
     served = obs.own + obs.cross
     rho = 1.0
@@ -453,7 +479,7 @@ def fit(obs: Observations, horizon: int, W: np.ndarray, zones: list[str], sweeps
 
     def loss(kappa, beta_, gamma_=None, rho_=None, sharp_=None):
         return _served_loss(obs, kappa, beta_, W, gamma_, rho if rho_ is None else rho_,
-                            sharp if sharp_ is None else sharp_)
+                            sharp if sharp_ is None else sharp_, smooth)
 
     tot_nhat = obs.nhat.sum()
     k0 = float(served.sum() / tot_nhat) if tot_nhat > 0 else 1.0
@@ -502,7 +528,7 @@ def fit(obs: Observations, horizon: int, W: np.ndarray, zones: list[str], sweeps
     sse = float(loss(kappa[t][None], beta[None, None], _grid(gamma))[0])
     meta = {"records": int(len(obs)), "fit_sse": sse, "served_per_taxi": k0}
     return Calibration(list(zones), kappa, beta, meta, gamma=gamma, rho=float(rho), sharpness=sharp,
-                       made=fit_made(obs, horizon))
+                       made=fit_made(obs, horizon), smooth=smooth)
 
 
 MADE_PRIOR = 10.0  # moves: how many a zone's own share needs to count as much as its period's
@@ -534,7 +560,7 @@ def predict(cal: Calibration, obs: Observations, W: np.ndarray) -> Service:
     """The calibrated model's service for each observation record (its ``nhat`` and ``d``)."""
     kappa = cal.kappa[np.minimum(obs.t, len(cal.kappa) - 1)]
     return service(obs.nhat, obs.d, kappa, cal.beta, W, cal.gamma, moved=obs.moved, rho=cal.rho,
-                   sharpness=cal.sharpness)  # (nhat: the taxis there, see Observations)
+                   sharpness=cal.sharpness, smooth=cal.smooth)  # (nhat: the taxis there, see Observations)
 
 
 __all__ = ["Calibration", "Observations", "Service", "service", "present", "drivers", "fit_made", "neighbour_shares", "fit", "predict",

@@ -22,12 +22,13 @@ from cdec_sumo.scenario import load_scenario
 from test_sampler import _agreement_pvalues
 
 
-def _calibrated(tmp_path, kappa, beta, rho=1.0, sharpness=math.inf, made=None, **overrides) -> TaxiDomain:
+def _calibrated(tmp_path, kappa, beta, rho=1.0, sharpness=math.inf, made=None, smooth="all", **overrides) -> TaxiDomain:
     scen = load_scenario("scenarios/tiny", **overrides)
     shape = (scen.horizon, scen.n_zones)
     cal = Calibration(list(scen.zone_ids), np.broadcast_to(np.asarray(kappa, float), shape).copy(),
                       np.broadcast_to(np.asarray(beta, float), (scen.n_zones,)).copy(), rho=rho, sharpness=sharpness,
-                      made=None if made is None else np.broadcast_to(np.asarray(made, float), shape).copy())
+                      made=None if made is None else np.broadcast_to(np.asarray(made, float), shape).copy(),
+                      smooth=smooth)
     path = tmp_path / "calibration.toml"
     save_calibration(cal, path)
     return TaxiDomain(dataclasses.replace(scen, calibration=path))
@@ -71,6 +72,13 @@ def test_file_round_trip_and_bad_files(tmp_path):
         load_calibration(tmp_path / "p.toml", list(scen.zone_ids), scen.horizon)
     (tmp_path / "hard.toml").write_text(text.replace("sharpness = 1.5", "sharpness = inf"))
     assert load_calibration(tmp_path / "hard.toml", list(scen.zone_ids), scen.horizon).sharpness == math.inf
+    (tmp_path / "sm.toml").write_text(text.replace('smooth = "all"', 'smooth = "some"'))
+    with pytest.raises(InputError, match="smooth"):
+        load_calibration(tmp_path / "sm.toml", list(scen.zone_ids), scen.horizon)
+    cal.smooth = "arrivals"
+    save_calibration(cal, tmp_path / "arr.toml")
+    assert load_calibration(tmp_path / "arr.toml", list(scen.zone_ids), scen.horizon).smooth == "arrivals"
+    cal.smooth = "all"
     (tmp_path / "junk.toml").write_text("kappa = [")
     with pytest.raises(InputError, match="cannot read"):
         load_calibration(tmp_path / "junk.toml", list(scen.zone_ids), scen.horizon)
@@ -106,13 +114,14 @@ def test_calibration_changes_the_model(tmp_path):
 @pytest.mark.parametrize("busy, made", [(0, False), (2, False), (0, True), (2, True)],
                          ids=["C=0", "C=2", "C=0-made", "C=2-made"])
 def test_calibrated_sampler_matches_agent_based_in_distribution(tmp_path, busy, made):
-    """(``made``: moves not all made, a share per period and zone.)"""
+    """(``made``: moves not all made, a share per period and zone; with the "arrivals" form.)"""
     kw = dict(max_busy_periods=2, period_s=240.0) if busy else {}
     rng = np.random.default_rng(1)
     kappa, beta = rng.uniform(0.8, 2.5, 9), rng.uniform(0.2, 0.9, 9)
     H = load_scenario("scenarios/tiny").horizon
     domain = _calibrated(tmp_path, kappa, beta, rho=0.5, sharpness=1.5, fleet_size=30,
-                         made=rng.uniform(0.3, 1.0, (H, 9)) if made else None, **kw)
+                         made=rng.uniform(0.3, 1.0, (H, 9)) if made else None,
+                         smooth="arrivals" if made else "all", **kw)
     pvals = _agreement_pvalues(domain, Greedy(), episodes=600, seed=11)
     assert pvals.min() > 1e-3 / len(pvals), f"min p = {pvals.min():.2g} over {len(pvals)} tests"
 
@@ -335,6 +344,51 @@ def test_fit_recovers_a_smooth_saturation(tmp_path):
     hard = fit(obs, domain.horizon, W, zones, ridge=0.0, sharpness=math.inf)
     assert 0.75 <= cal.sharpness <= 1.5
     assert hard.meta["fit_sse"] > 3 * cal.meta["fit_sse"]
+
+
+def test_only_the_arrivals_saturate_smoothly_in_the_arrivals_form():
+    """smooth = "arrivals": a zone whose taxis already there cover its demand serves all of it
+    (SUMO under stay serves everyone on Luxembourg), where "all" loses some at p = 1; the
+    taxis that moved in serve what is left with the smooth minimum; at p = inf both are min."""
+    W = np.zeros((2, 2))
+    nhat, dz, moved = np.array([[10.0, 10.0]]), np.array([[8.0, 8.0]]), np.array([[0.0, 6.0]])
+    arr = service(nhat, dz, 1.0, np.zeros(2), W, moved=moved, rho=1.0, sharpness=1.0, smooth="arrivals")
+    both = service(nhat, dz, 1.0, np.zeros(2), W, moved=moved, rho=1.0, sharpness=1.0)
+    np.testing.assert_allclose(arr.own[0, 0], 8.0)  # 10 taxis there for 8 passengers
+    assert both.own[0, 0] < 8.0 - 1.0  # 8 * 10 / 18 ... the smooth minimum of all
+    # zone 1: 4 taxis there serve 4, the 6 that moved in the rest smoothly: 4 + m_1(4, 6)
+    np.testing.assert_allclose(arr.own[0, 1], 4.0 + 4.0 * 6.0 / 10.0)
+    for sm in ("all", "arrivals"):
+        hard = service(nhat, dz, 1.0, np.zeros(2), W, moved=moved, rho=0.5, smooth=sm)
+        np.testing.assert_allclose(hard.own, np.minimum(dz, nhat - 0.5 * moved))
+
+
+def test_fit_recovers_the_arrivals_form(tmp_path):
+    """Data made with smooth = "arrivals" (p = 1) give back that form and a p near 1; the
+    other form fits them worse. Where no taxi moved in, only "all" is tried."""
+    rng = np.random.default_rng(9)
+    Z = 9
+    k_true, b_true = rng.uniform(0.6, 2.5, Z), rng.uniform(0.2, 0.9, Z)
+    domain = _calibrated(tmp_path, k_true, b_true, rho=0.7, sharpness=1.0, fleet_size=25)
+    W = neighbour_shares(domain.scenario.neighbors, Z)
+    parts = []
+    for policy in (Uniform(), Mixture(0.3), Greedy()):
+        ro = sample_episodes(domain, policy, 20, rng)
+        for t in range(domain.horizon):
+            n_sa = ro.counts.n_sa[:, t].astype(float)
+            nhat = domain.incoming(n_sa)
+            moved = nhat - n_sa[:, :Z, 0]
+            dz = domain.zone_demand(ro.demand[:, t]).astype(float)
+            sv = service(nhat, dz, domain.calibration.kappa_at(t), domain.calibration.beta, W, moved=moved,
+                         rho=0.7, sharpness=1.0, smooth="arrivals")
+            parts.append(Observations(np.full(len(nhat), t), nhat, dz, sv.own, sv.cross, moved))
+    obs = Observations.concat(parts)
+    zones = list(domain.scenario.zone_ids)
+    cal = fit(obs, domain.horizon, W, zones, ridge=0.0)
+    assert cal.smooth == "arrivals" and 0.75 <= cal.sharpness <= 1.5
+    other = fit(obs, domain.horizon, W, zones, ridge=0.0, smooth="all")
+    assert other.meta["fit_sse"] > 2 * cal.meta["fit_sse"]
+    assert fit(dataclasses.replace(obs, moved=None), domain.horizon, W, zones, sweeps=2).smooth == "all"
 
 
 def test_calibrate_command_on_a_small_grid(tmp_path, capsys):

@@ -142,7 +142,8 @@ class TaxiDomain(Domain):
         cal = self.calibration
         if cal is None or cal.made is None:
             nhat = self.incoming(n_sa)
-            moved = None if cal is None or cal.rho == 1.0 else nhat - n_sa[:, : self.n_zones, 0]  # arrived by a move
+            moved = None if cal is None or (cal.rho == 1.0 and cal.smooth == "all") else \
+                nhat - n_sa[:, : self.n_zones, 0]  # arrived by a move
         else:  # the taxis there: a move not made (its taxi busy all period) counts nowhere
             nhat, moved = present(n_sa[:, : self.n_zones], self.target[: self.n_zones], cal.made_at(t))
         with np.errstate(divide="ignore", invalid="ignore"):
@@ -151,7 +152,7 @@ class TaxiDomain(Domain):
                 p_pick = np.where(nhat > 0, np.minimum(dz / nhat, 1.0), (dz > 0).astype(float))  # eq. A.1
                 return dz, nhat, p_pick, q, np.minimum(dz, nhat), None
             sv = service(nhat, dz, cal.kappa_at(t), cal.beta, self._shares, cal.gamma, moved=moved, rho=cal.rho,
-                         sharpness=cal.sharpness)
+                         sharpness=cal.sharpness, smooth=cal.smooth)
             # Who drives which trip (one trip per taxi where there are taxis for it): a taxi with
             # work ends where its trip, or one of its trips, ends.
             trips, work = drivers(nhat, sv, self._shares, cal.open_to())  # [B, Z(n), Z(z)], [B, Z(n)]
