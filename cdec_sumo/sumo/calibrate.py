@@ -374,7 +374,8 @@ def run_calibrate(args) -> int:
             f"(policies {', '.join(args.policies)}; seeds {' '.join(map(str, args.fit_seeds))}); "
             f"kappa {cal.kappa.min():.2f}..{cal.kappa.max():.2f} trips per taxi and period, "
             f"beta {cal.beta.min():.2f}..{cal.beta.max():.2f}, rho {cal.rho:.2f} (a mover's share of a stayer's capacity), "
-            f"sharpness {cal.sharpness:g} (inf: service saturates abruptly)"
+            f"sharpness {cal.sharpness:g} (inf: service saturates abruptly), smooth {cal.smooth} (the capacity that "
+            f"saturates smoothly: all, or only the taxis that moved in)"
             + ("" if cal.made is None else f", made {cal.made.min():.2f}..{cal.made.max():.2f} (the share of "
                f"a zone's moves that taxis make; the others are busy all period)"))
     text = [head]
