@@ -277,6 +277,24 @@ def test_native_calibration_with_gamma_round_trips_and_stays_exact(tmp_path):
     assert pvals.min() > 1e-3 / len(pvals), f"min p = {pvals.min():.2g} over {len(pvals)} tests"
 
 
+def _model_data(domain, W, rng, **service_kw) -> Observations:
+    """Observations made by the model itself: the counts of 20 episodes each of three policies
+    and, per period, the expected service of ``service(..., **service_kw)`` on them."""
+    Z = domain.n_zones
+    parts = []
+    for policy in (Uniform(), Mixture(0.3), Greedy()):
+        ro = sample_episodes(domain, policy, 20, rng)
+        for t in range(domain.horizon):
+            n_sa = ro.counts.n_sa[:, t].astype(float)
+            nhat = domain.incoming(n_sa)
+            moved = nhat - n_sa[:, :Z, 0]
+            dz = domain.zone_demand(ro.demand[:, t]).astype(float)
+            sv = service(nhat, dz, domain.calibration.kappa_at(t), domain.calibration.beta, W, moved=moved,
+                         **service_kw)
+            parts.append(Observations(np.full(len(nhat), t), nhat, dz, sv.own, sv.cross, moved))
+    return Observations.concat(parts)
+
+
 def test_fit_recovers_known_parameters_from_the_models_own_data(tmp_path):
     """Data made by a calibrated model (its counts and its expected service) give back its
     parameters where the data say anything about them (zones whose capacity binds), and the
@@ -289,18 +307,7 @@ def test_fit_recovers_known_parameters_from_the_models_own_data(tmp_path):
     # A fleet short of the demand, so that every zone's capacity binds in some periods.
     domain = _calibrated(tmp_path, k_true, b_true, rho=rho_true, fleet_size=25)
     W = neighbour_shares(domain.scenario.neighbors, Z)
-    parts = []
-    for policy in (Uniform(), Mixture(0.3), Greedy()):
-        ro = sample_episodes(domain, policy, 20, rng)
-        for t in range(domain.horizon):
-            n_sa = ro.counts.n_sa[:, t].astype(float)
-            nhat = domain.incoming(n_sa)
-            moved = nhat - n_sa[:, :Z, 0]
-            dz = domain.zone_demand(ro.demand[:, t]).astype(float)
-            sv = service(nhat, dz, domain.calibration.kappa_at(t), domain.calibration.beta, W, moved=moved,
-                         rho=rho_true)
-            parts.append(Observations(np.full(len(nhat), t), nhat, dz, sv.own, sv.cross, moved))
-    obs = Observations.concat(parts)
+    obs = _model_data(domain, W, rng, rho=rho_true)
     cal = fit(obs, domain.horizon, W, list(domain.scenario.zone_ids), ridge=0.0)
     assert abs(cal.rho - rho_true) <= 0.1
     binding = ((obs.d - obs.own) > 0.5).sum(0) >= 20
@@ -371,18 +378,7 @@ def test_fit_recovers_the_arrivals_form(tmp_path):
     k_true, b_true = rng.uniform(0.6, 2.5, Z), rng.uniform(0.2, 0.9, Z)
     domain = _calibrated(tmp_path, k_true, b_true, rho=0.7, sharpness=1.0, fleet_size=25)
     W = neighbour_shares(domain.scenario.neighbors, Z)
-    parts = []
-    for policy in (Uniform(), Mixture(0.3), Greedy()):
-        ro = sample_episodes(domain, policy, 20, rng)
-        for t in range(domain.horizon):
-            n_sa = ro.counts.n_sa[:, t].astype(float)
-            nhat = domain.incoming(n_sa)
-            moved = nhat - n_sa[:, :Z, 0]
-            dz = domain.zone_demand(ro.demand[:, t]).astype(float)
-            sv = service(nhat, dz, domain.calibration.kappa_at(t), domain.calibration.beta, W, moved=moved,
-                         rho=0.7, sharpness=1.0, smooth="arrivals")
-            parts.append(Observations(np.full(len(nhat), t), nhat, dz, sv.own, sv.cross, moved))
-    obs = Observations.concat(parts)
+    obs = _model_data(domain, W, rng, rho=0.7, sharpness=1.0, smooth="arrivals")
     zones = list(domain.scenario.zone_ids)
     cal = fit(obs, domain.horizon, W, zones, ridge=0.0)
     assert cal.smooth == "arrivals" and 0.75 <= cal.sharpness <= 1.5
