@@ -457,19 +457,22 @@ def fit(obs: Observations, horizon: int, W: np.ndarray, zones: list[str], sweeps
     ``sharpness`` is held fixed through the descent (the other parameters adapt to it, so a
     descent step on it alone stalls): ``None`` tries each of ``SHARPNESS_GRID`` for two
     sweeps, then fits the best one (least squared error; ties: the sharper) for ``sweeps``.
-    So is ``smooth`` (``None``: each of ``SMOOTH`` with each p, where the records have taxis
-    that moved in; ties: ``"all"``). ``made`` is measured, not fitted (:func:`fit_made`).
+    ``smooth`` ``None``: each form of ``SMOOTH`` is fitted so (where the records have taxis that
+    moved in), and the one with the least squared error kept (ties: ``"all"``). ``made`` is
+    measured, not fitted (:func:`fit_made`).
     """
     movers = obs.moved is not None and obs.moved.sum() > 0
-    if smooth is None:
-        smooth = "all" if not movers else None
-    if sharpness is None or smooth is None:
-        cands = [(float(p), sm) for sm in ((smooth,) if smooth else SMOOTH)
-                 for p in ((sharpness,) if sharpness is not None else SHARPNESS_GRID)]
-        sse = np.asarray([fit(obs, horizon, W, zones, 2, ridge, citywide, p, sm).meta["fit_sse"] for p, sm in cands])
-        best = np.flatnonzero(sse <= sse.min() * (1 + 1e-9))
-        pick_ = [i for i in best if cands[i][1] == cands[best[0]][1]][-1]  # the first form; in it the sharpest p
-        sharpness, smooth = cands[pick_]
+    if smooth is None:  # each form fitted in full (a short descent ranks them wrongly), the better kept
+        if not movers:
+            smooth = "all"
+        else:
+            fits = [fit(obs, horizon, W, zones, sweeps, ridge, citywide, sharpness, sm) for sm in SMOOTH]
+            sse = np.asarray([f.meta["fit_sse"] for f in fits])
+            return fits[int(np.flatnonzero(sse <= sse.min() * (1 + 1e-9))[0])]
+    if sharpness is None:
+        sse = [fit(obs, horizon, W, zones, 2, ridge, citywide, float(p), smooth).meta["fit_sse"] for p in SHARPNESS_GRID]
+        best = np.flatnonzero(np.asarray(sse) <= min(sse) * (1 + 1e-9))
+        sharpness = float(SHARPNESS_GRID[best[-1]])
     Z = obs.nhat.shape[1]
     served = obs.own + obs.cross
     rho = 1.0
