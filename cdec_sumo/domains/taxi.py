@@ -76,7 +76,6 @@ class TaxiDomain(Domain):
         free_valid = self.valid.copy()
         free_valid[Z:] = False
         self._free_valid = free_valid
-        self._arrive_zone = self.slot_zone[:Z].ravel()  # [Z * A]; invalid slots hold no taxis
         self.busy_next = busy_periods(scen)  # [Z, Z] extra busy periods of a trip
         # Transition group of each (state, slot): the target zone, or "still busy" for busy states.
         self._group = self.slot_zone.copy()
@@ -116,11 +115,8 @@ class TaxiDomain(Domain):
         return d_t.sum(-1)
 
     def incoming(self, n_sa: np.ndarray) -> np.ndarray:
-        """``nhat[z'] = sum_z n_sa[z, z']`` of free taxis: [B, Z]."""
-        B = n_sa.shape[0]
-        free = n_sa[:, : self.n_zones].reshape(B, -1)  # busy taxis do not look for passengers
-        code = np.arange(B)[:, None] * self.n_zones + self._arrive_zone[None, :]
-        return np.bincount(code.ravel(), weights=free.ravel(), minlength=B * self.n_zones).reshape(B, -1)
+        """``nhat[z'] = sum_z n_sa[z, z']`` of free taxis (busy taxis do not look for passengers): [B, Z]."""
+        return present(n_sa[:, : self.n_zones], self.target[: self.n_zones], None)[0]
 
     def _pickup(self, n_sa: np.ndarray, d_t: np.ndarray, t: int | None = None):
         """(dz, nhat, p_pick, q, served, trips): zone demand, arriving taxis, the chance that a
