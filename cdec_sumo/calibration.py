@@ -102,18 +102,19 @@ class Calibration:
 
     def kappa_at(self, t) -> np.ndarray:
         """``kappa`` [Z] of period t, [B, Z] of periods t [B] (the mean over periods for ``None``)."""
-        if t is None:
-            return self.kappa.mean(0)
-        return self.kappa[np.clip(np.asarray(t, int), 0, len(self.kappa) - 1)]
+        return _of_period(self.kappa, t)
 
     def made_at(self, t) -> np.ndarray | None:
         """``made`` [Z] of period t, [B, Z] of periods t [B] (the mean for ``None``); None: every
         move is made."""
-        if self.made is None:
-            return None
-        if t is None:
-            return self.made.mean(0)
-        return self.made[np.clip(np.asarray(t, int), 0, len(self.made) - 1)]
+        return None if self.made is None else _of_period(self.made, t)
+
+
+def _of_period(rows: np.ndarray, t) -> np.ndarray:
+    """Row t of a per-period table [H, Z], rows t [B] (clipped to the table), the mean for ``None``."""
+    if t is None:
+        return rows.mean(0)
+    return rows[np.clip(np.asarray(t, int), 0, len(rows) - 1)]
 
 
 # ---------------------------------------------------------------------- the service formula

@@ -136,12 +136,9 @@ class TaxiDomain(Domain):
                 return hit[2]
         dz = self.zone_demand(d_t).astype(float)
         cal = self.calibration
-        if cal is None or cal.made is None:
-            nhat = self.incoming(n_sa)
-            moved = None if cal is None or (cal.rho == 1.0 and cal.smooth == "all") else \
-                nhat - n_sa[:, : self.n_zones, 0]  # arrived by a move
-        else:  # the taxis there: a move not made (its taxi busy all period) counts nowhere
-            nhat, moved = present(n_sa[:, : self.n_zones], self.target[: self.n_zones], cal.made_at(t))
+        # The taxis there (a move not made, under calibration, counts nowhere), and of them those that moved in.
+        nhat, moved = present(n_sa[:, : self.n_zones], self.target[: self.n_zones],
+                              None if cal is None else cal.made_at(t))
         with np.errstate(divide="ignore", invalid="ignore"):
             q = np.where(dz[..., None] > 0, d_t / dz[..., None], 0.0)  # destination split, eq. A.2
             if cal is None:
@@ -257,9 +254,8 @@ class TaxiDomain(Domain):
         # Moves that may not be made (calibrated made): one group per (zone, slot), "made" with
         # probability made[z], else busy all period, ending it in z.
         e = np.broadcast_to(np.asarray(e, float), (B, Z))[:, :, None, None]
-        stuck = np.zeros((Z, 1, S))
-        stuck[np.arange(Z), 0, np.arange(Z)] = 1.0
-        moves = e * free[:, self.slot_zone[:Z]] + (1.0 - e) * stuck[None]  # [B, Z, A, S]
+        stuck = np.eye(Z, S)[None, :, None, :]  # busy all period in z: state z next
+        moves = e * free[:, self.slot_zone[:Z]] + (1.0 - e) * stuck  # [B, Z, A, S]
         moves[:, :, 0] = free  # staying is always possible
         A = self.n_actions
         groups = np.concatenate([moves.reshape(B, Z * A, S), land[:, Z:]], axis=1)
