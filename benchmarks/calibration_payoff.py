@@ -37,7 +37,7 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 
 from cdec_sumo.calibration import save_calibration  # noqa: E402
 from cdec_sumo.domains import make_domain  # noqa: E402
-from cdec_sumo.scenario import load_scenario  # noqa: E402
+from cdec_sumo.scenario import file_digest, load_scenario  # noqa: E402
 from cdec_sumo.sumo.calibrate import DEFAULT_POLICIES, NATIVE_MAX_TAXIS, collect, fit_scenario  # noqa: E402
 from cdec_sumo.sumo.validate import NATIVE  # noqa: E402
 import sumo_validate  # noqa: E402
@@ -72,9 +72,7 @@ def calibrated_scenario(name: str, scen, args, cache: Path) -> Path:
 
 def digest(path: Path) -> str:
     """The first 10 hex digits of the file's SHA-256: a retrained checkpoint's SUMO runs are its own."""
-    import hashlib
-
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:10]
+    return file_digest(path)[:10]
 
 
 def model_served(cal_toml: Path, name: str, spec: str, seed: int, episodes: int,

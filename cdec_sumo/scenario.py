@@ -19,6 +19,7 @@ zones sidecar JSON that ``networks/build.py`` or ``cdec_sumo.sumo.partition`` wr
 
 from __future__ import annotations
 
+import hashlib
 import importlib.util
 import os
 import tomllib
@@ -98,8 +99,9 @@ class Scenario:
         return new
 
     def fingerprint(self) -> dict[str, Any]:
-        """What a trained policy depends on: zones, adjacency, horizon, busy states (and the
-        calibration file, as the scenario names it, where there is one)."""
+        """What a trained policy depends on: zones, adjacency, horizon, busy states (and, where
+        there is one, the calibration: the file as the scenario names it and the SHA-256 of its
+        bytes, so that a checkpoint trained before a recalibration does not load after it)."""
         out: dict[str, Any] = {
             "zone_ids": list(self.zone_ids),
             "neighbors": [list(map(int, n)) for n in self.neighbors],
@@ -108,6 +110,7 @@ class Scenario:
         }
         if self.calibration is not None:
             out["calibration"] = Path(os.path.relpath(self.calibration, Path(self.source).parent)).as_posix()
+            out["calibration_sha256"] = file_digest(self.calibration)
         return out
 
     def check_memory(self, batch: int, flag: str = "--batch", transitions: bool = True) -> None:
@@ -115,6 +118,11 @@ class Scenario:
         ``transitions=False``: a run that keeps no ``n_sas``)."""
         n_actions = 1 + max((len(n) for n in self.neighbors), default=0)
         check_memory(flag, None, self.horizon, self.n_zones, self.max_busy_periods, n_actions, batch, transitions)
+
+
+def file_digest(path: Path) -> str:
+    """The SHA-256 of a file's bytes, in hex."""
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
 @dataclass

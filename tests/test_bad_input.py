@@ -4,6 +4,7 @@ Every refusal is exit 2 with one line on stderr naming the file or the flag and 
 decided before a run starts or allocates anything of the refused size.
 """
 
+import hashlib
 import json
 import os
 import re
@@ -195,6 +196,7 @@ def test_a_calibration_file_is_resolved_and_joins_the_fingerprint_only_when_set(
     (tmp_path / "cal.toml").write_text("x = 1\n")
     scen = load_scenario(write_scenario(scenario_toml(extra='[calibration]\nfile = "cal.toml"\n'), "c.toml"))
     assert scen.calibration == tmp_path / "cal.toml" and scen.fingerprint()["calibration"] == "cal.toml"
+    assert scen.fingerprint()["calibration_sha256"] == hashlib.sha256(b"x = 1\n").hexdigest()
     for extra, message in (('[calibration]\nfile = "none.parquet"\n', "calibration.file: "),
                            ('[calibration]\nfile = "cal.csv"\n', "must be the .toml file cdec-sumo calibrate writes"),
                            ('[calibration]\nfile = "cal.toml"\n', "not a cdec-sumo-calibration file"),

@@ -84,6 +84,25 @@ def test_file_round_trip_and_bad_files(tmp_path):
         load_calibration(tmp_path / "junk.toml", list(scen.zone_ids), scen.horizon)
 
 
+def test_a_checkpoint_does_not_load_after_its_calibration_changed(tmp_path):
+    from cdec_sumo.learn.algorithms import make_learner
+    from cdec_sumo.learn.checkpoint import load_policy, save_checkpoint
+    from cdec_sumo.learn.hparams import HyperParams
+    from cdec_sumo.learn.loop import run
+
+    dom = _calibrated(tmp_path, 2.0, 0.5)
+    learner = make_learner("fafc", dom, HyperParams(batch=2), seed=0)
+    list(run(learner, iters=1))
+    path = save_checkpoint(tmp_path / "c.pt", learner, dom.scenario)
+    load_policy(path, dom.scenario, dom)  # the same calibration: loads
+    again = _calibrated(tmp_path, 2.0, 0.5)  # rewritten with the same numbers: still the same bytes
+    load_policy(path, again.scenario, again)
+    other = _calibrated(tmp_path, 3.0, 0.5)  # recalibrated under the same path
+    with pytest.raises(InputError) as err:
+        load_policy(path, other.scenario, other)
+    assert err.value.field == "scenario.calibration_sha256" and "train again" in str(err.value)
+
+
 def test_thesis_parameters_give_the_thesis_model_exactly(tmp_path):
     """kappa = 1, beta = 0: the same counts, rewards and KPIs as the scenario with no [calibration]."""
     plain = TaxiDomain(load_scenario("scenarios/tiny"))

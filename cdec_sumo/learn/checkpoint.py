@@ -111,6 +111,9 @@ def _brief(value: Any) -> str:
     return text if len(text) <= 60 else text[:57] + "..."
 
 
+HINTS = {"calibration_sha256": " (the calibration file changed after training: train again on it)"}
+
+
 def check_compatible(meta: dict, scenario, domain, path: str | os.PathLike) -> None:
     """Raise an InputError naming the first field where the checkpoint and scenario differ."""
     want = domain.fingerprint()
@@ -119,7 +122,7 @@ def check_compatible(meta: dict, scenario, domain, path: str | os.PathLike) -> N
         if have.get(key) != value:
             raise InputError(path, f"scenario.{key}",
                              f"checkpoint was trained for {_brief(have.get(key))}, "
-                             f"scenario {scenario.source} has {_brief(value)}")
+                             f"scenario {scenario.source} has {_brief(value)}{HINTS.get(key, '')}")
     layout = obs_layout(domain).to_dict()
     if meta.get("obs_layout") != layout:
         raise InputError(path, "obs_layout", f"checkpoint observes {_brief(meta.get('obs_layout'))}, "
