@@ -56,6 +56,7 @@ from tqdm import tqdm  # noqa: E402
 from cdec_sumo.domains.taxi import TaxiDomain  # noqa: E402
 from cdec_sumo.registry import make_policy  # noqa: E402
 from cdec_sumo.scenario import load_scenario  # noqa: E402
+from cdec_sumo.stats import kendall_tau  # noqa: E402
 from cdec_sumo.sumo.calibrate import DEFAULT_POLICIES, NATIVE_MAX_TAXIS, collect, fit_scenario  # noqa: E402
 from cdec_sumo.sumo.validate import NATIVE, compare, model_rollout, prepare, run_in_sumo, total_errors  # noqa: E402
 from sumo_validate import cached_learner  # noqa: E402
@@ -161,12 +162,6 @@ def sumo_tv(a: dict, b: dict) -> float:
     dom = TaxiDomain(load_scenario(ROOT / "scenarios" / a["scenario"]))
     h = min(a["periods_done"], b["periods_done"])
     return float(ns_tv(dom, np.asarray(a["n_s"])[:h], np.asarray(b["n_s"])[:h]).mean())
-
-
-def kendall_tau(a: list[float], b: list[float]) -> float:
-    from scipy.stats import kendalltau
-
-    return float(kendalltau(a, b).statistic) if len(a) > 1 else math.nan
 
 
 def main(argv=None) -> int:

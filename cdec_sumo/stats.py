@@ -1,4 +1,5 @@
-"""The one interval formula of the project: a mean and the half-width of its 95% t-interval.
+"""The one interval formula of the project: a mean and the half-width of its 95% t-interval
+(and the one rank correlation, Kendall's tau).
 
 Every report of a mean over episodes or seeds (``simulate``, ``evaluate``, ``sweep``, the
 training log, the benchmarks) uses it: Student's t quantile with n - 1 degrees of freedom,
@@ -50,4 +51,11 @@ def welch(a, b, level: float = 0.95) -> tuple[float, float, float]:
     return diff, diff - h, diff + h
 
 
-__all__ = ["t_halfwidth", "mean_ci", "welch"]
+def kendall_tau(a, b) -> float:
+    """Kendall's tau (tau-b) between two rankings' scores (nan for fewer than two items)."""
+    from scipy.stats import kendalltau
+
+    return float(kendalltau(a, b).statistic) if len(a) > 1 else math.nan
+
+
+__all__ = ["t_halfwidth", "mean_ci", "welch", "kendall_tau"]

@@ -431,6 +431,14 @@ def test_calibrate_command_on_a_small_grid(tmp_path, capsys):
     import pandas as pd
 
     rows = pd.read_parquet(out / "observations.parquet")
+    # Whole episodes: per policy SUMO's served passengers of the test run, then both models'.
+    whole = printed[printed.index("over whole episodes"):].splitlines()[2:4]
+    test_rows = rows[rows["split"] == "test"]
+    for line in whole:
+        name, sumo = line.split()[:2]
+        mine = test_rows[test_rows["policy"] == name]
+        assert int(sumo) == round((mine["own"] + mine["cross"]).sum()) > 0
+    assert "Kendall's tau against SUMO" in printed
     assert len(rows) == 2 * 2 * scen.horizon * scen.n_zones  # policies x seeds x periods x zones
     assert set(rows["split"]) == {"fit", "test"}
     assert ((rows["own"] + rows["cross"] + rows["lost"]) <= rows["requests"]).all()
@@ -470,6 +478,30 @@ def test_calibrate_command_on_a_small_grid(tmp_path, capsys):
     before = (out / "calibration.toml").read_text()
     assert main(args) == 0
     assert (out / "calibration.toml").read_text() == before
+
+
+def test_the_ranking_report_warns_where_the_model_puts_another_policy_first(tmp_path):
+    """Test runs where SUMO serves every passenger under stay and none under min-cost-flow: the
+    models (which have min-cost-flow serve more than stay on grid3's demand) put it first, and
+    the report says so; with SUMO's figures swapped it agrees and does not warn."""
+    import pandas as pd
+
+    from cdec_sumo.sumo.calibrate import ranking_report
+
+    scen = load_scenario("scenarios/grid3")
+    path = tmp_path / "thesis.toml"
+    save_calibration(Calibration.thesis(list(scen.zone_ids), scen.horizon), path)
+    def runs(served: dict[str, float]) -> pd.DataFrame:
+        return pd.DataFrame([dict(policy=p, seed=1, period=t, zone=z, own=v, cross=0.0)
+                             for p, v in served.items() for t in range(scen.horizon) for z in scen.zone_ids])
+    text, out = ranking_report(scen, path, runs({"stay": 50.0, "min-cost-flow": 0.0}), episodes=4)
+    assert out["best_sumo"] == "stay" and out["best_calibrated"] == "min-cost-flow"
+    assert out["tau_calibrated"] == pytest.approx(-1.0)
+    sumo_stay = int(text.splitlines()[2].split()[1])
+    assert text.splitlines()[2].split()[0] == "stay" and sumo_stay == 50 * scen.horizon * scen.n_zones
+    assert "warning: the calibrated model ranks min-cost-flow first, SUMO stay" in text
+    text, out = ranking_report(scen, path, runs({"stay": 0.0, "min-cost-flow": 50.0}), episodes=4)
+    assert out["tau_calibrated"] == pytest.approx(1.0) and "warning" not in text
 
 
 def test_no_taxi_drives_another_zones_trip_where_the_calibration_never_matches_across_zones(tmp_path):

@@ -13,7 +13,10 @@ Writes to ``DIR``:
   zone told to move away), sent_out and sent_in (moves out of and into the zone that the bridge
   sent; the others' taxis were busy all period), split = fit|test).
 - ``fit_report.txt`` (also printed): per test run the served passengers of SUMO against the
-  thesis model and the calibrated one, each given SUMO's own ``nhat`` and demand.
+  thesis model and the calibrated one, each given SUMO's own ``nhat`` and demand (one step);
+  then per policy over whole episodes, each model run from the SUMO run's demand and ``n_s(0)``
+  (``--episodes`` times), the policies in the order each puts them, Kendall's tau, and a
+  warning where the calibrated model puts another policy first than SUMO.
 - ``fit.png``: predicted against observed served per zone and period, test runs.
 - ``ride_times.parquet``: per zone pair, SUMO's rides (fit seeds): count, mean and median ride
   (pickup to drop-off) and mean wait (request to pickup) in seconds.
@@ -60,6 +63,8 @@ def add_calibrate_args(p: argparse.ArgumentParser) -> None:
                    help=f"SUMO seeds the parameters are fitted on (default {' '.join(map(str, DEFAULT_FIT_SEEDS))})")
     p.add_argument("--test-seeds", nargs="+", type=int, default=list(DEFAULT_TEST_SEEDS),
                    help=f"SUMO seeds of the fit report, not used for fitting (default {' '.join(map(str, DEFAULT_TEST_SEEDS))})")
+    p.add_argument("--episodes", type=int, default=16,
+                   help="count-model episodes per test run for the whole-episode comparison (default 16)")
     add_parallel_args(p)
 
 
@@ -295,6 +300,60 @@ def fit_report(cal, test: pd.DataFrame, zones: list[str], W: np.ndarray) -> tupl
     return "\n".join(lines), worst
 
 
+def ranking_report(scen, cal_path: Path, test: pd.DataFrame, episodes: int) -> tuple[str, dict]:
+    """Whole episodes of the test runs: each policy's served passengers in SUMO, in the thesis
+    model and in the calibrated one, each model run from the SUMO run's demand and ``n_s(0)``
+    (``validate``'s comparison, ``episodes`` times, over the periods SUMO finished), and whether
+    the calibrated model ranks the policies as SUMO does (Kendall's tau of the means over the
+    test seeds). One-step errors (:func:`fit_report`) can be small while whole episodes drift,
+    and a learner trusts the model's ranking: where the calibrated model puts another policy
+    first than SUMO does, a policy learned on it may lose in SUMO. SUMO's own dispatch runs
+    against its stand-in: stay on the ``[native]`` service."""
+    import dataclasses
+
+    from ..domains.taxi import TaxiDomain
+    from ..stats import kendall_tau
+    from .validate import NATIVE, model_rollout, prepare
+
+    calibrated = dataclasses.replace(scen, calibration=cal_path)
+    served: dict[str, dict[str, list[float]]] = {}
+    setups = {}
+    for (policy, seed), df in test.groupby(["policy", "seed"], sort=True):
+        h = int(df["period"].max()) + 1
+        setup = setups.get(seed) or setups.setdefault(seed, prepare(scen, int(seed)))
+        native = policy == NATIVE
+        row = served.setdefault(policy, {"sumo": [], "thesis": [], "calibrated": []})
+        row["sumo"].append(float((df["own"] + df["cross"]).sum()))
+        act = exploration_policy("stay" if native else policy, scen, setup.domain)
+        for side, dom in (("thesis", setup.domain), ("calibrated", TaxiDomain(calibrated, native=native))):
+            ro = model_rollout(dataclasses.replace(setup, domain=dom), act, episodes)
+            row[side].append(float(sum(dom.period_kpis(ro.counts.n_sa[:, t].astype(float), ro.demand[:, t], t)
+                                       ["served"].mean() for t in range(h))))
+    names = list(served)
+    mean = {side: np.array([np.mean(served[n][side]) for n in names]) for side in ("sumo", "thesis", "calibrated")}
+    lines = [f"{'policy':>14} {'SUMO':>8} {'thesis':>8} {'err':>7} {'calibrated':>10} {'err':>7}"]
+    for k, n in enumerate(names):
+        s0, a, b = mean["sumo"][k], mean["thesis"][k], mean["calibrated"][k]
+        lines.append(f"{n:>14} {s0:>8.0f} {a:>8.0f} {(a - s0) / s0 if s0 else math.nan:>+7.1%} "
+                     f"{b:>10.0f} {(b - s0) / s0 if s0 else math.nan:>+7.1%}")
+    tau = {side: kendall_tau(mean[side], mean["sumo"]) for side in ("thesis", "calibrated")}
+    order = {side: [names[k] for k in np.argsort(-mean[side], kind="stable")] for side in mean}
+    out = {"tau_thesis": tau["thesis"], "tau_calibrated": tau["calibrated"],
+           "best_sumo": order["sumo"][0], "best_calibrated": order["calibrated"][0]}
+    if len(names) > 1:
+        lines.append(f"most served first: SUMO {', '.join(order['sumo'])}; calibrated model "
+                     f"{', '.join(order['calibrated'])}; Kendall's tau against SUMO: thesis model "
+                     f"{tau['thesis']:+.2f}, calibrated {tau['calibrated']:+.2f}")
+        top, mine = out["best_sumo"], out["best_calibrated"]
+        if top != mine:
+            gap = (mean["sumo"][names.index(top)] / mean["sumo"][names.index(mine)] - 1.0
+                   if mean["sumo"][names.index(mine)] else math.inf)
+            lines.append(f"warning: the calibrated model ranks {mine} first, SUMO {top} ({gap:+.1%} served in SUMO "
+                         f"against {mine}): a policy learned on this model may lose to {top} in SUMO; validate "
+                         f"it there against {top} (and add test seeds: with few, SUMO's own ranking is noisy)")
+    return "\n".join(lines), out
+
+
 def fit_plot(cal, test: pd.DataFrame, zones: list[str], W: np.ndarray, path: Path) -> None:
     """Predicted against observed served passengers per zone and period, the test runs."""
     import matplotlib
@@ -403,6 +462,9 @@ def run_calibrate(args) -> int:
                  f"(the taxis there: a move not made counts nowhere) "
                  f"and demand; err = (model - SUMO) / SUMO):", report]
         fit_plot(cal, test, zones, W, out / "fit.png")
+        ranks, _ = ranking_report(scen, out / "calibration.toml", test, args.episodes)
+        text += [f"served per policy over whole episodes (test seeds; each model run {args.episodes} times from "
+                 f"SUMO's demand and n_s(0), as validate does; mean over the seeds):", ranks]
     rel = Path(out / "calibration.toml").resolve()
     text.append(f"use it: add to {scen.source}\n[calibration]\nfile = \"{rel}\"")
     from ..outputs import atomic_write
