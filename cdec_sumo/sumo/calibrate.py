@@ -320,7 +320,9 @@ def ranking_report(scen, cal_path: Path, test: pd.DataFrame, episodes: int) -> t
     setups = {}
     for (policy, seed), df in test.groupby(["policy", "seed"], sort=True):
         h = int(df["period"].max()) + 1
-        setup = setups.get(seed) or setups.setdefault(seed, prepare(scen, int(seed)))
+        if seed not in setups:  # demand, n_s(0) (and the network's check): once per seed
+            setups[seed] = prepare(scen, int(seed))
+        setup = setups[seed]
         native = policy == NATIVE
         row = served.setdefault(policy, {"sumo": [], "thesis": [], "calibrated": []})
         row["sumo"].append(float((df["own"] + df["cross"]).sum()))
