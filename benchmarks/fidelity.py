@@ -16,7 +16,7 @@ has at most ``--native-max-taxis``; the model's stand-in for it is ``stay``, no 
 on the service fitted to SUMO's own dispatch runs of the fit seeds).
 
     python benchmarks/fidelity.py [--scenarios grid4-event grid9 lux] [--fit-seeds 0 1]
-                                  [--test-seeds 2 3] [--workers 2] [--cache benchmarks/_cache/fidelity]
+                                  [--test-seeds 2 3 4] [--workers 2] [--cache benchmarks/_cache/fidelity]
 
 Every SUMO run is cached (``sumo-runs/``: one JSON per run with its counts and KPIs; calibration
 runs as ``cdec-sumo calibrate`` keeps them), so an interrupted benchmark resumes; the count
@@ -170,7 +170,10 @@ def main(argv=None) -> int:
     ap.add_argument("--policies", nargs="+", default=list(RULES + LEARNERS) + [NATIVE])
     ap.add_argument("--explore", nargs="+", default=list(DEFAULT_POLICIES), help="calibration's exploration policies")
     ap.add_argument("--fit-seeds", type=int, nargs="+", default=[0, 1])
-    ap.add_argument("--test-seeds", type=int, nargs="+", default=[2, 3])
+    ap.add_argument("--test-seeds", type=int, nargs="+", default=[2, 3, 4],
+                    help="SUMO seeds of the comparison, never fitted on (SUMO's ranking of the policies on one "
+                         "seed agrees with another's to a Kendall's tau of only +0.4..+0.7 here: SUMO's ranking "
+                         "is the mean over these)")
     ap.add_argument("--episodes", type=int, default=32,
                     help="count-model episodes per SUMO run (SUMO's run is set against their mean: with few, the "
                          "mean's own sampling noise adds to n_s TV and moves the rankings; 8 gave TV up to 1.6 points "
