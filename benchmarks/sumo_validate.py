@@ -95,8 +95,19 @@ def learned_policy(algo: str, scenario, domain, checkpoint: str | None, minutes:
 
 
 def cached_learner(algo: str, label: str, scenario, domain, ckpt: Path, minutes: float, seed: int = 0):
-    """The policy in ``ckpt``, or ``algo`` trained ``minutes`` CPU minutes and saved there; says which."""
+    """The policy in ``ckpt``, or ``algo`` trained ``minutes`` CPU minutes and saved there; says
+    which. A cached checkpoint made for another version of the scenario (e.g. before its
+    calibration was refitted) is trained again."""
     have = ckpt.exists()
+    if have:
+        from cdec_sumo.errors import InputError
+        from cdec_sumo.learn.checkpoint import check_compatible, read_checkpoint
+
+        try:
+            check_compatible(read_checkpoint(ckpt)[0], scenario, domain, ckpt)
+        except InputError as err:
+            print(f"{label}: {err}: training it again", flush=True)
+            have = False
     t0 = time.process_time()
     policy, how = learned_policy(algo, scenario, domain, str(ckpt) if have else None, minutes, seed,
                                  None if have else ckpt)
