@@ -120,9 +120,10 @@ def check_compatible(meta: dict, scenario, domain, path: str | os.PathLike) -> N
     have = meta.get("scenario", {})
     for key, value in want.items():
         if have.get(key) != value:
+            trained = (f"checkpoint was trained for {_brief(have[key])}" if key in have
+                       else "checkpoint does not record it (made before checkpoints did)")
             raise InputError(path, f"scenario.{key}",
-                             f"checkpoint was trained for {_brief(have.get(key))}, "
-                             f"scenario {scenario.source} has {_brief(value)}{HINTS.get(key, '')}")
+                             f"{trained}, scenario {scenario.source} has {_brief(value)}{HINTS.get(key, '')}")
     layout = obs_layout(domain).to_dict()
     if meta.get("obs_layout") != layout:
         raise InputError(path, "obs_layout", f"checkpoint observes {_brief(meta.get('obs_layout'))}, "
