@@ -137,6 +137,11 @@ def main(argv=None) -> int:
                     name=run_name)
     served = {n: [next(r["served"] for r in rows if r["policy"] == n and r["seed"] == s) for s in args.seeds]
               for n in names}
+    broken = sorted({(r["seed"], r["policy"], r["status"]) for r in rows if r["status"] != "ok"})
+    for seed, policy, status in broken:
+        print(f"seed {seed}: {policy}'s SUMO run did not finish ({status}): its served passengers count its "
+              f"finished periods only, and seed {seed} is left out of the verdict")
+    whole = [k for k, s in enumerate(args.seeds) if s not in {b[0] for b in broken}]  # seeds every run finished
     requests = [next(r["served"] / r["rate"] for r in rows if r["seed"] == s and r["rate"] > 0) for s in args.seeds]
 
     modelled = {n: np.mean([model_served(cal_toml, n, specs.get(n, n), s, args.episodes,
@@ -157,8 +162,8 @@ def main(argv=None) -> int:
     best_rule = max(peers, key=lambda n: np.mean(served[n]))
     best_cal = max([a + "-cal" for a in LEARNERS], key=lambda n: np.mean(served[n]))
     same = best_cal.replace("-cal", "")
-    wins = sum(served[best_cal][k] > max(served[p][k] for p in peers) for k in range(len(args.seeds)))
-    over_same = sum(served[best_cal][k] > served[same][k] for k in range(len(args.seeds)))
+    wins = sum(served[best_cal][k] > max(served[p][k] for p in peers) for k in whole)
+    over_same = sum(served[best_cal][k] > served[same][k] for k in whole)
     diff = [served[best_cal][k] - served[best_rule][k] for k in range(len(args.seeds))]
     m, h = mean_ci(diff)
     print(f"{'requests':<19}" + "".join(f"{v:>10.0f}" for v in requests))
@@ -168,7 +173,8 @@ def main(argv=None) -> int:
     print(f"best learned on the calibrated model: {best_cal} ({np.mean(served[best_cal]):.1f}); best non-learned: "
           f"{best_rule} ({np.mean(served[best_rule]):.1f}); gain {m:+.1f} ± {h:.1f} passengers (95% CI over seeds)")
     print(f"{best_cal} beats every non-learned policy ({', '.join(peers)}) in {wins}/{len(args.seeds)} seeds, "
-          f"and {same} trained on the thesis model ({np.mean(served[same]):.1f}) in {over_same}/{len(args.seeds)}")
+          f"and {same} trained on the thesis model ({np.mean(served[same]):.1f}) in {over_same}/{len(args.seeds)}"
+          + (f" (of the {len(whole)} seeds whose runs all finished)" if len(whole) < len(args.seeds) else ""))
     best_model = max(names, key=lambda n: modelled[n])
     print(f"the calibrated model ranks {best_model} first ({modelled[best_model]:.1f}); {best_cal} "
           f"{modelled[best_cal]:.1f}, {best_rule} {modelled[best_rule]:.1f}")

@@ -339,3 +339,30 @@ def test_a_taxi_told_to_stay_while_still_on_its_move_turns_back_and_that_is_not_
     assert moves.sum() == len(res.moves)
     late = res.moves[res.moves["duration_s"].isna()]  # turned back before they got there
     assert len(late) > 0 and (late["period"] % 2 == 0).all()
+
+
+class RemoveATaxi(Observer):
+    """Takes one busy taxi out of the simulation in the second period (as SUMO does when it ends
+    the route of a taxi that skipped a stop)."""
+
+    step_stride_s = 30.0
+
+    def __init__(self):
+        self.removed = None
+
+    def on_step(self, time_s, vehicle_ids, xy, state):
+        import libsumo
+
+        busy = [v for v, c in zip(vehicle_ids, state) if STATE_NAMES[c] != "free"]
+        if self.removed is None and time_s >= 700.0 and busy:
+            self.removed = busy[0]
+            libsumo.vehicle.remove(self.removed)
+
+
+def test_a_taxi_that_leaves_the_simulation_ends_the_run_as_a_crash_keeping_the_finished_periods(setup, tmp_path):
+    seen = RemoveATaxi()
+    res = run_in_sumo(setup, "greedy", tmp_path, observer=seen, isolate=False, write=False).result
+    assert seen.removed is not None
+    assert res.status == "crashed" and res.periods_done == 1
+    assert f"taxi {seen.removed!r} left the simulation" in res.message and "period 1" in res.message
+    assert res.counts.n_s[0, : res.periods_done + 1].sum(-1).tolist() == [setup.domain.fleet_size] * 2

@@ -81,7 +81,7 @@ class BridgeResult:
     periods_done: int
     kpis: pd.DataFrame
     trips: pd.DataFrame
-    status: str  # "ok" | "crashed" | "gridlock"
+    status: str  # "ok" | "crashed" (SUMO failed, or a taxi left the simulation) | "gridlock"
     message: str
     teleports: int
     sim_s: float
@@ -221,6 +221,7 @@ class Bridge:
         now = run.time_s
         while now < end_s - 1e-9:
             if now >= nxt["dispatch"]:
+                self._check_fleet(now)
                 self._expire(now)
                 if not self.native:
                     self.fleet.note_arrivals(now)
@@ -238,6 +239,24 @@ class Bridge:
             if now >= nxt["check"]:
                 run.check_progress(self.fleet.ids, busy=len(self.api.vehicle.getTaxiFleet(0)) < self.N)
                 nxt["check"] = now + 60.0
+
+    def _check_fleet(self, now: float) -> None:
+        """Raise :class:`SumoTrouble` ("crashed") when a taxi left the simulation: SUMO ends a
+        taxi's route after it skipped a stop (e.g. at a collision; sumo.log says "skips stop"),
+        and the fleet the counts describe is then no longer whole."""
+        vehicle = self.api.vehicle
+        if len(vehicle.getTaxiFleet(-1)) >= self.N:
+            return
+        gone = []
+        for v in sorted(set(self.fleet.ids) - set(vehicle.getTaxiFleet(-1))):
+            try:
+                vehicle.getRoadID(v)  # a teleporting taxi is still known
+            except Exception:  # libsumo's TraCIException: "Vehicle ... is not known"
+                gone.append(v)
+        if gone:
+            raise SumoTrouble("crashed", f"taxi {gone[0]!r} left the simulation at t={now:g} s (SUMO ended its "
+                                         f"route; sumo.log says why, e.g. it skipped a stop), in period "
+                                         f"{min(int(now // self.period_s), self.H - 1)}")
 
     def _drain(self) -> None:
         """After the horizon: no decisions; dispatch goes on for ``drain_s`` or until every
@@ -257,6 +276,8 @@ class Bridge:
     def _read_states(self, t: int) -> None:
         """``n_s[t]``; for t > 0 also closes ``n_sas[t-1]`` and the period's empty distance."""
         fleet, domain = self.fleet, self.domain
+        if t > 0:
+            self._check_fleet(self.runner.time_s)
         if not self.native:
             fleet.note_arrivals(self.runner.time_s)
         zone = fleet.read_zones()
