@@ -26,6 +26,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import io
+import math
 import sys
 from pathlib import Path
 
@@ -159,27 +160,31 @@ def main(argv=None) -> int:
         print(f"{label:<19}" + "".join(f"{v:>10.0f}" for v in served[n]) + f"{m:>10.1f}{'±' + format(h, '.1f'):>10}"
               f"{modelled[n]:>10.1f}")
     peers = [n for n in names if n in RULES or n == NATIVE]
-    best_rule = max(peers, key=lambda n: np.mean(served[n]))
-    best_cal = max([a + "-cal" for a in LEARNERS], key=lambda n: np.mean(served[n]))
+
+    def mean_of(n: str) -> float:  # over the seeds whose runs all finished
+        return float(np.mean([served[n][k] for k in whole])) if whole else math.nan
+
+    best_rule = max(peers, key=mean_of)
+    best_cal = max([a + "-cal" for a in LEARNERS], key=mean_of)
     same = best_cal.replace("-cal", "")
+    n_whole = len(whole)
     wins = sum(served[best_cal][k] > max(served[p][k] for p in peers) for k in whole)
     over_same = sum(served[best_cal][k] > served[same][k] for k in whole)
-    diff = [served[best_cal][k] - served[best_rule][k] for k in range(len(args.seeds))]
-    m, h = mean_ci(diff)
+    m, h = mean_ci([served[best_cal][k] - served[best_rule][k] for k in whole])
     print(f"{'requests':<19}" + "".join(f"{v:>10.0f}" for v in requests))
     left = [requests[k] - max(served[p][k] for p in peers) for k in range(len(args.seeds))]
     print(f"the best non-learned policy of each seed leaves {', '.join(f'{v:.0f}' for v in left)} passengers unserved: "
           f"the most a learned policy can gain there" + (" (none: it cannot beat it in that seed)" if min(left) < 0.5 else ""))
-    print(f"best learned on the calibrated model: {best_cal} ({np.mean(served[best_cal]):.1f}); best non-learned: "
-          f"{best_rule} ({np.mean(served[best_rule]):.1f}); gain {m:+.1f} ± {h:.1f} passengers (95% CI over seeds)")
-    print(f"{best_cal} beats every non-learned policy ({', '.join(peers)}) in {wins}/{len(args.seeds)} seeds, "
-          f"and {same} trained on the thesis model ({np.mean(served[same]):.1f}) in {over_same}/{len(args.seeds)}"
-          + (f" (of the {len(whole)} seeds whose runs all finished)" if len(whole) < len(args.seeds) else ""))
+    over = "" if n_whole == len(args.seeds) else f" (means over the {n_whole} seeds whose runs all finished)"
+    print(f"best learned on the calibrated model: {best_cal} ({mean_of(best_cal):.1f}); best non-learned: "
+          f"{best_rule} ({mean_of(best_rule):.1f}); gain {m:+.1f} ± {h:.1f} passengers (95% CI over seeds){over}")
+    print(f"{best_cal} beats every non-learned policy ({', '.join(peers)}) in {wins}/{n_whole} seeds, "
+          f"and {same} trained on the thesis model ({mean_of(same):.1f}) in {over_same}/{n_whole}")
     best_model = max(names, key=lambda n: modelled[n])
     print(f"the calibrated model ranks {best_model} first ({modelled[best_model]:.1f}); {best_cal} "
           f"{modelled[best_cal]:.1f}, {best_rule} {modelled[best_rule]:.1f}")
-    print(f"scenario={name} cal_wins={wins}/{len(args.seeds)} best_cal={np.mean(served[best_cal]):.1f} "
-          f"best_rule={np.mean(served[best_rule]):.1f} uncal_same={np.mean(served[same]):.1f}")
+    print(f"scenario={name} cal_wins={wins}/{n_whole} best_cal={mean_of(best_cal):.1f} "
+          f"best_rule={mean_of(best_rule):.1f} uncal_same={mean_of(same):.1f}")
     return 0
 
 
