@@ -483,7 +483,7 @@ def test_calibrate_command_on_a_small_grid(tmp_path, capsys):
 def test_the_ranking_report_warns_where_the_model_puts_another_policy_first(tmp_path):
     """Test runs where SUMO serves every passenger under stay and none under min-cost-flow: the
     models (which have min-cost-flow serve more than stay on grid3's demand) put it first, and
-    the report says so; with SUMO's figures swapped it agrees and does not warn."""
+    the report says so; with SUMO's figures swapped it agrees and does not warn, nor with a tie."""
     import pandas as pd
 
     from cdec_sumo.sumo.calibrate import ranking_report
@@ -502,6 +502,9 @@ def test_the_ranking_report_warns_where_the_model_puts_another_policy_first(tmp_
     assert "warning: the calibrated model ranks min-cost-flow first, SUMO stay" in text
     text, out = ranking_report(scen, path, runs({"stay": 0.0, "min-cost-flow": 50.0}), episodes=4)
     assert out["tau_calibrated"] == pytest.approx(1.0) and "warning" not in text
+    # SUMO serves as many under both (every request, say): no order to get wrong, no warning
+    text, out = ranking_report(scen, path, runs({"stay": 50.0, "min-cost-flow": 50.0}), episodes=4)
+    assert "warning" not in text and "n/a (SUMO serves as many under every policy)" in text
 
 
 def test_no_taxi_drives_another_zones_trip_where_the_calibration_never_matches_across_zones(tmp_path):

@@ -16,7 +16,8 @@ Writes to ``DIR``:
   thesis model and the calibrated one, each given SUMO's own ``nhat`` and demand (one step);
   then per policy over whole episodes, each model run from the SUMO run's demand and ``n_s(0)``
   (``--episodes`` times), the policies in the order each puts them, Kendall's tau, and a
-  warning where the calibrated model puts another policy first than SUMO.
+  warning where the policy the calibrated model puts first serves less in SUMO than SUMO's
+  best on every test seed.
 - ``fit.png``: predicted against observed served per zone and period, test runs.
 - ``ride_times.parquet``: per zone pair, SUMO's rides (fit seeds): count, mean and median ride
   (pickup to drop-off) and mean wait (request to pickup) in seconds.
@@ -306,8 +307,9 @@ def ranking_report(scen, cal_path: Path, test: pd.DataFrame, episodes: int) -> t
     (``validate``'s comparison, ``episodes`` times, over the periods SUMO finished), and whether
     the calibrated model ranks the policies as SUMO does (Kendall's tau of the means over the
     test seeds). One-step errors (:func:`fit_report`) can be small while whole episodes drift,
-    and a learner trusts the model's ranking: where the calibrated model puts another policy
-    first than SUMO does, a policy learned on it may lose in SUMO. SUMO's own dispatch runs
+    and a learner trusts the model's ranking: where the policy the calibrated model puts first
+    serves fewer passengers in SUMO than SUMO's best on every test seed, the report warns (a
+    policy learned on the model may lose to that one in SUMO); a tie is no warning. SUMO's own dispatch runs
     against its stand-in: stay on the ``[native]`` service."""
     import dataclasses
 
@@ -343,13 +345,16 @@ def ranking_report(scen, cal_path: Path, test: pd.DataFrame, episodes: int) -> t
     out = {"tau_thesis": tau["thesis"], "tau_calibrated": tau["calibrated"],
            "best_sumo": order["sumo"][0], "best_calibrated": order["calibrated"][0]}
     if len(names) > 1:
+        def shown(v: float) -> str:
+            return "n/a (SUMO serves as many under every policy)" if math.isnan(v) else f"{v:+.2f}"
+
         lines.append(f"most served first: SUMO {', '.join(order['sumo'])}; calibrated model "
                      f"{', '.join(order['calibrated'])}; Kendall's tau against SUMO: thesis model "
-                     f"{tau['thesis']:+.2f}, calibrated {tau['calibrated']:+.2f}")
+                     f"{shown(tau['thesis'])}, calibrated {shown(tau['calibrated'])}")
         top, mine = out["best_sumo"], out["best_calibrated"]
-        if top != mine:
-            gap = (mean["sumo"][names.index(top)] / mean["sumo"][names.index(mine)] - 1.0
-                   if mean["sumo"][names.index(mine)] else math.inf)
+        a, b = np.array(served[top]["sumo"]), np.array(served[mine]["sumo"])
+        if top != mine and len(a) == len(b) and (a > b).all():  # SUMO's best serves more on every test seed
+            gap = a.sum() / b.sum() - 1.0 if b.sum() else math.inf
             lines.append(f"warning: the calibrated model ranks {mine} first, SUMO {top} ({gap:+.1%} served in SUMO "
                          f"against {mine}): a policy learned on this model may lose to {top} in SUMO; validate "
                          f"it there against {top} (and add test seeds: with few, SUMO's own ranking is noisy)")
