@@ -84,16 +84,14 @@ def model_served(cal_toml: Path, name: str, spec: str, seed: int, episodes: int,
     import dataclasses
 
     from cdec_sumo.domains.taxi import TaxiDomain
-    from cdec_sumo.sumo.validate import model_rollout, prepare
+    from cdec_sumo.sumo.validate import model_rollout, prepare, rollout_served
 
     scen = load_scenario(cal_toml)
     setup = prepare(scen, seed)
     native = name == NATIVE
     dom = TaxiDomain(scen, native=native) if native else setup.domain
     policy = sumo_validate.policy_for("stay" if native else spec, scen, dom, policy_scenario)  # native: stay
-    ro = model_rollout(dataclasses.replace(setup, domain=dom), policy, episodes)
-    return float(sum(dom.period_kpis(ro.counts.n_sa[:, t].astype(float), ro.demand[:, t], t)["served"].mean()
-                     for t in range(dom.horizon)))
+    return rollout_served(dom, model_rollout(dataclasses.replace(setup, domain=dom), policy, episodes))
 
 
 def main(argv=None) -> int:

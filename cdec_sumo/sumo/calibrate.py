@@ -315,7 +315,7 @@ def ranking_report(scen, cal_path: Path, test: pd.DataFrame, episodes: int) -> t
 
     from ..domains.taxi import TaxiDomain
     from ..stats import kendall_tau
-    from .validate import NATIVE, model_rollout, prepare
+    from .validate import NATIVE, model_rollout, prepare, rollout_served
 
     calibrated = dataclasses.replace(scen, calibration=cal_path)
     served: dict[str, dict[str, list[float]]] = {}
@@ -330,9 +330,7 @@ def ranking_report(scen, cal_path: Path, test: pd.DataFrame, episodes: int) -> t
         row["sumo"].append(float((df["own"] + df["cross"]).sum()))
         act = exploration_policy("stay" if native else policy, scen, setup.domain)
         for side, dom in (("thesis", setup.domain), ("calibrated", TaxiDomain(calibrated, native=native))):
-            ro = model_rollout(dataclasses.replace(setup, domain=dom), act, episodes)
-            row[side].append(float(sum(dom.period_kpis(ro.counts.n_sa[:, t].astype(float), ro.demand[:, t], t)
-                                       ["served"].mean() for t in range(h))))
+            row[side].append(rollout_served(dom, model_rollout(dataclasses.replace(setup, domain=dom), act, episodes), h))
     names = list(served)
     mean = {side: np.array([np.mean(served[n][side]) for n in names]) for side in ("sumo", "thesis", "calibrated")}
     lines = [f"{'policy':>14} {'SUMO':>8} {'thesis':>8} {'err':>7} {'calibrated':>10} {'err':>7}"]

@@ -207,6 +207,13 @@ def model_rollout(setup: Setup, policy, episodes: int = 16) -> Rollout:
     return sample_episodes(setup.domain, policy, episodes, rng, demand=d, n_s0=n0)
 
 
+def rollout_served(domain, rollout: Rollout, periods: int | None = None) -> float:
+    """The passengers served in a rollout's first ``periods`` periods (default all), mean over its episodes."""
+    h = domain.horizon if periods is None else periods
+    return float(sum(domain.period_kpis(rollout.counts.n_sa[:, t].astype(float), rollout.demand[:, t], t)["served"]
+                     .mean() for t in range(h)))
+
+
 def _rel(a, b):
     with np.errstate(divide="ignore", invalid="ignore"):
         return np.where(np.abs(b) > 1e-12, (a - b) / np.abs(b), np.where(np.abs(a) > 1e-12, np.inf, 0.0))
