@@ -366,3 +366,63 @@ def test_a_taxi_that_leaves_the_simulation_ends_the_run_as_a_crash_keeping_the_f
     assert res.status == "crashed" and res.periods_done == 1
     assert f"taxi {seen.removed!r} left the simulation" in res.message and "period 1" in res.message
     assert res.counts.n_s[0, : res.periods_done + 1].sum(-1).tolist() == [setup.domain.fleet_size] * 2
+
+
+DRT = ROOT / "scenarios" / "drt"  # an OpenStreetMap town from SUMO's wheel: streets with sidewalks
+
+
+@pytest.fixture(scope="module")
+def drt_idle():
+    """SUMO's DRT town with no passengers, 2 periods: the fleet only repositions."""
+    scen = load_scenario(DRT)
+    scen = scen.with_overrides(horizon=2, demand_mean=np.zeros_like(scen.demand_mean[:2]))
+    return prepare(scen, seed=0)
+
+
+def test_on_streets_with_a_sidewalk_a_repositioned_taxi_stops_on_a_lane_it_may_use(drt_idle, tmp_path):
+    zmap = drt_idle.zmap
+    from cdec_sumo.sumo.network import load_net
+
+    net = load_net(zmap.net_path)
+    edges = [e for z in zmap.usable for e in z]
+    walk = [e for e in edges if not net.getEdge(e).getLanes()[0].allows("taxi")]
+    assert len(walk) > len(edges) / 2, "the town's lane 0 is no sidewalk any more: this test tests nothing"
+    for e in walk:
+        assert zmap.stop_lane[e] > 0 and net.getEdge(e).getLanes()[zmap.stop_lane[e]].allows("taxi")
+        assert zmap.length_m[e] == pytest.approx(net.getEdge(e).getLanes()[zmap.stop_lane[e]].getLength())
+    res = run_in_sumo(drt_idle, "always-move", tmp_path, policy=AlwaysMove(), write=False).result
+    assert res.status == "ok"
+    assert (res.kpis["move_failures"] == 0).all() and (res.kpis["moves"] == drt_idle.domain.fleet_size).all()
+
+
+def test_a_taxi_whose_new_stop_sumo_refuses_stands_where_it_stood(drt_idle, tmp_path):
+    """A refused move must not set the taxi off without a stop: SUMO would end its route and
+    take it out of the simulation (seen on the DRT town: a taxi resumed from its drop-off)."""
+    from cdec_sumo.sumo.bridge import Bridge
+    from cdec_sumo.sumo.validate import make_runner
+
+    setup = drt_idle
+    # stops on lane 0, and only on edges whose lane 0 is a sidewalk: SUMO refuses every one
+    sidewalk = [[e for e in z if setup.zmap.stop_lane[e] > 0] for z in setup.zmap.usable]
+    assert all(sidewalk), "a zone without sidewalks: this test would not refuse there"
+    zmap = dataclasses.replace(setup.zmap, stop_lane={}, usable=sidewalk)
+    runner, rng = make_runner(setup, tmp_path)
+    with runner:
+        bridge = Bridge(runner, setup.domain, AlwaysMove(), zmap, setup.taxis, setup.passengers,
+                        setup.demand, rng)
+        bridge.start()
+        api, fleet = runner.api, bridge.fleet
+        for _ in range(30):
+            runner.step()
+        refused = 0
+        for k, v in enumerate(fleet.ids):
+            if not api.vehicle.isStopped(v):
+                continue
+            edge = api.vehicle.getRoadID(v)
+            if not fleet.send(k, (int(fleet.zone[k]) + 1) % zmap.n_zones):
+                refused += 1
+                assert api.vehicle.isStopped(v) and api.vehicle.getRoadID(v) == edge
+        assert refused >= 10
+        for _ in range(300):
+            runner.step()
+        assert sorted(api.vehicle.getTaxiFleet(-1)) == sorted(fleet.ids)  # nobody left

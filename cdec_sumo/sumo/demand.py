@@ -32,6 +32,7 @@ from ..zones_file import read_zones_file
 from .network import load_net, read_taz
 
 TAXI_VTYPE = "taxi"
+TAXI_VCLASS = "taxi"
 # Shortest edge a taxi is inserted on, parks on, or a passenger rides from or to: a taxi
 # (5 m) plus its gap (2.5 m) and room to stop. Shorter zone edges still count for the zone.
 MIN_EDGE_M = 10.0
@@ -51,13 +52,18 @@ class ZoneMap:
     zone_ids: list[str]
     edges: list[list[str]]  # [Z] drivable edges of each zone
     edge_zone: dict[str, int]
-    length_m: dict[str, float]  # of each zone edge's first lane
-    shape: dict[str, list[tuple[float, float]]]  # lane-0 centre line
+    length_m: dict[str, float]  # of each zone edge's stop lane
+    shape: dict[str, list[tuple[float, float]]]  # the stop lane's centre line
     net_path: Path
     taz_path: Path
     usable: list[list[str]] = None  # [Z] zone edges of at least MIN_EDGE_M (all of them if none is)
+    # lane index a taxi stops on, per zone edge: its first (rightmost) lane that allows taxis;
+    # lane 0 of a street with a sidewalk or a bike lane is not one (SUMO refuses the stop)
+    stop_lane: dict[str, int] = None
 
     def __post_init__(self):
+        if self.stop_lane is None:
+            self.stop_lane = {}
         if self.usable is None:
             self.usable = [[e for e in es if self.length_m[e] >= MIN_EDGE_M] or list(es) for es in self.edges]
 
@@ -70,7 +76,7 @@ class ZoneMap:
         return self.edge_zone.get(edge, -1)
 
     def position(self, edge: str, pos_m: float) -> tuple[float, float]:
-        """x, y of a position along an edge (its first lane)."""
+        """x, y of a position along an edge (its stop lane)."""
         return positionAtShapeOffset(self.shape[edge], pos_m)
 
     def stop_pos(self, edge: str) -> float:
@@ -101,15 +107,17 @@ def load_zone_map(scenario) -> ZoneMap:
             if z in side_edges and set(side_edges[z]) != set(zones[z]):
                 raise InputError(taz_path, f"taz[{z}].edges",
                                  f"differ from the scenario's zones file {Path(sidecar).name}")
-    edges, edge_zone, length_m, shape = [], {}, {}, {}
+    edges, edge_zone, length_m, shape, stop_lane = [], {}, {}, {}, {}
     for k, z in enumerate(want):
         edges.append(list(zones[z]))
         for e in zones[z]:
             edge_zone[e] = k
-            lane = net.getEdge(e).getLanes()[0]
+            lanes = net.getEdge(e).getLanes()
+            lane = next((ln for ln in lanes if ln.allows(TAXI_VCLASS)), lanes[0])
+            stop_lane[e] = lane.getIndex()
             length_m[e] = float(lane.getLength())
             shape[e] = [(float(p[0]), float(p[1])) for p in lane.getShape()]
-    return ZoneMap(want, edges, edge_zone, length_m, shape, net_path, taz_path)
+    return ZoneMap(want, edges, edge_zone, length_m, shape, net_path, taz_path, stop_lane=stop_lane)
 
 
 def make_passengers(zmap: ZoneMap, d: np.ndarray, period_s: float, rng: np.random.Generator,
@@ -189,7 +197,7 @@ def write_routes(path: str | Path, taxis: pd.DataFrame, passengers: pd.DataFrame
     path.parent.mkdir(parents=True, exist_ok=True)
     q = quoteattr
     lines = ['<?xml version="1.0" encoding="UTF-8"?>', "<routes>",
-             f'    <vType id="{TAXI_VTYPE}" vClass="taxi" speedFactor="{speed_factor:g}" speedDev="0.1" '
+             f'    <vType id="{TAXI_VTYPE}" vClass="{TAXI_VCLASS}" speedFactor="{speed_factor:g}" speedDev="0.1" '
              f'{LANE_CHANGE}>',
              '        <param key="has.taxi.device" value="true"/>',
              f'        <param key="device.taxi.pickUpDuration" value="{pickup_s:g}"/>',

@@ -7,9 +7,13 @@ none), and removes passengers whose patience ran out before a taxi was assigned.
 cheaply: which taxis are repositioning and where to, and which passenger went to which taxi.
 
 Repositioning uses what works in SUMO's microscopic model (SUMO 1.28): an idle taxi is
-parked by its device, so ``vehicle.resume`` then ``vehicle.insertStop(..., flags=1)``
-(a parking stop at the target edge) sends it off; a taxi already driving to such a stop has
-the stop replaced. A later ``dispatchTaxi`` releases that stop.
+parked by its device (or still stands at its last drop-off), so ``vehicle.insertStop(v, 1,
+..., flags=1)`` (a parking stop at the target edge, after the one it stands at) then
+``vehicle.resume`` sends it off; a taxi already driving to such a stop has the stop replaced.
+The stop goes on the edge's first lane that allows taxis (``ZoneMap.stop_lane``: lane 0 of an
+OpenStreetMap street is often a sidewalk). If SUMO refuses the stop, the taxi stays as it was:
+resuming first and then failing to insert would leave it without a stop, and SUMO would end its
+route and take it out of the simulation. A later ``dispatchTaxi`` releases that stop.
 
 All SUMO calls go through ``api`` (the libsumo or traci module the runner started). Imports
 numpy only; the count model is the bridge's business.
@@ -197,16 +201,16 @@ class Fleet:
             edge = edges[int(np.argmin((start[:, 0] - x) ** 2 + (start[:, 1] - y) ** 2))]
         else:
             edge = edges[self.rng.integers(len(edges))]
-        pos = self.zmap.stop_pos(edge)
+        stop = dict(pos=self.zmap.stop_pos(edge), laneIndex=self.zmap.stop_lane.get(edge, 0), duration=1e6, flags=1)
         t0 = time.perf_counter()
         try:
-            if veh.isStopped(v):
+            if veh.isStopped(v):  # the new stop first (refused: it stands on), then off it goes
+                veh.insertStop(v, 1, edge, **stop)
                 veh.resume(v)
-                veh.insertStop(v, 0, edge, pos=pos, duration=1e6, flags=1)
             elif veh.getStops(v):
-                veh.replaceStop(v, 0, edge, pos=pos, duration=1e6, flags=1)
+                veh.replaceStop(v, 0, edge, **stop)
             else:
-                veh.insertStop(v, 0, edge, pos=pos, duration=1e6, flags=1)
+                veh.insertStop(v, 0, edge, **stop)
         except Exception:  # e.g. no route to the edge: the taxi stays where it is
             return False
         finally:
