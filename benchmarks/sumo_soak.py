@@ -15,7 +15,8 @@ process; ``--address`` for a Ray cluster).
 Per run: exit code (0 ok, 1 teleports, 3 crashed, 4 gridlock), teleports, vehicles helped out
 of a place where SUMO would teleport them (``unstuck``, see ``Fleet.unstick``), collisions
 (SUMO warns and goes on; a vehicle forcing its way in may cause one), real-time factor
-(simulated / wall seconds of the bridged run) and bridge overhead
+(simulated / wall seconds of the bridged run), the share of the moves SUMO refused (a stop it
+would not take, e.g. on a lane taxis may not use, or an edge it cannot reach) and bridge overhead
 
     y = wall time of the bridged run / (time inside SUMO's simulation steps
                                          + time inside the SUMO commands that route a taxi),
@@ -28,8 +29,9 @@ included. The raw ratio against the steps alone is printed beside it.
     python benchmarks/sumo_soak.py [--scenarios grid4-event grid9 lux drt] [--seeds 0 1 2 3 4]
                                    [--policies ...] [--train-minutes 2] [--workers 2] [--cache DIR]
 
-Last line: ``runs=<n> crashes=<c> teleport_runs=<t> lux_rtf=<r> lux_bridge_overhead=<y>``
-(r: median real-time factor of lux's bridged runs; y: their mean overhead).
+Last line: ``runs=<n> crashes=<c> teleport_runs=<t> moves_refused=<m> lux_rtf=<r> lux_bridge_overhead=<y>``
+(m: refused moves over all moves asked for; r: median real-time factor of lux's bridged runs;
+y: their mean overhead).
 """
 
 from __future__ import annotations
@@ -74,6 +76,8 @@ def one_run(scenario: str, policy: str, seed: int, spec: str) -> dict:
     return dict(scenario=scenario, policy=policy, seed=seed, exit_code=outcome.exit_code, status=res.status,
                 message=res.message, periods_done=res.periods_done, teleports=res.teleports,
                 unstuck=int(res.kpis["unstuck"].sum()) if len(res.kpis) else 0, collisions=res.collisions,
+                moves=int(res.kpis["moves"].sum()) if len(res.kpis) else 0,
+                move_failures=int(res.kpis["move_failures"].sum()) if len(res.kpis) else 0,
                 served=tot["served"], requests=tot["requests"], sim_s=res.sim_s, wall_s=res.wall_s,
                 sumo_step_s=res.wall_sumo_s, routing_s=res.wall_routing_s, rtf=outcome.real_time_factor,
                 overhead=res.wall_s / inside if inside > 0 else math.nan,
@@ -125,7 +129,7 @@ def main(argv=None) -> int:
 
     print()
     print(f"{'scenario':<12}{'policy':<15}{'runs':>5}{'crash':>6}{'exit codes':>12}{'telep.':>7}{'unstuck':>8}{'collis.':>8}"
-          f"{'served':>8}{'RTF':>6}{'y':>7}{'y (steps)':>10}")
+          f"{'served':>8}{'refused':>8}{'RTF':>6}{'y':>7}{'y (steps)':>10}")
     for name in args.scenarios:
         for policy in args.policies:
             rs = [r for r in rows if r["scenario"] == name and r["policy"] == policy and r["seed"] in args.seeds]
@@ -136,7 +140,7 @@ def main(argv=None) -> int:
             print(f"{name:<12}{policy:<15}{len(rs):>5}{sum(r['status'] == 'crashed' for r in rs):>6}{codes:>12}"
                   f"{sum(r['teleports'] for r in rs):>7}{sum(r.get('unstuck', 0) for r in rs):>8}"
                   f"{sum(r.get('collisions', 0) for r in rs):>8}"
-                  f"{np.mean([r['served'] for r in rs]):>8.0f}"
+                  f"{np.mean([r['served'] for r in rs]):>8.0f}{_refused(rs):>8}"
                   f"{np.median([r['rtf'] for r in rs]):>6.0f}{np.mean([r['overhead'] for r in rs]):>7.3f}"
                   f"{np.mean([r['overhead_vs_steps'] for r in rs]):>10.3f}{extra}")
     for r in rows:
@@ -150,9 +154,17 @@ def main(argv=None) -> int:
     teleport_runs = sum(r["teleports"] > 0 for r in chosen)
     rtf = float(np.median([r["rtf"] for r in lux])) if lux else math.nan
     y = float(np.mean([r["overhead"] for r in lux])) if lux else math.nan
-    print(f"runs={len(chosen)} crashes={crashes} teleport_runs={teleport_runs} lux_rtf={rtf:.1f} "
-          f"lux_bridge_overhead={y:.3f}")
+    asked = sum(r.get("moves", 0) + r.get("move_failures", 0) for r in chosen)
+    refused = sum(r.get("move_failures", 0) for r in chosen) / asked if asked else math.nan
+    print(f"runs={len(chosen)} crashes={crashes} teleport_runs={teleport_runs} moves_refused={refused:.4f} "
+          f"lux_rtf={rtf:.1f} lux_bridge_overhead={y:.3f}")
     return 0
+
+
+def _refused(rows: list[dict]) -> str:
+    """Refused moves over moves asked for, in percent ("-" where none was asked for)."""
+    asked = sum(r.get("moves", 0) + r.get("move_failures", 0) for r in rows)
+    return f"{100 * sum(r.get('move_failures', 0) for r in rows) / asked:.1f}%" if asked else "-"
 
 
 if __name__ == "__main__":

@@ -426,3 +426,45 @@ def test_a_taxi_whose_new_stop_sumo_refuses_stands_where_it_stood(drt_idle, tmp_
         for _ in range(300):
             runner.step()
         assert sorted(api.vehicle.getTaxiFleet(-1)) == sorted(fleet.ids)  # nobody left
+
+
+class DropStops(Observer):
+    """Takes every stop from three taxis driving in period 1 (as SUMO drops a stop it cannot
+    keep, "skips stop"): one with a passenger on board, one on its way to a passenger, one free."""
+
+    step_stride_s = 30.0
+
+    def __init__(self):
+        self.done: dict[str, tuple[str, list[str]]] = {}  # kind -> (taxi, its passengers)
+
+    def on_step(self, time_s, vehicle_ids, xy, state):
+        import libsumo
+
+        veh = libsumo.vehicle
+        if time_s < 700.0 or len(self.done) == 3:
+            return
+        for v, c in zip(vehicle_ids, state):
+            kind = "idle" if STATE_NAMES[c] in ("free", "repositioning") else STATE_NAMES[c]
+            if kind in self.done or any(v == t for t, _ in self.done.values()) or veh.isStopped(v):
+                continue
+            stops = veh.getStops(v)
+            if not stops:
+                continue
+            self.done[kind] = (v, veh.getParameter(v, "device.taxi.currentCustomers").split())
+            for _ in stops:
+                veh.replaceStop(v, 0, "")
+            assert not veh.getStops(v)
+
+
+def test_a_taxi_sumo_left_without_a_stop_is_given_one_and_delivers_its_passenger(setup, tmp_path):
+    seen = DropStops()
+    res = run_in_sumo(setup, AlwaysMove.__name__, tmp_path, policy=AlwaysMove(), observer=seen,
+                      isolate=False, write=False).result
+    assert set(seen.done) == {"idle", "occupied", "to_pickup"}, seen.done
+    assert res.status == "ok", res.message  # without restop: a taxi left the simulation
+    assert res.kpis["restopped"].sum() >= 2  # the busy two (SUMO's device may give the idle one its idle stop first)
+    trips = res.trips.set_index("person")
+    for kind, (taxi, persons) in seen.done.items():
+        for p in persons:  # the passenger on board and the one waiting both get where they are going
+            assert trips.loc[p, "status"] == "served" and trips.loc[p, "taxi"] == taxi, (kind, p)
+    assert (res.kpis["taxis_in_network"] == setup.domain.fleet_size).all()

@@ -142,6 +142,8 @@ def test_never_green_link_is_found_where_sumo_warns_and_tls_rebuild_removes_it(t
     assert "tl-index 0 " in findings[0].message and "--tls.rebuild" in findings[0].fix
 
     net = Path(scen.network["net"])
+    fixed = Path(findings[0].fix.split(" -o ")[1].split()[0])  # into the scenario's folder, not over the net
+    assert fixed.parent == Path(scen.source).parent and fixed.resolve() != net.resolve()
     sumo = subprocess.run([str(sumo_binary("sumo")), "-n", str(net), "--end", "1"],
                           capture_output=True, text=True, env=_sumo_env())
     warned = set(re.findall(r"Missing green phase in tlLogic '([^']+)'", sumo.stderr + sumo.stdout))

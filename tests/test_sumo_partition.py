@@ -5,6 +5,7 @@ independent search over sumolib's own connection data, not with the module's gra
 
 from __future__ import annotations
 
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -14,11 +15,13 @@ import pytest
 import scipy.sparse
 import scipy.sparse.csgraph
 import sumo
+import sumolib
 from PIL import Image
 
 from cdec_sumo.errors import InputError
 from cdec_sumo.sumo.network import build_grid_city, load_net, read_taz, read_zones_json, sumo_binary
 from cdec_sumo.sumo.partition import (
+    STARTER_TAXIS_PER_KM,
     main,
     partition_network,
     partition_network_report,
@@ -298,7 +301,12 @@ def test_cli_from_openstreetmap_writes_network_zones_and_a_starter_scenario_it_n
     assert (out / "lux.net.xml.gz").is_file() and (out / "lux.zones.png").is_file()
     scen = load_scenario(out / "scenario.toml")
     assert scen.n_zones == 4 and scen.fleet_size > 0
+    # a fleet the roads can hold: at most STARTER_TAXIS_PER_KM per km of zone road (SUMO's lengths)
+    net = sumolib.net.readNet(str(out / "lux.net.xml.gz"))
+    km = sum(net.getEdge(e).getLength() for es in read_taz(out / "lux.taz.xml", net).values() for e in es) / 1000
+    assert 5 * 4 <= scen.fleet_size <= max(5 * 4, STARTER_TAXIS_PER_KM * km + 1)
     assert [f for f in check_network(scen) if f.level == ERROR] == []
-    (out / "scenario.toml").write_text((out / "scenario.toml").read_text().replace("fleet_size = 160", "fleet_size = 7"))
+    text = (out / "scenario.toml").read_text()
+    (out / "scenario.toml").write_text(re.sub(r"(?m)^fleet_size = \d+", "fleet_size = 7", text))
     assert main([str(out / "lux.net.xml.gz"), "--zones", "4", "--out", str(out)]) == 0
     assert load_scenario(out / "scenario.toml").fleet_size == 7  # the user's edit stays

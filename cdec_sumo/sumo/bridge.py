@@ -147,6 +147,7 @@ class Bridge:
         self.moves = np.zeros(self.H, int)
         self.move_failed = np.zeros(self.H, int)
         self.unstuck = np.zeros(self.H, int)  # taxis moved off a lane that does not lead on (Fleet.unstick)
+        self.restopped = np.zeros(self.H, int)  # taxis SUMO left with no stop, given one (Fleet.restop)
         self.free_start = np.zeros(self.H, int)
         self.present = np.zeros(self.H + 1, int)
         self.wall = np.zeros(self.H)
@@ -221,13 +222,16 @@ class Bridge:
         now = run.time_s
         while now < end_s - 1e-9:
             if now >= nxt["dispatch"]:
+                period = min(int(now // self.period_s), self.H - 1)
+                self.restopped[period] += self.fleet.restop(redispatch=not self.native,
+                                                            park_free=s.native_idle == "stop")
                 self._check_fleet(now)
                 self._expire(now)
                 if not self.native:
                     self.fleet.note_arrivals(now)
                     self._after_drop_off(now)
                     self.fleet.dispatch(now)
-                self.unstuck[min(int(now // self.period_s), self.H - 1)] += self.fleet.unstick()
+                self.unstuck[period] += self.fleet.unstick()
                 nxt["dispatch"] = now + s.dispatch_interval_s
             if now >= nxt["observe"]:
                 self._observe(now)
@@ -508,6 +512,7 @@ def period_kpis(bridge: Bridge, trips: pd.DataFrame) -> pd.DataFrame:
         "mean_wait_s": mean_wait, "moves": bridge.moves[:h], "move_failures": bridge.move_failed[:h],
         "free_at_start": bridge.free_start[:h], "taxis_in_network": bridge.present[:h],
         "teleports": teleports.astype(int), "unstuck": bridge.unstuck[:h],
+        "restopped": bridge.restopped[:h],
         "model_served": np.array([m["served"][0] for m in model]) if h else np.zeros(0),
         "model_move_cost": np.array([m["move_cost"][0] for m in model]) if h else np.zeros(0),
         "sim_start_s": bridge.sim_start[:h], "wall_s": bridge.wall[:h],

@@ -85,18 +85,24 @@ class Finding:
 # ---------------------------------------------------------------------------------------------
 
 
-def _fixed_name(net_path: Path) -> Path:
-    """Where a repaired copy of a network goes: beside it, never over it (it may be SUMO's own)."""
+def _fixed_name(net_path: Path, folder: Path | None = None) -> Path:
+    """Where a repaired copy of a network goes: in ``folder`` (the scenario's), else beside
+    it; never over it (it may be SUMO's own, inside the installed wheel)."""
     name = net_path.name
     for suffix in (".net.xml.gz", ".net.xml"):
         if name.endswith(suffix):
-            return net_path.with_name(name[: -len(suffix)] + ".fixed" + suffix)
-    return net_path.with_name(name + ".fixed.net.xml")
+            name = name[: -len(suffix)] + ".fixed" + suffix
+            break
+    else:
+        name += ".fixed.net.xml"
+    return (folder if folder is not None else net_path.parent) / name
 
 
-def check_traffic_lights(net_path: str | Path) -> list[Finding]:
-    """One finding per tlLogic program that leaves some link index red (or yellow) in every phase."""
+def check_traffic_lights(net_path: str | Path, fixed_in: str | Path | None = None) -> list[Finding]:
+    """One finding per tlLogic program that leaves some link index red (or yellow) in every phase
+    (``fixed_in``: the folder the suggested repaired copy goes to; default beside the network)."""
     net_path = Path(net_path)
+    fixed = _fixed_name(net_path, None if fixed_in is None else Path(fixed_in))
     # (tlLogic id, program id) -> (type, [phase states]). Line-based, as SUMO writes one element
     # per line with id, type, programID in this order: 0.4 s on a 5700-edge network, where a
     # full XML parse takes seconds.
@@ -118,7 +124,7 @@ def check_traffic_lights(net_path: str | Path) -> list[Finding]:
             findings.append(Finding(
                 "tls-no-green", f"{net_path.name}: tlLogic {tl_id!r} program {program!r}",
                 f"tl-index {shown} ({len(never)} of {n_links} links) never green in its {len(states)} phases",
-                f"netconvert -s {net_path} --tls.rebuild -o {_fixed_name(net_path)} "
+                f"netconvert -s {net_path} --tls.rebuild -o {fixed} "
                 f"and name that file in [network] net"))
     return findings
 
@@ -294,7 +300,7 @@ def check_network(scenario, net: sumolib.net.Net | None = None) -> list[Finding]
         raise InputError(scenario.source, "network", "a SUMO run needs [network] net = ... and taz = ...")
     net_path, taz_path = Path(info["net"]), Path(info["taz"])
     net = load_net(net_path) if net is None else net
-    findings = check_traffic_lights(net_path)
+    findings = check_traffic_lights(net_path, fixed_in=Path(scenario.source).parent)
     raw = _read_taz_lenient(taz_path)
     repartition = _partition_cmd(net_path, taz_path, len(raw))
     edge_findings, zones, flagged = _check_zone_edges(taz_path, raw, net, repartition)

@@ -38,6 +38,7 @@ INVALID_DOUBLE = -1073741824.0  # SUMO's "no value" (libsumo / traci INVALID_DOU
 # junctions, brake for red): SUMO's default, and the same without giving way to foes.
 _SPEED_MODE_DEFAULT, _SPEED_MODE_FORCE = 0b11111, 0b10111
 _REROUTED, _FORCING = "rerouted", "forcing"
+_PICKED_UP = 8  # a taxi reservation's state: the person is on board (1 new, 2 retrieved, 4 assigned)
 
 
 @dataclass
@@ -49,6 +50,7 @@ class DispatchStats:
     move_failed: int = 0
     turned_back: int = 0  # repositioning taxis told to stay, driving back into their zone (not moves)
     unstuck: int = 0  # stuck vehicles moved to a lane that leads on, rerouted around a turn, or forced in (Fleet.unstick)
+    restopped: int = 0  # taxis SUMO left driving with no stop, given one again (Fleet.restop)
     routing_s: float = 0.0  # wall time of the commands SUMO answers by routing a taxi (dispatch, new stop)
     assignment: dict[str, tuple[str, float, int]] = field(default_factory=dict)  # person -> (taxi, time_s, taxi's zone)
     move_log: list[tuple[int, int, int, float, float]] = field(default_factory=list)  # every move sent:
@@ -266,6 +268,61 @@ class Fleet:
             person.remove(p)
             gone.append(p)
         return gone
+
+    def restop(self, redispatch: bool = True, park_free: bool = True) -> int:
+        """Give its stops back to every taxi that lost some; returns how many.
+
+        SUMO drops a stop a vehicle cannot keep (sumo.log: "skips stop", e.g. when a teleport
+        takes it past the stop, or the position became invalid). A taxi with no stop left
+        drives to the end of its route and leaves the simulation, a passenger on board with it;
+        one whose pickup was dropped drives to the drop-off of a passenger it never fetched, and
+        then leaves (eclipse-sumo/sumo#16268, #14819). So a busy taxi needs a stop per passenger
+        on board and two (pickup, drop-off) per passenger still to fetch; one with fewer is
+        dispatched to its passengers again (``redispatch``; only where the bridge dispatches).
+        A free taxi driving with no stop parks on the nearest edge of the zone it is in, or of
+        its move's target zone (``park_free``: where idle taxis stop, SUMO's idle behaviour
+        "stop"; with "randomCircling" a free taxi drives without one). A taxi in a teleport
+        waits until it is back on the road; one that has left already is
+        :meth:`Bridge._check_fleet`'s business."""
+        veh = self.api.vehicle
+        to_pickup, occupied = set(veh.getTaxiFleet(1)), set(veh.getTaxiFleet(2))
+        reservations = None
+        n = 0
+        for k, v in enumerate(self.ids):
+            try:
+                stops = len(veh.getStops(v))
+                busy = v in to_pickup or v in occupied
+                if busy:
+                    if not redispatch:
+                        continue
+                    customers = self.customers(k)
+                    if stops >= len(customers) * (1 if v in occupied else 2):
+                        continue
+                elif stops:
+                    continue
+                if veh.getRoadID(v) == "":  # teleporting
+                    continue
+            except Exception:  # no longer in the simulation
+                continue
+            if busy:
+                if reservations is None:
+                    reservations = self.api.person.getTaxiReservations(0)
+                mine = [r for r in reservations if set(r.persons) & set(customers)]
+                on_board = [r.id for r in mine if r.state == _PICKED_UP]
+                plan = on_board + [i for r in mine if r.state != _PICKED_UP for i in (r.id, r.id)]
+                try:
+                    veh.dispatchTaxi(v, plan)
+                    n += 1
+                    continue
+                except Exception:  # SUMO would not: park it at least (a passenger stays aboard)
+                    pass
+            elif not park_free:
+                continue
+            zone = int(self.target[k]) if self.target[k] >= 0 else self._edge_zone(v)
+            if self._route_to(k, zone if zone >= 0 else int(self.zone[k]), near=True):
+                n += 1
+        self.stats.restopped += n
+        return n
 
     def unstick(self, wait_s: float = 120.0) -> int:
         """Help every vehicle (taxi or background car) that has waited ``wait_s`` where SUMO

@@ -70,6 +70,10 @@ _SEED_TRIES = 4
 _GOOD_RATIO = 1.5
 # Seed draws tried at most (each a whole partition; the most even one is kept).
 _DRAWS = 6
+# The starter scenario's fleet density. SUMO's Braunschweig game network (11 km of road, 6
+# zones) at 40 taxis per zone (21 per km) jammed: 50-74 teleports, every moving policy served
+# less than half the requests; at 60 taxis (5 per km) no teleport and repositioning paid.
+STARTER_TAXIS_PER_KM = 5.0
 
 
 # OpenStreetMap road types that only pass through (netconvert's ``highway.*`` edge types).
@@ -525,7 +529,8 @@ def _net_stem(path: Path) -> str:
 
 def _starter_scenario(path: Path, name: str, net_path: Path, report: PartitionReport) -> Path:
     """``scenario.toml`` next to the zones: the two zones nearest the centre as business zones,
-    the farthest third as residential, 40 taxis and 28 trips per period per zone."""
+    the farthest third as residential; ``STARTER_TAXIS_PER_KM`` taxis per km of zone road (at
+    least 5, at most 40 per zone) and 0.7 trips per period per taxi."""
     from cdec_sumo.scenario import scenario_template
 
     ids = list(report.zones)
@@ -542,8 +547,9 @@ def _starter_scenario(path: Path, name: str, net_path: Path, report: PartitionRe
         net_ref = str(net_path.resolve())
     if net_ref.startswith(".."):
         net_ref = str(net_path.resolve())
+    fleet = int(np.clip(round(STARTER_TAXIS_PER_KM * km.sum()), 5 * len(ids), 40 * len(ids)))
     text = scenario_template(name, net_ref, f"{name}.taz.xml", f"{name}.zones.json", business, residential,
-                             40 * len(ids), 28 * len(ids))
+                             fleet, max(1, round(0.7 * fleet)))
     path.write_text(text)
     return path
 
