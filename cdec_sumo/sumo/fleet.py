@@ -270,15 +270,17 @@ class Fleet:
         return gone
 
     def restop(self, redispatch: bool = True, park_free: bool = True) -> int:
-        """Give its stops back to every taxi that lost some; returns how many.
+        """Give its stops back to every taxi that lost some; returns how many (the bridge calls
+        it every dispatch round: a taxi that lost its stops may leave within seconds).
 
         SUMO drops a stop a vehicle cannot keep (sumo.log: "skips stop", e.g. when a teleport
         takes it past the stop, or the position became invalid). A taxi with no stop left
         drives to the end of its route and leaves the simulation, a passenger on board with it;
         one whose pickup was dropped drives to the drop-off of a passenger it never fetched, and
-        then leaves (eclipse-sumo/sumo#16268, #14819). So a busy taxi needs a stop per passenger
-        on board and two (pickup, drop-off) per passenger still to fetch; one with fewer is
-        dispatched to its passengers again (``redispatch``; only where the bridge dispatches).
+        then leaves (eclipse-sumo/sumo#16268, #14819). The bridge gives a taxi one reservation
+        at a time, so a busy taxi needs its drop-off stop, and its pickup stop too until the
+        passenger is aboard; one with fewer is dispatched to its reservations again
+        (``redispatch``; only where the bridge dispatches).
         A free taxi driving with no stop parks on the nearest edge of the zone it is in, or of
         its move's target zone (``park_free``: where idle taxis stop, SUMO's idle behaviour
         "stop"; with "randomCircling" a free taxi drives without one). A taxi in a teleport
@@ -289,16 +291,15 @@ class Fleet:
         reservations = None
         n = 0
         for k, v in enumerate(self.ids):
+            busy = v in to_pickup or v in occupied
+            if busy and not redispatch:
+                continue
             try:
-                stops = len(veh.getStops(v))
-                busy = v in to_pickup or v in occupied
-                if busy:
-                    if not redispatch:
+                if busy:  # the bridge gives a taxi one reservation: its drop-off, and its pickup until aboard
+                    if len(veh.getStops(v)) >= (1 if v in occupied else 2):
                         continue
                     customers = self.customers(k)
-                    if stops >= len(customers) * (1 if v in occupied else 2):
-                        continue
-                elif stops:
+                elif veh.getStopState(v) & 1 or veh.getStops(v, 1):  # standing, or a stop ahead
                     continue
                 if veh.getRoadID(v) == "":  # teleporting
                     continue
