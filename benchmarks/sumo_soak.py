@@ -15,7 +15,8 @@ process; ``--address`` for a Ray cluster).
 Per run: exit code (0 ok, 1 teleports, 3 crashed, 4 gridlock), teleports, vehicles helped out
 of a place where SUMO would teleport them (``unstuck``, see ``Fleet.unstick``), collisions
 (SUMO warns and goes on; a vehicle forcing its way in may cause one), real-time factor
-(simulated / wall seconds of the bridged run), the share of the moves SUMO refused (a stop it
+(simulated / wall seconds of the bridged run), taxis that lost their stops in SUMO and were
+given them again (``restopped``, see ``Fleet.restop``), the share of the moves SUMO refused (a stop it
 would not take, e.g. on a lane taxis may not use, or an edge it cannot reach) and bridge overhead
 
     y = wall time of the bridged run / (time inside SUMO's simulation steps
@@ -78,6 +79,7 @@ def one_run(scenario: str, policy: str, seed: int, spec: str) -> dict:
                 unstuck=int(res.kpis["unstuck"].sum()) if len(res.kpis) else 0, collisions=res.collisions,
                 moves=int(res.kpis["moves"].sum()) if len(res.kpis) else 0,
                 move_failures=int(res.kpis["move_failures"].sum()) if len(res.kpis) else 0,
+                restopped=int(res.kpis["restopped"].sum()) if len(res.kpis) else 0,
                 served=tot["served"], requests=tot["requests"], sim_s=res.sim_s, wall_s=res.wall_s,
                 sumo_step_s=res.wall_sumo_s, routing_s=res.wall_routing_s, rtf=outcome.real_time_factor,
                 overhead=res.wall_s / inside if inside > 0 else math.nan,
@@ -129,7 +131,7 @@ def main(argv=None) -> int:
 
     print()
     print(f"{'scenario':<12}{'policy':<15}{'runs':>5}{'crash':>6}{'exit codes':>12}{'telep.':>7}{'unstuck':>8}{'collis.':>8}"
-          f"{'served':>8}{'refused':>8}{'RTF':>6}{'y':>7}{'y (steps)':>10}")
+          f"{'restop':>7}{'served':>8}{'refused':>8}{'RTF':>6}{'y':>7}{'y (steps)':>10}")
     for name in args.scenarios:
         for policy in args.policies:
             rs = [r for r in rows if r["scenario"] == name and r["policy"] == policy and r["seed"] in args.seeds]
@@ -139,7 +141,7 @@ def main(argv=None) -> int:
             extra = f"  ({rs[0]['native_dispatch']} dispatch)" if policy == NATIVE else ""
             print(f"{name:<12}{policy:<15}{len(rs):>5}{sum(r['status'] == 'crashed' for r in rs):>6}{codes:>12}"
                   f"{sum(r['teleports'] for r in rs):>7}{sum(r.get('unstuck', 0) for r in rs):>8}"
-                  f"{sum(r.get('collisions', 0) for r in rs):>8}"
+                  f"{sum(r.get('collisions', 0) for r in rs):>8}{sum(r.get('restopped', 0) for r in rs):>7}"
                   f"{np.mean([r['served'] for r in rs]):>8.0f}{_refused(rs):>8}"
                   f"{np.median([r['rtf'] for r in rs]):>6.0f}{np.mean([r['overhead'] for r in rs]):>7.3f}"
                   f"{np.mean([r['overhead_vs_steps'] for r in rs]):>10.3f}{extra}")
