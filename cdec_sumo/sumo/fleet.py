@@ -312,9 +312,10 @@ class Fleet:
                 on_board = [r.id for r in mine if r.state == _PICKED_UP]
                 plan = on_board + [i for r in mine if r.state != _PICKED_UP for i in (r.id, r.id)]
                 try:
-                    veh.dispatchTaxi(v, plan)
-                    n += 1
-                    continue
+                    if plan:
+                        veh.dispatchTaxi(v, plan)
+                        n += 1
+                        continue
                 except Exception:  # SUMO would not: park it at least (a passenger stays aboard)
                     pass
             elif not park_free:
