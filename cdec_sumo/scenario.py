@@ -436,7 +436,8 @@ distribution = "uniform"
 # Generated morning/evening peaks from residential to business zones (guessed here from the
 # zones' distance to the network's centre: put your own), or a table: file = "demand.csv".
 generator = "daily_profile"
-trips_per_period = {trips_per_period}    # mean over the horizon
+trips_per_period = {trips_per_period}    # mean over the horizon; where `cdec-sumo calibrate` notes that the
+                         # fleet is not short (every request served), raise it: repositioning has nothing to win
 business_zones = [{q(business)}]
 residential_zones = [{q(residential)}]
 max_var = 0.5

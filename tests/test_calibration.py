@@ -507,6 +507,35 @@ def test_the_ranking_report_warns_where_the_model_puts_another_policy_first(tmp_
     assert "warning" not in text and "n/a (SUMO serves as many under every policy)" in text
 
 
+def test_the_ranking_report_says_what_any_policy_can_still_gain_and_when_the_fleet_is_not_short(tmp_path):
+    """SUMO's best policy leaves requests unserved: the report counts them (the headroom); where
+    it serves nearly all of them, it says the fleet is not short and how to make it so."""
+    import pandas as pd
+
+    from cdec_sumo.sumo.calibrate import SHORT_FLEET, ranking_report
+
+    scen = load_scenario("scenarios/grid3")
+    path = tmp_path / "thesis.toml"
+    save_calibration(Calibration.thesis(list(scen.zone_ids), scen.horizon), path)
+    cells = scen.horizon * scen.n_zones
+
+    def runs(served: dict[str, float], requests: float) -> pd.DataFrame:
+        return pd.DataFrame([dict(policy=p, seed=s, period=t, zone=z, own=v, cross=0.0, requests=requests)
+                             for p, v in served.items() for s in (1, 2) for t in range(scen.horizon)
+                             for z in scen.zone_ids])
+    text, _ = ranking_report(scen, path, runs({"stay": 30.0, "min-cost-flow": 40.0}, 50.0), episodes=2)
+    assert f"headroom: SUMO's best, min-cost-flow, leaves {2 * 10 * cells} of {2 * 50 * cells} requests" in text
+    assert "not short" not in text
+    nearly = 50.0 * (1 - SHORT_FLEET / 2)
+    text, _ = ranking_report(scen, path, runs({"stay": nearly, "min-cost-flow": 40.0}, 50.0), episodes=2)
+    assert "headroom: SUMO's best, stay," in text
+    assert "note: the fleet is not short here (even stay serves 99.0% of the requests" in text
+    assert "raise [demand] trips_per_period" in text
+    # min-cost-flow serves nearly all, stay far fewer: the fleet is short, the rule leaves nothing
+    text, _ = ranking_report(scen, path, runs({"stay": 30.0, "min-cost-flow": nearly}, 50.0), episodes=2)
+    assert "not short" not in text and "note: min-cost-flow serves 99.0% of the requests" in text
+
+
 def test_no_taxi_drives_another_zones_trip_where_the_calibration_never_matches_across_zones(tmp_path):
     """beta = 0 everywhere (a bridge that dispatches within the zone): trips a zone's capacity
     serves beyond its taxis stay with its own taxis, however many idle taxis its neighbours have;

@@ -50,6 +50,7 @@ DEFAULT_FIT_SEEDS = (0, 1)
 DEFAULT_TEST_SEEDS = (2,)
 COLUMNS = ("nhat", "requests", "own", "cross", "lost", "moved", "out", "sent_out", "sent_in")
 NATIVE_MAX_TAXIS = 500  # SUMO's own dispatch compares every idle taxi with every passenger (README)
+SHORT_FLEET = 0.02  # below this share of requests left unserved by SUMO's best policy, the fleet is not short
 
 
 def add_calibrate_args(p: argparse.ArgumentParser) -> None:
@@ -356,7 +357,30 @@ def ranking_report(scen, cal_path: Path, test: pd.DataFrame, episodes: int) -> t
             lines.append(f"warning: the calibrated model ranks {mine} first, SUMO {top} ({gap:+.1%} served in SUMO "
                          f"against {mine}): a policy learned on this model may lose to {top} in SUMO; validate "
                          f"it there against {top} (and add test seeds: with few, SUMO's own ranking is noisy)")
+    if "requests" in test and len(names):
+        lines += headroom_lines(test, served, order["sumo"][0])
     return "\n".join(lines), out
+
+
+def headroom_lines(test: pd.DataFrame, served: dict, best: str) -> list[str]:
+    """What any policy can still gain in SUMO: the requests SUMO's best policy ``best`` leaves
+    unserved on the test seeds; where that is under :data:`SHORT_FLEET` of them, a note that the
+    fleet is not short (a learned policy then has nothing to win but move costs)."""
+    asked = float(test[test["policy"] == best]["requests"].sum())
+    got = float(np.sum(served[best]["sumo"]))
+    if asked <= 0:
+        return []
+    left = asked - got
+    lines = [f"headroom: SUMO's best, {best}, leaves {left:.0f} of {asked:.0f} requests unserved on the test seeds "
+             f"({left / asked:.1%}): the most any policy can serve beyond it"]
+    if left < SHORT_FLEET * asked:
+        stay = float(np.sum(served["stay"]["sumo"])) / asked if "stay" in served else 0.0
+        why = (f"the fleet is not short here (even stay serves {stay:.1%} of the requests in SUMO)"
+               if stay >= 1 - SHORT_FLEET else f"{best} serves {got / asked:.1%} of the requests in SUMO")
+        lines.append(f"note: {why}, so no policy can serve many more passengers than {best}, only save move "
+                     f"costs; for a scenario where repositioning can win, raise [demand] trips_per_period or "
+                     f"lower fleet_size, and calibrate again")
+    return lines
 
 
 def fit_plot(cal, test: pd.DataFrame, zones: list[str], W: np.ndarray, path: Path) -> None:
