@@ -74,6 +74,14 @@ def test_same_seed_gives_a_byte_identical_file_and_another_seed_another(flat, tm
     assert _make(tmp_path / "other", run_seed=2).read_bytes() != flat.read_bytes()
 
 
+def test_an_output_folder_given_relative_to_the_working_directory_gets_the_same_file(flat, tmp_path, monkeypatch):
+    """`validate --out runs/x` passes a relative folder; SUMO's tools run inside a folder under
+    it, where the relative path would not be found (they failed with "No such file" here)."""
+    monkeypatch.chdir(tmp_path)
+    _make(Path("runs") / "x")
+    assert (tmp_path / "runs" / "x" / "background.rou.xml").read_bytes() == flat.read_bytes()
+
+
 def test_settings_seed_overrides_the_runs_seed(flat, tmp_path):
     pinned = _make(tmp_path / "pinned", run_seed=99, seed=1)  # the fixture's run seed is 1
     assert pinned.read_bytes() == flat.read_bytes()

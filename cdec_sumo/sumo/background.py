@@ -208,6 +208,7 @@ def _random_trips(settings: BackgroundSettings, net_path: Path, tmp: Path, begin
     import sumo  # the eclipse-sumo wheel; only used to locate SUMO_HOME
 
     home = Path(sumo.SUMO_HOME)
+    tmp = tmp.resolve()  # the tool runs in tmp: a relative path would be looked up inside it
     routes = tmp / "routed.rou.xml"
     cmd = [sys.executable, str(home / "tools" / "randomTrips.py"),
            "-n", str(net_path.resolve()), "-o", str(tmp / "trips.xml"), "-r", str(routes),
