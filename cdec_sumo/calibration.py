@@ -46,8 +46,9 @@ taxi drives at most one trip, zone n's taxis a share ``min(1, nhat / served_by)`
 theirs; what is left of zone z's trips goes to the taxis without a trip in z and its neighbours,
 as far as there are any; the rest stays with the taxis that served them (several trips each).
 A taxi has had work with probability (its zone's taxis that drive a trip) / ``nhat`` and ends
-in the destination of one of its zone's driven trips (drawn in proportion), earning its fare.
-This moves no passenger: what is served is the service's. With ``kappa = 1``, ``beta = 0`` (and
+in the destination of one of its zone's driven trips (drawn in proportion). The zone's fares
+are its taxis' local rewards, shared by the capacity each brings (1 for a taxi that stayed,
+``rho`` for one that moved in: ``TaxiDomain.local_reward``). This moves no passenger: what is served is the service's. With ``kappa = 1``, ``beta = 0`` (and
 ``rho = 1``, ``p = inf``, ``made`` None) this is eq. A.1 exactly; a scenario with no ``[calibration]`` does not
 use this module at all.
 

@@ -619,15 +619,37 @@ def test_made_changes_the_model_where_taxis_move_and_only_there(tmp_path):
             np.testing.assert_allclose(P3[:, z, j], 0.3 * P3[:, one.target[z, j], 0] + 0.7 * np.eye(one.n_states)[z],
                                        atol=1e-12)
             np.testing.assert_allclose(P1[:, z, j], P1[:, one.target[z, j], 0], atol=1e-12)
-            # and earns 0.3 of what a taxi that stayed in z' earns (less the move's cost)
+            # and earns 0.3 of what a taxi that moved there and made it earns: rho = 0.5 of what a
+            # taxi that stayed in z' earns (less the move's cost)
             r3 = part.local_reward(n_sa, a.demand[:, 1], 1) + part.slot_cost
-            np.testing.assert_allclose(r3[:, z, j], 0.3 * r3[:, one.target[z, j], 0], atol=1e-12)
+            np.testing.assert_allclose(r3[:, z, j], 0.3 * 0.5 * r3[:, one.target[z, j], 0], atol=1e-12)
         else:  # stay: nobody moves, made changes nothing (but the sampler groups rows otherwise)
             for t in range(none.horizon):
                 n_sa, d_t = a.counts.n_sa[:, t].astype(float), a.demand[:, t]
                 np.testing.assert_allclose(part.transition(n_sa, d_t, t)[:, :, 0], none.transition(n_sa, d_t, t)[:, :, 0],
                                            atol=1e-12)
                 np.testing.assert_allclose(part.period_kpis(n_sa, d_t, t)["served"], none.period_kpis(n_sa, d_t, t)["served"])
+
+
+@pytest.mark.parametrize("rho, made", [(1.0, None), (0.4, None), (0.4, 0.6), (0.15, 0.9)])
+def test_a_zones_fares_are_shared_by_the_capacity_each_taxi_brings(tmp_path, rho, made):
+    """Under calibration the local rewards add up to the revenue less the move costs (what the
+    model's objective counts), and a taxi that moved into a zone earns rho (times made) of what
+    one that stayed there earns: a move earns what it adds to the zone's capacity. rho = 1 and
+    every move made: every taxi of the zone the same share."""
+    dom = _calibrated(tmp_path, 1.8, 0.6, rho=rho, made=made, fleet_size=40)
+    ro = sample_episodes(dom, Uniform(), 8, np.random.default_rng(3))
+    for t in range(dom.horizon):
+        n_sa, d_t = ro.counts.n_sa[:, t].astype(float), ro.demand[:, t]
+        r = dom.local_reward(n_sa, d_t, t)
+        k = dom.period_kpis(n_sa, d_t, t)
+        np.testing.assert_allclose((n_sa * r).sum((1, 2)), k["revenue"] - k["move_cost"], rtol=1e-9, atol=1e-9)
+        earned = r + dom.slot_cost
+        moving = dom.valid & (dom.target != np.arange(dom.n_states)[:, None])
+        z, j = np.nonzero(moving[: dom.n_zones])
+        share = rho * (1.0 if made is None else made)
+        np.testing.assert_allclose(earned[:, z, j], share * earned[:, dom.target[z, j], 0], atol=1e-12)
+    assert (n_sa[:, : dom.n_zones, 1:] > 0).any() and earned.max() > 0
 
 
 def test_made_is_the_share_of_moves_sent_shrunk_to_the_periods():

@@ -268,22 +268,31 @@ class TaxiDomain(Domain):
         return L[:, key]  # [B, S, A, S]
 
     def local_reward(self, n_sa: np.ndarray, d_t: np.ndarray, t: int) -> np.ndarray:
-        """eq. A.4: ``-cost[z, z'] + min(d[z']/nhat[z'], 1) * mean fare of z'`` per free (z, slot)."""
+        """eq. A.4: ``-cost[z, z'] + min(d[z']/nhat[z'], 1) * mean fare of z'`` per free (z, slot);
+        calibrated: ``-cost[z, z']`` plus the fares of the trips the taxis of z' drive, per unit of
+        capacity, times 1 for a taxi that stayed and ``rho * made[z]`` for a move. Summed over the
+        counts: revenue less move costs, as ``period_kpis``."""
         _, nhat, p_pick, _, _, trips = self._pickup(n_sa, d_t, t)
         mf = self.mean_fare(d_t)
+        cal = self.calibration
         if trips is None:
             gain = p_pick * mf
-        else:  # the fares of the trips its zone's taxis drive (own zone's and neighbours'), per taxi
-            with np.errstate(divide="ignore", invalid="ignore"):
-                gain = np.where(nhat > 0, np.einsum("bnz,bz->bn", trips, mf) / nhat, 0.0)
-        e = None if self.calibration is None else self.calibration.made_at(t)
-        if e is None:
-            gain = gain[:, self.slot_zone]
-        else:  # a move not made earns nothing (its taxi is busy with a trip already paid)
-            e = np.broadcast_to(np.asarray(e, float), gain.shape)
-            e = np.concatenate([e, np.ones((gain.shape[0], self.n_states - self.n_zones))], axis=1)[:, :, None]
-            gain = gain[:, self.slot_zone]
-            gain = np.concatenate([gain[:, :, :1], e * gain[:, :, 1:]], axis=2)
+            return np.where(self._free_valid, gain[:, self.slot_zone], 0.0) - self.slot_cost
+        # The fares of the trips its zone's taxis drive (own zone's and neighbours'), shared in
+        # proportion to the capacity each brings: a taxi that stayed 1, one that moved in rho
+        # (it arrives during the period), so that a move earns what it adds, not a stayer's share.
+        rho = float(cal.rho)
+        e = cal.made_at(t)
+        moved = present(n_sa[:, : self.n_zones], self.target[: self.n_zones], e)[1]
+        weight = nhat - (1.0 - rho) * moved
+        with np.errstate(divide="ignore", invalid="ignore"):
+            per = np.where(weight > 0, np.einsum("bnz,bz->bn", trips, mf) / weight, 0.0)
+        gain = per[:, self.slot_zone]  # [B, S, A]
+        # a move earns rho of a stayer's share, and only if made (a move not made earns nothing:
+        # its taxi is busy with a trip already paid)
+        mover = np.broadcast_to(rho * (1.0 if e is None else np.asarray(e, float)), per.shape)
+        mover = np.concatenate([mover, np.ones((per.shape[0], self.n_states - self.n_zones))], axis=1)[:, :, None]
+        gain = np.concatenate([gain[:, :, :1], mover * gain[:, :, 1:]], axis=2)
         return np.where(self._free_valid, gain, 0.0) - self.slot_cost
 
     def global_reward(self, n_sa: np.ndarray, d_t: np.ndarray, t: int) -> np.ndarray:
