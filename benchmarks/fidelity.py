@@ -27,7 +27,10 @@ variation after calibration; d: smallest Kendall's tau after calibration). Print
 n_s TV: the same for one episode of the calibrated model against its own mean (the model's own
 sampling noise), and SUMO against SUMO: stay run again on the same demand and initial counts
 with passengers and taxis placed in their zones by another seed (``PLACE_OFFSET``), i.e. the
-part of TV that no count model can predict, since it sees zones only.
+part of TV that no count model can predict, since it sees zones only. Also each exploration
+policy's mean passenger wait per period on the fit seeds (:func:`waits`): where SUMO's own
+dispatch lets the waits climb while the bridge's level off, its served count collapses at a
+period that varies by seed.
 """
 
 from __future__ import annotations
@@ -57,7 +60,7 @@ from cdec_sumo.domains.taxi import TaxiDomain  # noqa: E402
 from cdec_sumo.registry import make_policy  # noqa: E402
 from cdec_sumo.scenario import load_scenario  # noqa: E402
 from cdec_sumo.stats import kendall_tau  # noqa: E402
-from cdec_sumo.sumo.calibrate import DEFAULT_POLICIES, NATIVE_MAX_TAXIS, collect, fit_scenario  # noqa: E402
+from cdec_sumo.sumo.calibrate import DEFAULT_POLICIES, NATIVE_MAX_TAXIS, collect, collected, fit_scenario  # noqa: E402
 from cdec_sumo.sumo.validate import NATIVE, compare, model_rollout, prepare, run_in_sumo, total_errors  # noqa: E402
 from sumo_validate import cached_learner  # noqa: E402
 
@@ -136,6 +139,21 @@ def calibrate(name: str, scen, args, cache: Path) -> Path:
           f"{cal.kappa.min():.2f}..{cal.kappa.max():.2f}, beta {cal.beta.min():.2f}..{cal.beta.max():.2f}, rho {cal.rho:.2f}, "
           f"sharpness {cal.sharpness:g} ({path})", flush=True)
     return path
+
+
+def waits(name: str, args, cache: Path) -> str:
+    """Each exploration policy's mean passenger wait (request to pick-up) per period, over the
+    fit seeds' calibration runs: where SUMO's own dispatch sends taxis from ever farther away
+    (the waits climb through the episode while the bridge's stay level), the collapse comes at a
+    period that differs by seed, which no count model of zone counts sees coming."""
+    pols = list(args.explore) + [NATIVE]
+    rides = collected("rides", pols, list(args.fit_seeds), cache / name / "calibration-runs")
+    if rides.empty:
+        return ""
+    mean = rides.groupby(["policy", "period"])["wait_s"].mean()
+    parts = [f"{p} {' '.join(f'{v:.0f}' for v in mean[p].to_numpy())}" for p in pols if p in mean.index.get_level_values(0)]
+    return (f"{name:<12}mean passenger wait per period (s, fit seeds {' '.join(map(str, args.fit_seeds))}): "
+            + "; ".join(parts))
 
 
 def tv_floor(name: str, calibration: Path, seeds: list[int], episodes: int) -> float:
@@ -250,6 +268,8 @@ def main(argv=None) -> int:
                   f"{m['served_err_before']:>11.1%}{m['served_err_after']:>11.1%}"
                   f"{m['revenue_err_before']:>11.1%}{m['revenue_err_after']:>11.1%}"
                   f"{m['ns_tv_before']:>9.1%}{m['ns_tv_after']:>9.1%}")
+        if line := waits(name, args, cache):
+            print(line)
         floor = tv_floor(name, calibrations[name], args.test_seeds, args.episodes)
         print(f"{name:<12}n_s TV of one model episode against the model's mean (sampling noise alone, stay): "
               f"{floor:.1%}")

@@ -186,15 +186,7 @@ def service(nhat: np.ndarray, dz: np.ndarray, kappa: np.ndarray, beta: np.ndarra
     pairs), which the fit does not need."""
     nhat = np.asarray(nhat, float)
     dz = np.asarray(dz, float)
-    if smooth == "arrivals":
-        m = np.zeros_like(nhat) if moved is None else np.asarray(moved, float)
-        cap_here, cap_in = kappa * (nhat - m), kappa * rho * m
-        own = np.minimum(dz, cap_here)
-        own = own + smooth_min(dz - own, cap_in, sharpness)
-        cap = cap_here + cap_in
-    else:
-        cap = kappa * (nhat if moved is None else nhat - (1.0 - rho) * np.asarray(moved, float))
-        own = smooth_min(dz, cap, sharpness)
+    own, cap = _own_service(nhat, dz, kappa, moved, rho, sharpness, smooth)
     unmet = dz - own
     spare = cap - own
     offer = spare @ W  # [B, z]: spare of the neighbours offered to z
@@ -215,6 +207,18 @@ def service(nhat: np.ndarray, dz: np.ndarray, kappa: np.ndarray, beta: np.ndarra
             used = used + share[..., :, None] * far[..., None, :]
         cross = cross + far
     return Service(own=own, cross=cross, used=used, served_by=own + taken)
+
+
+def _own_service(nhat, dz, kappa, moved, rho, sharpness, smooth: str) -> tuple[np.ndarray, np.ndarray]:
+    """The first stage of :func:`service`, zone by zone: ``(own, cap)``, the passengers the
+    zone's own taxis serve and their capacity (elementwise in every argument)."""
+    if smooth == "arrivals":
+        m = np.zeros_like(nhat) if moved is None else np.asarray(moved, float)
+        cap_here, cap_in = kappa * (nhat - m), kappa * rho * m
+        own = np.minimum(dz, cap_here)
+        return own + smooth_min(dz - own, cap_in, sharpness), cap_here + cap_in
+    cap = kappa * (nhat if moved is None else nhat - (1.0 - rho) * np.asarray(moved, float))
+    return smooth_min(dz, cap, sharpness), cap
 
 
 def drivers(nhat: np.ndarray, sv: Service, W: np.ndarray,
@@ -440,9 +444,47 @@ def _served_loss(obs: Observations, kappa: np.ndarray, beta: np.ndarray, W: np.n
     return ((sv.served - (obs.own + obs.cross)[None]) ** 2).sum((1, 2))
 
 
+class _OneZone:
+    """The squared error of :func:`_served_loss` when one zone's ``kappa`` or ``beta`` alone
+    takes each of several values, without the city-wide stage (``gamma`` None): zone z's
+    ``kappa`` changes the service of z and of the zones its spare taxis are offered to
+    (``W[z] > 0``), its ``beta`` that of z alone, so only those columns are computed again
+    (the fit's cost on a city of many zones; the same numbers as the whole city's, to rounding)."""
+
+    def __init__(self, obs: Observations, kappa: np.ndarray, beta: np.ndarray, W: np.ndarray, rho: float,
+                 sharpness: float, smooth: str):
+        self.obs, self.beta, self.W, self.rho, self.p, self.smooth = obs, beta, W, rho, sharpness, smooth
+        self.seen = obs.own + obs.cross  # [R, Z]
+        self.m = obs.movers()
+        self.own, cap = _own_service(obs.nhat, obs.d, kappa, self.m, rho, sharpness, smooth)
+        self.unmet, self.spare = obs.d - self.own, cap - self.own
+        self.offer = self.spare @ W
+        self.bound = smooth_min(self.unmet, self.offer, sharpness)  # what cross would be at beta = 1
+        self.err = ((self.own + beta * self.bound - self.seen) ** 2).sum(0)  # [Z]
+        self.total = float(self.err.sum())
+
+    def kappa(self, z: int, kappa_z: np.ndarray) -> np.ndarray:
+        """[K]: the error with zone z's ``kappa`` of each record ``kappa_z`` [K, R]."""
+        o = self.obs
+        own, cap = _own_service(o.nhat[:, z], o.d[:, z], kappa_z, self.m[:, z], self.rho, self.p, self.smooth)
+        nbs = np.flatnonzero(self.W[z] > 0)
+        served_z = own + self.beta[z] * smooth_min(o.d[:, z] - own, self.offer[:, z], self.p)
+        loss = self.total - self.err[z] - self.err[nbs].sum() + ((served_z - self.seen[:, z]) ** 2).sum(-1)
+        if len(nbs):
+            offer = self.offer[:, nbs] + ((cap - own) - self.spare[:, z])[..., None] * self.W[z, nbs]  # [K, R, n]
+            served = self.own[:, nbs] + self.beta[nbs] * smooth_min(self.unmet[:, nbs], offer, self.p)
+            loss = loss + ((served - self.seen[:, nbs]) ** 2).sum((-2, -1))
+        return loss
+
+    def beta_of(self, z: int, beta_z: np.ndarray) -> np.ndarray:
+        """[K]: the error with zone z's ``beta`` each of ``beta_z`` [K]."""
+        served = self.own[:, z] + beta_z[:, None] * self.bound[:, z]
+        return self.total - self.err[z] + ((served - self.seen[:, z]) ** 2).sum(-1)
+
+
 def fit(obs: Observations, horizon: int, W: np.ndarray, zones: list[str], sweeps: int = 6,
         ridge: float = 1.0, citywide: bool = False, sharpness: float | None = None,
-        smooth: str | None = None) -> Calibration:
+        smooth: str | None = None, progress=None) -> Calibration:
     """Least-squares fit of ``kappa[h, z] = g[h] k[z]`` and ``beta[z]`` to the passengers served
     per record and zone (own zone's taxis and neighbours' together), by coordinate descent on
     grids: each zone's ``k`` (``KAPPA_GRID``), then each zone's ``beta`` (``BETA_GRID``), then each
@@ -461,18 +503,20 @@ def fit(obs: Observations, horizon: int, W: np.ndarray, zones: list[str], sweeps
     sweeps, then fits the best one (least squared error; ties: the sharper) for ``sweeps``.
     ``smooth`` ``None``: each form of ``SMOOTH`` is fitted so (where the records have taxis that
     moved in), and the one with the least squared error kept (ties: ``"all"``). ``made`` is
-    measured, not fitted (:func:`fit_made`).
+    measured, not fitted (:func:`fit_made`). ``progress``: called once after each sweep of any of
+    these fits (:func:`fit_sweeps` of them in all).
     """
     movers = obs.moved is not None and obs.moved.sum() > 0
     if smooth is None:  # each form fitted in full (a short descent ranks them wrongly), the better kept
         if not movers:
             smooth = "all"
         else:
-            fits = [fit(obs, horizon, W, zones, sweeps, ridge, citywide, sharpness, sm) for sm in SMOOTH]
+            fits = [fit(obs, horizon, W, zones, sweeps, ridge, citywide, sharpness, sm, progress) for sm in SMOOTH]
             sse = np.asarray([f.meta["fit_sse"] for f in fits])
             return fits[int(np.flatnonzero(sse <= sse.min() * (1 + 1e-9))[0])]
     if sharpness is None:
-        sse = [fit(obs, horizon, W, zones, 2, ridge, citywide, float(p), smooth).meta["fit_sse"] for p in SHARPNESS_GRID]
+        sse = [fit(obs, horizon, W, zones, 2, ridge, citywide, float(p), smooth, progress).meta["fit_sse"]
+               for p in SHARPNESS_GRID]
         best = np.flatnonzero(np.asarray(sse) <= min(sse) * (1 + 1e-9))
         sharpness = float(SHARPNESS_GRID[best[-1]])
     Z = obs.nhat.shape[1]
@@ -504,17 +548,26 @@ def fit(obs: Observations, horizon: int, W: np.ndarray, zones: list[str], sweeps
         ok = np.flatnonzero(losses <= best + 1e-9 * max(1.0, best))
         return float(grid[ok[np.argmin(np.abs(np.log(grid[ok] + 1e-12) - np.log(current + 1e-12)))]])
 
+    def one_zone() -> _OneZone:  # the error with the current parameters, to vary one zone's
+        return _OneZone(obs, k[None] * g[t][:, None], beta, W, rho, sharp, smooth)
+
     for _ in range(sweeps):
         for z in range(Z):
-            kk = np.broadcast_to(k, (len(KAPPA_GRID), Z)).copy()
-            kk[:, z] = KAPPA_GRID
-            k[z] = pick(KAPPA_GRID, loss(kk[:, None, :] * g[t][None, :, None], beta[None, None],
-                                                 _grid(gamma)), k[z], k_start)
+            if gamma is None:
+                losses = one_zone().kappa(z, KAPPA_GRID[:, None] * g[t][None, :])
+            else:
+                kk = np.broadcast_to(k, (len(KAPPA_GRID), Z)).copy()
+                kk[:, z] = KAPPA_GRID
+                losses = loss(kk[:, None, :] * g[t][None, :, None], beta[None, None], _grid(gamma))
+            k[z] = pick(KAPPA_GRID, losses, k[z], k_start)
         for z in range(Z):
-            bb = np.broadcast_to(beta, (len(BETA_GRID), Z)).copy()
-            bb[:, z] = BETA_GRID
-            beta[z] = pick(BETA_GRID, loss((k[None] * g[t][:, None])[None], bb[:, None, :],
-                                                   _grid(gamma)), beta[z])
+            if gamma is None:
+                losses = one_zone().beta_of(z, BETA_GRID)
+            else:
+                bb = np.broadcast_to(beta, (len(BETA_GRID), Z)).copy()
+                bb[:, z] = BETA_GRID
+                losses = loss((k[None] * g[t][:, None])[None], bb[:, None, :], _grid(gamma))
+            beta[z] = pick(BETA_GRID, losses, beta[z])
         if gamma is not None:
             for z in range(Z):
                 cc = np.broadcast_to(gamma, (len(BETA_GRID), Z)).copy()
@@ -529,11 +582,19 @@ def fit(obs: Observations, horizon: int, W: np.ndarray, zones: list[str], sweeps
         if fit_rho:
             kap = (k[None] * g[t][:, None])[None]
             rho = pick(RHO_GRID, loss(kap, beta[None, None], _grid(gamma), RHO_GRID[:, None, None]), rho)
+        if progress is not None:
+            progress()
     kappa = np.clip(g[:, None] * k[None, :], 0.0, 1e3)
     sse = float(loss(kappa[t][None], beta[None, None], _grid(gamma))[0])
     meta = {"records": int(len(obs)), "fit_sse": sse, "served_per_taxi": k0}
     return Calibration(list(zones), kappa, beta, meta, gamma=gamma, rho=float(rho), sharpness=sharp,
                        made=fit_made(obs, horizon), smooth=smooth)
+
+
+def fit_sweeps(obs: Observations, sweeps: int = 6, sharpness: float | None = None, smooth: str | None = None) -> int:
+    """How many sweeps :func:`fit` makes with these arguments (for a progress bar)."""
+    forms = len(SMOOTH) if smooth is None and obs.moved is not None and obs.moved.sum() > 0 else 1
+    return forms * ((2 * len(SHARPNESS_GRID) if sharpness is None else 0) + sweeps)
 
 
 MADE_PRIOR = 10.0  # moves: how many a zone's own share needs to count as much as its period's
@@ -568,6 +629,6 @@ def predict(cal: Calibration, obs: Observations, W: np.ndarray) -> Service:
                    sharpness=cal.sharpness, smooth=cal.smooth)  # (nhat: the taxis there, see Observations)
 
 
-__all__ = ["Calibration", "Observations", "Service", "service", "present", "drivers", "fit_made", "neighbour_shares", "fit", "predict",
+__all__ = ["Calibration", "Observations", "Service", "service", "present", "drivers", "fit_made", "neighbour_shares", "fit", "fit_sweeps", "predict",
            "load_calibration", "save_calibration", "smooth_min", "KAPPA_GRID", "BETA_GRID", "FACTOR_GRID",
            "RHO_GRID", "SHARPNESS_GRID"]

@@ -273,6 +273,52 @@ def test_service_without_zone_pairs_serves_the_same(citywide):
     np.testing.assert_allclose(full.used.sum(-2), full.cross)
 
 
+@pytest.mark.parametrize("smooth,sharpness", [("all", 2.0), ("arrivals", 1.5), ("all", math.inf)])
+def test_one_zones_search_gives_the_whole_citys_error(smooth, sharpness):
+    """The fit varies one zone's kappa or beta at a time and recomputes only the zones that
+    changes (``_OneZone``): its errors are those of the whole city's service, candidate by candidate."""
+    from cdec_sumo.calibration import _OneZone, _served_loss
+
+    rng = np.random.default_rng(5)
+    scen = load_scenario("scenarios/grid9")
+    Z, R = scen.n_zones, 12
+    W = neighbour_shares(scen.neighbors, Z)
+    nhat = rng.poisson(4, (R, Z)).astype(float)
+    obs = Observations(t=np.arange(R) % 3, nhat=nhat, d=rng.poisson(5, (R, Z)).astype(float),
+                       own=rng.poisson(3, (R, Z)).astype(float), cross=rng.poisson(1, (R, Z)).astype(float),
+                       moved=np.floor(nhat * rng.uniform(0, 1, (R, Z))))
+    kappa, beta, rho = rng.uniform(0.3, 3, (R, Z)), rng.uniform(0, 1, Z), 0.6
+    one = _OneZone(obs, kappa, beta, W, rho, sharpness, smooth)
+    grid = np.linspace(0.1, 4, 7)
+    for z in (0, 40, Z - 1):
+        kk = np.broadcast_to(kappa, (len(grid), R, Z)).copy()
+        kk[:, :, z] = grid[:, None] * kappa[None, :, z]
+        np.testing.assert_allclose(one.kappa(z, grid[:, None] * kappa[None, :, z]),
+                                   _served_loss(obs, kk, beta[None, None], W, rho=rho, sharpness=sharpness, smooth=smooth),
+                                   rtol=1e-10)
+        bb = np.broadcast_to(beta, (len(grid), Z)).copy()
+        bb[:, z] = grid / 4
+        np.testing.assert_allclose(one.beta_of(z, grid / 4),
+                                   _served_loss(obs, kappa[None], bb[:, None, :], W, rho=rho, sharpness=sharpness,
+                                                smooth=smooth), rtol=1e-10)
+
+@pytest.mark.parametrize("moves", [True, False])
+def test_the_fits_progress_counts_every_sweep(moves):
+    """``fit`` reports each sweep once, and :func:`fit_sweeps` knows how many (the bar's total)."""
+    from cdec_sumo.calibration import fit_sweeps
+
+    rng = np.random.default_rng(3)
+    scen = load_scenario("scenarios/tiny")
+    Z, R = scen.n_zones, 8
+    nhat = rng.poisson(4, (R, Z)).astype(float)
+    obs = Observations(t=np.arange(R) % scen.horizon, nhat=nhat, d=rng.poisson(5, (R, Z)).astype(float),
+                       own=rng.poisson(3, (R, Z)).astype(float), cross=rng.poisson(1, (R, Z)).astype(float),
+                       moved=np.floor(nhat / 2) if moves else None)
+    calls = []
+    fit(obs, scen.horizon, neighbour_shares(scen.neighbors, Z), list(scen.zone_ids), sweeps=3,
+        progress=lambda: calls.append(1))
+    assert len(calls) == fit_sweeps(obs, sweeps=3) == (2 if moves else 1) * (2 * 11 + 3)
+
 def test_native_calibration_with_gamma_round_trips_and_stays_exact(tmp_path):
     """A [native] part with gamma: read back as written, a bad gamma is one line, and the
     native stand-in's sampler is still the agent-based oracle in distribution."""

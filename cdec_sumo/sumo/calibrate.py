@@ -251,7 +251,9 @@ def fit_scenario(rows: pd.DataFrame, scen):
     fitted to the runs of SUMO's own dispatch where there are any. Where the bridge dispatches
     within a zone only (``[sumo] dispatch_scope = "zone"``) no passenger gets a taxi of another
     zone, and ``beta`` is 0."""
-    from ..calibration import fit, neighbour_shares
+    from tqdm import tqdm
+
+    from ..calibration import fit, fit_sweeps, neighbour_shares
     from .runner import SumoSettings
     from .validate import NATIVE
 
@@ -261,11 +263,15 @@ def fit_scenario(rows: pd.DataFrame, scen):
     bridged, native = rows[rows["policy"] != NATIVE], rows[rows["policy"] == NATIVE]
     if bridged.empty:
         raise InputError("--policies", None, "needs at least one policy besides sumo-native")
-    cal = fit(observations(bridged, zones), scen.horizon, W if neighbours else np.zeros_like(W), zones)
-    if not neighbours:
-        cal.beta = np.zeros(len(zones))  # (with no neighbours' offer, any beta served the same)
-    if not native.empty:
-        cal.native = fit(observations(native, zones), scen.horizon, W, zones, citywide=True)  # it matches city-wide
+    obs = observations(bridged, zones)
+    obs_native = None if native.empty else observations(native, zones)
+    sweeps = fit_sweeps(obs) + (0 if obs_native is None else fit_sweeps(obs_native))
+    with tqdm(total=sweeps, desc="fit", unit="sweep", leave=False) as bar:
+        cal = fit(obs, scen.horizon, W if neighbours else np.zeros_like(W), zones, progress=bar.update)
+        if not neighbours:
+            cal.beta = np.zeros(len(zones))  # (with no neighbours' offer, any beta served the same)
+        if obs_native is not None:  # it matches city-wide
+            cal.native = fit(obs_native, scen.horizon, W, zones, citywide=True, progress=bar.update)
     return cal
 
 
