@@ -88,3 +88,32 @@ def test_global_critic_calibration_puts_parameters_at_unit_scale(write_scenario)
     critic.calibrate(n_sa, dz, reward)
     assert float(critic.fare_scale) == pytest.approx(90.0 * 6 / (6 * 2.0 * domain.n_zones))
     assert float(critic.value_scale) == pytest.approx(90.0 / domain.n_zones)
+
+
+@pytest.mark.parametrize("smooth,sharpness", [("all", 0.75), ("arrivals", 1.5)])
+def test_a_calibrated_critic_serves_what_the_calibrated_domain_serves(tmp_path, smooth, sharpness):
+    """Under calibration the global critic's structure is the domain's own service (capacity per
+    taxi, a moved taxi's share of it, the moves made, the smooth saturation, the neighbours'
+    stage), so MCAC's and CCAC's count gradients follow the model they learn on; its slopes stay
+    finite where counts are 0."""
+    from test_calibration import _calibrated
+
+    rng = np.random.default_rng(4)
+    probe = _calibrated(tmp_path, 1.0, 0.0)
+    Z, S, A, H = probe.n_zones, probe.n_states, probe.n_actions, probe.horizon
+    domain = _calibrated(tmp_path, rng.uniform(0.8, 2.5, Z), rng.uniform(0.2, 0.9, Z), rho=0.4,
+                         sharpness=sharpness, made=rng.uniform(0.3, 1.0, Z), smooth=smooth)
+    critic = TaxiGlobalCritic(domain).double()
+    B = 6
+    d = domain.sample_global(rng, B)  # [B, H, Z, Z]
+    pi = domain.valid / domain.valid.sum(1, keepdims=True)
+    for t in range(H):
+        n_sa = np.stack([rng.multinomial(rng.multinomial(40, domain.initial_distribution()), pi) for _ in range(B)])
+        n_sa[0, 0] = 0  # a zone with no taxis at all
+        want = domain.period_kpis(n_sa.astype(float), d[:, t], t)["served"]
+        dz = torch.as_tensor(domain.zone_demand(d[:, t]), dtype=torch.double)
+        tt = torch.full((B,), t)
+        got = critic.flows(torch.as_tensor(n_sa, dtype=torch.double), dz, tt)[1].sum(-1)
+        np.testing.assert_allclose(got.numpy(), want, rtol=1e-6)  # (its parameters are float32)
+        g = count_gradient(critic, torch.as_tensor(n_sa, dtype=torch.double), dz, tt)
+        assert torch.isfinite(g).all()

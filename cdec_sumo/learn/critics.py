@@ -29,6 +29,10 @@
   as dear as moving). On thesis81 (seed 0) MCAC and CCAC with the whole vector got worse from
   iteration 20 on (objective 973k -> 930k by iteration 40, below the initial 951k); with these
   changes they reach 1155k and 1158k by iteration 40 (stay: 1152k).
+  On a calibrated domain the served trips are the domain's own calibrated service (fitted trips
+  per taxi, a moved taxi's share ``rho`` of a stayer's capacity, the moves made, the smooth
+  saturation, the neighbours' stage: :mod:`cdec_sumo.calibration`), the taxis that leave with a
+  passenger at most one each, and a move not made keeps its taxi in its zone.
 
 Imports numpy and torch; the global critic reads the taxi domain's zones, slot targets and move
 costs.
@@ -146,6 +150,16 @@ class FactoredCritic(nn.Module):
         self.popart.update(q, weight, (last.weight, last.bias))
 
 
+def smooth_min_t(a: torch.Tensor, b: torch.Tensor, p: float) -> torch.Tensor:
+    """:func:`cdec_sumo.calibration.smooth_min` in torch, with gradients finite everywhere
+    (``r`` kept off 0, where ``r^p`` has an infinite slope for ``p < 1``)."""
+    lo = torch.minimum(a, b)
+    if math.isinf(p):
+        return lo
+    r = (lo / torch.maximum(a, b).clamp(min=1e-6)).clamp(min=1e-6)
+    return lo * (1.0 + r ** p) ** (-1.0 / p)
+
+
 class TaxiGlobalCritic(nn.Module):
     """``Q_w(n_sa, d_t, t)`` with the taxi structure of appendix B.2.2; differentiable in n_sa."""
 
@@ -178,43 +192,73 @@ class TaxiGlobalCritic(nn.Module):
             self.value[-1].weight.mul_(0.1)
             self.value[-1].bias.fill_(1.0)  # start at the mean reward per zone and period
         self.popart = PopArt(popart_beta)  # statistics of R_t, for the loss scale only
-        # A calibrated domain serves by its fitted service (cdec_sumo.calibration), not min(d, nhat).
+        # A calibrated domain serves by its fitted service (cdec_sumo.calibration), not min(d, nhat):
+        # its capacity per taxi, a moved taxi's share of it, the moves made, the smooth saturation
+        # and the neighbours' stage, as the domain's own service (its city-wide stage is SUMO's
+        # dispatch's stand-in, which no learner trains on).
         cal = getattr(domain, "calibration", None)
         self.calibrated = cal is not None
         if self.calibrated:
             self.register_buffer("kappa", torch.as_tensor(cal.kappa, dtype=torch.float32))  # [H, Z]
             self.register_buffer("beta", torch.as_tensor(cal.beta, dtype=torch.float32))
             self.register_buffer("shares", torch.as_tensor(domain._shares, dtype=torch.float32))
+            made = np.ones((H, Z)) if cal.made is None else cal.made
+            self.register_buffer("made", torch.as_tensor(made, dtype=torch.float32))  # [H, Z]
+            moves = free & (np.arange(A)[None, :] > 0)  # (state, slot) rows that move a free taxi
+            self.register_buffer("moves", torch.as_tensor(moves.ravel(), dtype=torch.float32))
+            origin = np.zeros((S * A, Z), np.float32)  # a move not made: its taxi stays in its zone
+            origin[np.flatnonzero(moves.ravel()), (np.arange(S)[:, None] % Z).repeat(A, 1).ravel()[moves.ravel()]] = 1.0
+            self.register_buffer("origin", torch.as_tensor(origin))
+            self.register_buffer("origin_zone", torch.as_tensor(np.arange(S * A) // A % Z))
+            self.rho, self.sharpness, self.smooth = float(cal.rho), float(cal.sharpness), cal.smooth
 
-    def served(self, dz: torch.Tensor, nhat: torch.Tensor, t: torch.Tensor | None) -> torch.Tensor:
-        """Expected pickups per zone: ``min(d, nhat)``, or the calibrated service of period t."""
+    def flows(self, n_sa: torch.Tensor, dz: torch.Tensor, t: torch.Tensor | None):
+        """``(nhat, served, leaving, stuck)`` [..., Z] of counts ``n_sa`` and zone demand ``dz``:
+        the taxis there for the service, the passengers served (``min(d, nhat)``, or the
+        calibrated service of period t; ``None``: the mean over periods), the taxis that leave
+        with one, and (calibrated) the taxis whose move was not made (busy all period in their zone)."""
+        flat = n_sa.flatten(-2)
         if not self.calibrated:
-            return torch.minimum(dz, nhat)
-        kappa = self.kappa.mean(0) if t is None else self.kappa[t]
-        cap = kappa * nhat
-        own = torch.minimum(dz, cap)
+            nhat = flat @ self.arrive
+            served = torch.minimum(dz, nhat)
+            return nhat, served, served, torch.zeros_like(nhat)
+        kappa, made = (self.kappa.mean(0), self.made.mean(0)) if t is None else (self.kappa[t], self.made[t])
+        made_rows = made[..., self.origin_zone]  # [..., S*A]: the share made of each row's moves
+        gone = flat * self.moves * made_rows  # moves made
+        moved = gone @ self.arrive
+        nhat = (flat * (1.0 - self.moves)) @ self.arrive + moved
+        stuck = (flat * self.moves * (1.0 - made_rows)) @ self.origin
+        if self.smooth == "arrivals":
+            cap_here, cap_in = kappa * (nhat - moved), kappa * self.rho * moved
+            own = torch.minimum(dz, cap_here)
+            own = own + smooth_min_t(dz - own, cap_in, self.sharpness)
+            cap = cap_here + cap_in
+        else:
+            cap = kappa * (nhat - (1.0 - self.rho) * moved)
+            own = smooth_min_t(dz, cap, self.sharpness)
         offer = (cap - own) @ self.shares
-        return own + self.beta * torch.minimum(dz - own, offer)
+        served = own + self.beta * smooth_min_t(dz - own, offer, self.sharpness)
+        return nhat, served, torch.minimum(served, nhat), stuck
 
     @torch.no_grad()
     def calibrate(self, n_sa: torch.Tensor, dz: torch.Tensor, reward: torch.Tensor) -> None:
         """Set the fare and value scales from a first batch (rewards [B, H] of counts n_sa)."""
-        nhat = n_sa.flatten(-2) @ self.arrive
-        served = self.served(dz, nhat, None).sum()
+        served = self.flows(n_sa, dz, None)[1].sum()
         self.fare_scale.fill_(float(reward.sum().clamp(min=1e-6) / served.clamp(min=1e-6)))
         self.value_scale.fill_(float(reward.mean().clamp(min=1e-6)) / self.Z)
 
     def forward(self, n_sa: torch.Tensor, dz: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
         """``Q_w`` [...] of counts ``n_sa`` [..., S, A], zone demand ``dz`` [..., Z], period ``t`` [...]."""
-        nhat = n_sa.flatten(-2) @ self.arrive  # incoming taxis, [..., Z]
-        served = self.served(dz, nhat, t)  # dhat_t(z) = min(d_t(z), nhat_t(z)) (or calibrated)
+        # incoming taxis [..., Z]; dhat_t(z) = min(d_t(z), nhat_t(z)) (or calibrated)
+        nhat, served, leaving, stuck = self.flows(n_sa, dz, t)
         split = torch.softmax(self.trans, -1)  # w_t^trans(z, z'), rows sum to 1: [H, Z, Z]
-        # Passenger flows dhat^{zz'} = served(z) w(z, z'): taxis leave z with them, arrive in z'.
+        # Passenger flows dhat^{zz'} = served(z) w(z, z'): taxis leave z with them, arrive in z'
+        # (calibrated: one passenger per taxi that leaves; a move not made stays where it was).
         if t.dim() and t.shape[-1] == self.H and bool((t == torch.arange(self.H)).all()):
-            arriving = torch.einsum("...hz,hzk->...hk", served, split)  # whole episodes: no gather
+            arriving = torch.einsum("...hz,hzk->...hk", leaving, split)  # whole episodes: no gather
         else:
-            arriving = (served.unsqueeze(-2) @ split[t]).squeeze(-2)
-        nhat_next = nhat - served + arriving  # B.2.2: next free-taxi counts
+            arriving = (leaving.unsqueeze(-2) @ split[t]).squeeze(-2)
+        nhat_next = nhat - leaving + arriving + stuck  # B.2.2: next free-taxi counts
         fare = self.fare_scale * self.log_fare.exp()
         reward = (fare * served).sum(-1) \
             + self.fare_scale * (self.qos * torch.clamp(nhat - self.alpha * dz, max=0.0)).sum(-1) \
