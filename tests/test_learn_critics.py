@@ -117,3 +117,13 @@ def test_a_calibrated_critic_serves_what_the_calibrated_domain_serves(tmp_path, 
         np.testing.assert_allclose(got.numpy(), want, rtol=1e-6)  # (its parameters are float32)
         g = count_gradient(critic, torch.as_tensor(n_sa, dtype=torch.double), dz, tt)
         assert torch.isfinite(g).all()
+
+
+def test_a_calibrated_critic_keeps_only_the_fitted_parameters_in_its_state(tmp_path):
+    """What the calibrated critic derives from the domain (moves made, slot origins) is not in
+    its state, so checkpoints written before it had them still load."""
+    from test_calibration import _calibrated
+
+    plain = set(TaxiGlobalCritic(_calibrated(tmp_path, 1.0, 0.0)).state_dict())
+    thesis = set(TaxiGlobalCritic(TaxiDomain(load_scenario("scenarios/tiny"))).state_dict())
+    assert plain == thesis | {"kappa", "beta", "shares"}

@@ -202,14 +202,15 @@ class TaxiGlobalCritic(nn.Module):
             self.register_buffer("kappa", torch.as_tensor(cal.kappa, dtype=torch.float32))  # [H, Z]
             self.register_buffer("beta", torch.as_tensor(cal.beta, dtype=torch.float32))
             self.register_buffer("shares", torch.as_tensor(domain._shares, dtype=torch.float32))
+            # (made from the domain, not kept in checkpoints: those of earlier versions still load)
             made = np.ones((H, Z)) if cal.made is None else cal.made
-            self.register_buffer("made", torch.as_tensor(made, dtype=torch.float32))  # [H, Z]
+            self.register_buffer("made", torch.as_tensor(made, dtype=torch.float32), persistent=False)  # [H, Z]
             moves = free & (np.arange(A)[None, :] > 0)  # (state, slot) rows that move a free taxi
-            self.register_buffer("moves", torch.as_tensor(moves.ravel(), dtype=torch.float32))
+            self.register_buffer("moves", torch.as_tensor(moves.ravel(), dtype=torch.float32), persistent=False)
             origin = np.zeros((S * A, Z), np.float32)  # a move not made: its taxi stays in its zone
             origin[np.flatnonzero(moves.ravel()), (np.arange(S)[:, None] % Z).repeat(A, 1).ravel()[moves.ravel()]] = 1.0
-            self.register_buffer("origin", torch.as_tensor(origin))
-            self.register_buffer("origin_zone", torch.as_tensor(np.arange(S * A) // A % Z))
+            self.register_buffer("origin", torch.as_tensor(origin), persistent=False)
+            self.register_buffer("origin_zone", torch.as_tensor(np.arange(S * A) // A % Z), persistent=False)
             self.rho, self.sharpness, self.smooth = float(cal.rho), float(cal.sharpness), cal.smooth
 
     def flows(self, n_sa: torch.Tensor, dz: torch.Tensor, t: torch.Tensor | None):
