@@ -58,7 +58,7 @@ def multinomial_rows_sparse(rng: np.random.Generator, n: np.ndarray, p: np.ndarr
     if len(todo):
         q = p.copy()
         q[np.arange(G), top] = 0.0  # the top category is done: categorical draws never pick it
-        q = np.maximum(q, 0.0)
+        np.maximum(q, 0.0, out=q)
         with np.errstate(divide="ignore", invalid="ignore"):
             q /= q.sum(1, keepdims=True)
         left = rest[todo]

@@ -631,6 +631,35 @@ def test_the_calibrated_models_kept_answers_are_the_fresh_ones(tmp_path, monkeyp
     assert not domain._served_cache
 
 
+@pytest.mark.parametrize("citywide", [False, True])
+def test_where_the_trips_end_is_the_sum_over_every_zone_pair(tmp_path, citywide):
+    """``TaxiDomain._trip_ends`` sums a zone's trips over its own and its neighbours' zones only
+    (where a calibration has no city-wide stage its taxis drive no others): the same as the
+    product over every zone pair, on periods where idle taxis drive neighbours' trips and some
+    zones are closed to other zones' taxis (beta 0)."""
+    rng = np.random.default_rng(6)
+    beta = rng.uniform(0.2, 0.9, 9)
+    beta[[1, 5]] = 0.0
+    domain = _calibrated(tmp_path, rng.uniform(1.0, 4.0, 9), beta, fleet_size=30)
+    cal = domain.calibration
+    if citywide:
+        cal.gamma = rng.uniform(0.2, 1.0, 9)
+    ro = sample_episodes(domain, Uniform(), 16, np.random.default_rng(1))
+    across = 0.0
+    for t in range(domain.horizon):
+        n_sa, d_t = ro.counts.n_sa[:, t].astype(float), ro.demand[:, t]
+        nhat, moved = present(n_sa[:, :9], domain.target[:9], None)
+        dz = d_t.sum(-1).astype(float)
+        sv = service(nhat, dz, cal.kappa_at(t), cal.beta, domain._shares, cal.gamma, moved=moved)
+        trips, _ = drivers(nhat, sv, domain._shares, cal.open_to())
+        q = d_t / np.maximum(dz, 1.0)[..., None]
+        if citywide:  # city-wide: taxis drive trips of any zone, and every pair is summed
+            assert (trips[:, ~(domain._shares > 0) & ~np.eye(9, dtype=bool)] > 1e-9).any()
+        np.testing.assert_allclose(domain._trip_ends(trips, q, not citywide), np.matmul(trips, q), atol=1e-12)
+        across += (trips * (1.0 - np.eye(9))).sum()
+    assert across > 10.0  # taxis drove other zones' trips
+
+
 def test_a_move_not_made_counts_nowhere():
     """Hand-worked: zone 0 has 10 taxis, 4 told to move to zone 1 and 2 to zone 2; zone 1 has 3
     that stay. With made = (0.75, 1, 1), 3 + 1.5 moves are made; 1.5 taxis are busy all period."""

@@ -102,6 +102,9 @@ class TaxiDomain(Domain):
                 self.calibration = self.calibration.native
             self._shares = neighbour_shares(scen.neighbors, Z)
         self._served_cache: dict = {}  # t -> (n_sa, d_t, _pickup's result): see _pickup
+        # the zones whose trips n's taxis may drive without the city-wide stage (its own and its
+        # neighbours': its free slots' targets), for _trip_ends
+        self._slot_open = self.valid[:Z].astype(float)  # [Z, A]
 
     def __getstate__(self) -> dict:
         return {**self.__dict__, "_served_cache": {}}  # (a copy for another process starts empty)
@@ -150,7 +153,8 @@ class TaxiDomain(Domain):
             # work ends where its trip, or one of its trips, ends.
             trips, work = drivers(nhat, sv, self._shares, cal.open_to())  # [B, Z(n), Z(z)], [B, Z(n)]
             per_zone = trips.sum(-1)
-            q_mix = np.where(per_zone[..., None] > 0, np.matmul(trips, q) / per_zone[..., None], 0.0)
+            q_mix = np.where(per_zone[..., None] > 0, self._trip_ends(trips, q, cal.gamma is None) / per_zone[..., None],
+                             0.0)
             p_pick = np.where(nhat > 0, np.minimum(work / nhat, 1.0), 0.0)
         out = dz, nhat, p_pick, q_mix, sv.served, trips
         if not keep:  # (periods given per episode, [B])
@@ -162,6 +166,20 @@ class TaxiDomain(Domain):
         else:
             self._served_cache.clear()
         return out
+
+    def _trip_ends(self, trips: np.ndarray, q: np.ndarray, local: bool) -> np.ndarray:
+        """``trips @ q`` [B, Z(n), Z(y)]: where the trips zone n's taxis drive end. ``local``:
+        no city-wide stage, so n's taxis drive trips of its own and its neighbours' zones only,
+        and the sum runs over those (A terms, not Z: the [B, Z, Z, Z] product is most of a
+        calibrated period's cost on a city of many zones, and with no BLAS call it does not wait
+        for a second core: numpy's threaded product took 19 ms instead of 0.5 beside another process)."""
+        if not local:
+            return np.matmul(trips, q)
+        Z = self.n_zones
+        to = self.slot_zone[:Z]  # [Z, A]
+        per_slot = trips[:, np.arange(Z)[:, None], to]  # [B, Z, A]: the trips of each slot's zone
+        per_slot *= self._slot_open
+        return np.einsum("bna,bnay->bny", per_slot, q[:, to])
 
     def mean_fare(self, d_t: np.ndarray) -> np.ndarray:
         """Mean fare of a trip starting in each zone, ``sum_z'' d[z,z'']/d[z] pbar[z,z'']``: [B, Z]."""
@@ -253,9 +271,11 @@ class TaxiDomain(Domain):
             return land, self._group
         # Moves that may not be made (calibrated made): one group per (zone, slot), "made" with
         # probability made[z], else busy all period, ending it in z.
-        e = np.broadcast_to(np.asarray(e, float), (B, Z))[:, :, None, None]
-        stuck = np.eye(Z, S)[None, :, None, :]  # busy all period in z: state z next
-        moves = e * free[:, self.slot_zone[:Z]] + (1.0 - e) * stuck  # [B, Z, A, S]
+        e = np.broadcast_to(np.asarray(e, float), (B, Z))
+        moves = free[:, self.slot_zone[:Z]]  # [B, Z, A, S]
+        moves *= e[:, :, None, None]
+        zones = np.arange(Z)
+        moves[:, zones, :, zones] += (1.0 - e).T[:, :, None]  # busy all period in z: state z next
         moves[:, :, 0] = free  # staying is always possible
         A = self.n_actions
         groups = np.concatenate([moves.reshape(B, Z * A, S), land[:, Z:]], axis=1)
