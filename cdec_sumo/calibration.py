@@ -44,7 +44,9 @@ Who drives the trips (:func:`drivers`): the capacity may let a zone's taxis serv
 than it has taxis; in SUMO those trips are mostly driven by other free taxis nearby. So each
 taxi drives at most one trip, zone n's taxis a share ``min(1, nhat / served_by)`` of each of
 theirs; what is left of zone z's trips goes to the taxis without a trip in z and its neighbours,
-as far as there are any; the rest stays with the taxis that served them (several trips each).
+as far as there are any (an idle taxi is offered to the zones around it in proportion to the
+trips left there, as SUMO sends a waiting passenger the nearest free taxi); the rest stays with
+the taxis that served them (several trips each).
 A taxi has had work with probability (its zone's taxis that drive a trip) / ``nhat`` and ends
 in the destination of one of its zone's driven trips (drawn in proportion). The zone's fares
 are its taxis' local rewards, shared by the capacity each brings (1 for a taxi that stayed,
@@ -232,9 +234,12 @@ def drivers(nhat: np.ndarray, sv: Service, W: np.ndarray,
     The service's capacity may let a zone's taxis serve more trips than it has taxis; in SUMO
     those trips are mostly driven by other free taxis nearby. So: the taxis of n drive their
     share ``min(1, nhat / served_by)`` of each of their trips; what is left of zone z's trips is
-    offered to the taxis without a trip in z and its neighbours (each such taxi offered
-    equally to its zone and each neighbour), who drive what they can (in proportion); the rest
-    stays with the taxis that served it, as extra trips. ``open_to`` [Z] (bool): the zones whose
+    offered to the taxis without a trip in z and its neighbours (each such taxi offered to its
+    zone and its neighbours in proportion to the trips left there: a taxi idle beside one zone
+    with trips left and one without goes to the first, as SUMO's nearest free taxi does; offered
+    equally, it idled in part where nothing was left, and on grid9 the business centre's taxis
+    stayed idle while SUMO's drove the neighbour zones' passengers), who drive what they can (in
+    proportion); the rest stays with the taxis that served it, as extra trips. ``open_to`` [Z] (bool): the zones whose
     passengers taxis of other zones may drive at all (None: every zone; :meth:`Calibration.open_to`:
     those the calibration matches across zones). Where no zone's taxis serve more trips than it
     has taxis (the thesis model), ``trips`` is the service's own and used, and ``work`` its
@@ -249,9 +254,13 @@ def drivers(nhat: np.ndarray, sv: Service, W: np.ndarray,
     if not (left > 1e-12).any():
         return P, driven
     reach = ((W > 0) & (True if open_to is None else np.asarray(open_to, bool)[None, :])) | np.eye(Z, dtype=bool)
-    V = reach / reach.sum(-1, keepdims=True)  # [m, z]: an idle taxi of m offered to z
+    # [B, m, z]: the share of an idle taxi of m offered to z, in proportion to the trips left
+    # there (SUMO sends a waiting passenger the nearest free taxi, wherever it is idle)
+    V = reach * left[..., None, :]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        V /= np.where((total := V.sum(-1, keepdims=True)) > 0, total, 1.0)
     idle = np.maximum(nhat - driven, 0.0)  # [B, m]
-    offer = idle @ V
+    offer = np.einsum("...m,...mz->...z", idle, V)
     with np.errstate(divide="ignore", invalid="ignore"):
         take = np.minimum(left, offer)
         frac = np.where(offer > 0, take / offer, 0.0)  # share of each offer taken
@@ -262,7 +271,7 @@ def drivers(nhat: np.ndarray, sv: Service, W: np.ndarray,
     taken = idle[..., :, None] * V
     taken *= frac[..., None, :]
     trips += taken
-    return trips, driven + idle * (frac @ V.T)
+    return trips, driven + taken.sum(-1)
 
 
 # ---------------------------------------------------------------------- file
@@ -430,6 +439,7 @@ SMOOTH = ("all", "arrivals")
 BETA_GRID = np.linspace(0.0, 1.0, 41)
 RHO_GRID = np.linspace(0.0, 1.0, 21)
 SHARPNESS_GRID = np.array([0.5, 0.75, 1.0, 1.5, 2.0, 3.0, 4.0, 6.0, 8.0, 16.0, math.inf])
+SCREENED = 3  # sharpness values of the screen fitted in full (see fit)
 FACTOR_GRID = np.exp(np.linspace(math.log(0.25), math.log(4.0), 81))
 
 
@@ -500,7 +510,10 @@ def fit(obs: Observations, horizon: int, W: np.ndarray, zones: list[str], sweeps
 
     ``sharpness`` is held fixed through the descent (the other parameters adapt to it, so a
     descent step on it alone stalls): ``None`` tries each of ``SHARPNESS_GRID`` for two
-    sweeps, then fits the best one (least squared error; ties: the sharper) for ``sweeps``.
+    sweeps, then fits the ``SCREENED`` best of them (least squared error; ties: the sharper)
+    for ``sweeps`` each and keeps the best of those (two sweeps can rank them wrongly: on noise-free
+    data made with the hard minimum the screen's first, 6, ended at 1.7x the error of the hard
+    minimum fitted in full).
     ``smooth`` ``None``: each form of ``SMOOTH`` is fitted so (where the records have taxis that
     moved in), and the one with the least squared error kept (ties: ``"all"``). ``made`` is
     measured, not fitted (:func:`fit_made`). ``progress``: called once after each sweep of any of
@@ -514,11 +527,14 @@ def fit(obs: Observations, horizon: int, W: np.ndarray, zones: list[str], sweeps
             fits = [fit(obs, horizon, W, zones, sweeps, ridge, citywide, sharpness, sm, progress) for sm in SMOOTH]
             sse = np.asarray([f.meta["fit_sse"] for f in fits])
             return fits[int(np.flatnonzero(sse <= sse.min() * (1 + 1e-9))[0])]
-    if sharpness is None:
-        sse = [fit(obs, horizon, W, zones, 2, ridge, citywide, float(p), smooth, progress).meta["fit_sse"]
-               for p in SHARPNESS_GRID]
-        best = np.flatnonzero(np.asarray(sse) <= min(sse) * (1 + 1e-9))
-        sharpness = float(SHARPNESS_GRID[best[-1]])
+    if sharpness is None:  # a short descent screens the grid; the best SCREENED of it are fitted in full
+        sse = np.asarray([fit(obs, horizon, W, zones, 2, ridge, citywide, float(p), smooth, progress).meta["fit_sse"]
+                          for p in SHARPNESS_GRID])
+        order = np.lexsort((-np.arange(len(sse)), sse))[:SCREENED]  # least error first (ties: the sharper)
+        fits = [fit(obs, horizon, W, zones, sweeps, ridge, citywide, float(SHARPNESS_GRID[i]), smooth, progress)
+                for i in order]
+        full = np.asarray([f.meta["fit_sse"] for f in fits])
+        return fits[int(np.flatnonzero(full <= full.min() * (1 + 1e-9))[0])]
     Z = obs.nhat.shape[1]
     served = obs.own + obs.cross
     rho = 1.0
@@ -594,7 +610,7 @@ def fit(obs: Observations, horizon: int, W: np.ndarray, zones: list[str], sweeps
 def fit_sweeps(obs: Observations, sweeps: int = 6, sharpness: float | None = None, smooth: str | None = None) -> int:
     """How many sweeps :func:`fit` makes with these arguments (for a progress bar)."""
     forms = len(SMOOTH) if smooth is None and obs.moved is not None and obs.moved.sum() > 0 else 1
-    return forms * ((2 * len(SHARPNESS_GRID) if sharpness is None else 0) + sweeps)
+    return forms * ((2 * len(SHARPNESS_GRID) + (SCREENED - 1) * sweeps if sharpness is None else 0) + sweeps)
 
 
 MADE_PRIOR = 10.0  # moves: how many a zone's own share needs to count as much as its period's
@@ -631,4 +647,4 @@ def predict(cal: Calibration, obs: Observations, W: np.ndarray) -> Service:
 
 __all__ = ["Calibration", "Observations", "Service", "service", "present", "drivers", "fit_made", "neighbour_shares", "fit", "fit_sweeps", "predict",
            "load_calibration", "save_calibration", "smooth_min", "KAPPA_GRID", "BETA_GRID", "FACTOR_GRID",
-           "RHO_GRID", "SHARPNESS_GRID"]
+           "RHO_GRID", "SHARPNESS_GRID", "SCREENED"]

@@ -200,16 +200,35 @@ def test_service_conserves_trips():
 def test_trips_a_zone_has_no_taxis_for_are_driven_by_idle_taxis_nearby():
     """Two neighbour zones: A has 2 taxis and 10 passengers, and capacity for them all
     (kappa 5); B has 10 idle taxis. A's 2 taxis drive one trip each; B's idle taxis are offered
-    half to A (half to B, which has no passengers) and drive 5 more; A's taxis serve the other
-    3 as extra trips. So 7 taxis end where A's passengers go, not 2 (as when A's taxis had all
-    10 trips), and the passengers served are the service's 10."""
+    where trips are left (A, not B, which has no passengers) and drive the other 8. So 10
+    taxis end where A's passengers go, not 2 (as when A's taxis had all 10 trips), and the
+    passengers served are the service's 10. With 5 idle taxis in B, B's 5 drive 5 and A's
+    taxis serve the other 3 as extra trips."""
     W = np.array([[0.0, 1.0], [1.0, 0.0]])
     nhat, dz = np.array([[2.0, 10.0]]), np.array([[10.0, 0.0]])
     sv = service(nhat, dz, np.array([5.0, 5.0]), np.zeros(2), W)
     assert sv.served.tolist() == [[10.0, 0.0]]
     trips, work = drivers(nhat, sv, W)
+    np.testing.assert_allclose(trips[0], [[2.0, 0.0], [8.0, 0.0]])  # A's 2 taxis drive 2 trips, B's 8 taxis 8
+    np.testing.assert_allclose(work[0], [2.0, 8.0])
+    nhat = np.array([[2.0, 5.0]])
+    trips, work = drivers(nhat, service(nhat, dz, np.array([5.0, 5.0]), np.zeros(2), W), W)
     np.testing.assert_allclose(trips[0], [[5.0, 0.0], [5.0, 0.0]])  # A's 2 taxis drive 5 trips, B's 5 taxis 5
     np.testing.assert_allclose(work[0], [2.0, 5.0])
+
+
+def test_idle_taxis_go_where_trips_are_left_not_where_none_are():
+    """Three zones in a row, A - B - C: A and C each have 1 taxi and 6 passengers (kappa 6),
+    B has 4 idle taxis and no passengers. B's idle taxis are offered to A and C in proportion
+    to what is left there (5 each), none to B itself: they drive 4 of the 10 trips left, 2 in
+    A and 2 in C (offered equally to A, B and C they would drive 4 x 2/3, a third left idle)."""
+    W = neighbour_shares([[1], [0, 2], [1]], 3)
+    nhat, dz = np.array([[1.0, 4.0, 1.0]]), np.array([[6.0, 0.0, 6.0]])
+    sv = service(nhat, dz, np.full(3, 6.0), np.zeros(3), W)
+    trips, work = drivers(nhat, sv, W)
+    np.testing.assert_allclose(trips[0, 1], [2.0, 0.0, 2.0])
+    np.testing.assert_allclose(work[0], [1.0, 4.0, 1.0])
+    np.testing.assert_allclose(trips.sum(-2)[0], [6.0, 0.0, 6.0])  # every served trip is driven
 
 
 def test_drivers_keep_every_served_trip_and_one_taxi_per_trip():
@@ -305,7 +324,7 @@ def test_one_zones_search_gives_the_whole_citys_error(smooth, sharpness):
 @pytest.mark.parametrize("moves", [True, False])
 def test_the_fits_progress_counts_every_sweep(moves):
     """``fit`` reports each sweep once, and :func:`fit_sweeps` knows how many (the bar's total)."""
-    from cdec_sumo.calibration import fit_sweeps
+    from cdec_sumo.calibration import SCREENED, fit_sweeps
 
     rng = np.random.default_rng(3)
     scen = load_scenario("scenarios/tiny")
@@ -317,7 +336,7 @@ def test_the_fits_progress_counts_every_sweep(moves):
     calls = []
     fit(obs, scen.horizon, neighbour_shares(scen.neighbors, Z), list(scen.zone_ids), sweeps=3,
         progress=lambda: calls.append(1))
-    assert len(calls) == fit_sweeps(obs, sweeps=3) == (2 if moves else 1) * (2 * 11 + 3)
+    assert len(calls) == fit_sweeps(obs, sweeps=3) == (2 if moves else 1) * (2 * 11 + SCREENED * 3)
 
 def test_native_calibration_with_gamma_round_trips_and_stays_exact(tmp_path):
     """A [native] part with gamma: read back as written, a bad gamma is one line, and the
