@@ -1,5 +1,7 @@
 """Critics: PopArt-rescaled factored critic f_w (B.2.1) and the global taxi critic Q_w (B.2.2)."""
 
+import math
+
 import numpy as np
 import pytest
 import torch
@@ -127,3 +129,47 @@ def test_a_calibrated_critic_keeps_only_the_fitted_parameters_in_its_state(tmp_p
     plain = set(TaxiGlobalCritic(_calibrated(tmp_path, 1.0, 0.0)).state_dict())
     thesis = set(TaxiGlobalCritic(TaxiDomain(load_scenario("scenarios/tiny"))).state_dict())
     assert plain == thesis | {"kappa", "beta", "shares"}
+
+
+@pytest.mark.parametrize("smooth,sharpness", [("all", 0.75), ("arrivals", math.inf)])
+def test_a_calibrated_critics_next_counts_are_the_domains_expected_next_counts(tmp_path, smooth, sharpness):
+    """With its destination split set to the demand's, the global critic's next free counts are
+    the calibrated domain's expected next counts ``sum n_sa P``: its taxis leave the zones the
+    domain's drivers leave (idle neighbours drive trips a zone has no taxis for; several trips
+    per taxi move it once), so MCAC's and CCAC's value part sees where the model's taxis go.
+    On the old rule (taxis leaving the passengers' zone, min(served, nhat) of them) this fails."""
+    from test_calibration import _calibrated
+
+    rng = np.random.default_rng(7)
+    probe = _calibrated(tmp_path, 1.0, 0.0)
+    Z, H = probe.n_zones, probe.horizon
+    domain = _calibrated(tmp_path, rng.uniform(1.2, 3.0, Z), rng.uniform(0.3, 0.9, Z), rho=0.5,
+                         sharpness=sharpness, made=rng.uniform(0.4, 1.0, Z), smooth=smooth)
+    assert domain.max_busy == 0
+    critic = TaxiGlobalCritic(domain).double()
+    B = 8
+    d = domain.sample_global(rng, 1)[0]  # [H, Z, Z], the same demand for the whole batch
+    with torch.no_grad():
+        dz_all = d.sum(-1, keepdims=True)
+        q = np.where(dz_all > 0, d / np.maximum(dz_all, 1), 1.0 / Z)
+        critic.trans.copy_(torch.as_tensor(np.log(np.maximum(q, 1e-300))))
+    pi = domain.valid / domain.valid.sum(1, keepdims=True)
+    worst_old = 0.0
+    for t in range(H):
+        # a skewed fleet: some zones with far more taxis than passengers, some with few
+        weights = rng.dirichlet(np.full(Z, 0.4), size=B)
+        n_sa = np.stack([rng.multinomial(rng.multinomial(60, w), pi) for w in weights]).astype(float)
+        d_t = np.broadcast_to(d[t], (B, Z, Z))
+        want = np.einsum("bsa,bsak->bk", n_sa, domain.transition(n_sa, d_t, t))[:, :Z]
+        dz = torch.as_tensor(domain.zone_demand(d_t), dtype=torch.double)
+        tt = torch.full((B,), t)
+        with torch.no_grad():
+            nhat, served, got = critic.next_counts(torch.as_tensor(n_sa), dz, tt)
+            _, _, leaving, carried, stuck = critic.flows(torch.as_tensor(n_sa), dz, tt)
+            split = torch.softmax(critic.trans, -1)[t]
+            old = nhat - torch.minimum(served, nhat) + torch.minimum(served, nhat) @ split + stuck
+        np.testing.assert_allclose(got.numpy(), want, rtol=1e-6, atol=1e-6)
+        worst_old = max(worst_old, float(np.abs(old.numpy() - want).max()))
+    assert worst_old > 0.5  # the test tells the two rules apart
+    g = count_gradient(critic, torch.as_tensor(n_sa), dz, tt)
+    assert torch.isfinite(g).all()

@@ -32,7 +32,10 @@
   On a calibrated domain the served trips are the domain's own calibrated service (fitted trips
   per taxi, a moved taxi's share ``rho`` of a stayer's capacity, the moves made, the smooth
   saturation, the neighbours' stage: :mod:`cdec_sumo.calibration`), the taxis that leave with a
-  passenger at most one each, and a move not made keeps its taxi in its zone.
+  passenger are the domain's drivers (one trip per taxi; trips a zone has no taxis for driven
+  by idle taxis of the zones around it, who leave from there: :func:`drivers_t`), and a move not
+  made keeps its taxi in its zone, so the critic's next counts are the domain's expected next
+  counts when its split is the demand's.
 
 Imports numpy and torch; the global critic reads the taxi domain's zones, slot targets and move
 costs.
@@ -160,6 +163,36 @@ def smooth_min_t(a: torch.Tensor, b: torch.Tensor, p: float) -> torch.Tensor:
     return lo * (1.0 + r ** p) ** (-1.0 / p)
 
 
+def drivers_t(nhat: torch.Tensor, own: torch.Tensor, spare: torch.Tensor, frac: torch.Tensor,
+              W: torch.Tensor, reach: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`cdec_sumo.calibration.drivers` in torch, for the taxis' next zones: ``(leaving,
+    carried)`` [..., Z], the taxis of each zone n that drive a trip (its ``work``) and the same by
+    their trips' zone (``sum_n work[n] trips[n, z] / sum_z trips[n, z]``: a taxi of n that works
+    ends where one of its zone's driven trips ends, drawn in proportion, as the domain's
+    transitions). The service's stages come in as ``own``, ``spare`` (each zone's capacity left
+    after its own passengers) and ``frac`` (the share of each zone's offer taken by its cross
+    stage), all [..., Z]; ``reach`` [Z, Z]: where an idle taxi may drive (``W > 0`` where open,
+    and its own zone). Divisions are kept off 0 so that slopes stay finite."""
+    tiny = 1e-9
+    used = spare.unsqueeze(-1) * W * frac.unsqueeze(-2)  # [..., n, z]: trips of z the taxis of n serve
+    served_by = own + used.sum(-1)
+    P = used + torch.diag_embed(own)
+    extra = torch.where(served_by > nhat, 1.0 - nhat / served_by.clamp(min=tiny), torch.zeros_like(nhat))
+    driven = served_by * (1.0 - extra)
+    left = torch.einsum("...n,...nz->...z", extra, P)
+    V = reach * left.unsqueeze(-2)  # [..., m, z]: an idle taxi's offer, in proportion to the trips left
+    V = V / V.sum(-1, keepdim=True).clamp(min=tiny)
+    idle = torch.relu(nhat - driven)
+    offer = torch.einsum("...m,...mz->...z", idle, V)
+    take = torch.minimum(left, offer)
+    handed = take / left.clamp(min=tiny)  # share of what is left that idle taxis drive
+    taken = idle.unsqueeze(-1) * V * (take / offer.clamp(min=tiny)).unsqueeze(-2)
+    trips = P - extra.unsqueeze(-1) * P * handed.unsqueeze(-2) + taken
+    work = driven + taken.sum(-1)
+    carried = torch.einsum("...n,...nz->...z", work / trips.sum(-1).clamp(min=tiny), trips)
+    return work, carried
+
+
 class TaxiGlobalCritic(nn.Module):
     """``Q_w(n_sa, d_t, t)`` with the taxi structure of appendix B.2.2; differentiable in n_sa."""
 
@@ -212,17 +245,23 @@ class TaxiGlobalCritic(nn.Module):
             self.register_buffer("origin", torch.as_tensor(origin), persistent=False)
             self.register_buffer("origin_zone", torch.as_tensor(np.arange(S * A) // A % Z), persistent=False)
             self.rho, self.sharpness, self.smooth = float(cal.rho), float(cal.sharpness), cal.smooth
+            # where an idle taxi may drive a trip its zone's taxis have no taxi for (drivers)
+            reach = (domain._shares > 0) & cal.open_to()[None, :] | np.eye(Z, dtype=bool)
+            self.register_buffer("reach", torch.as_tensor(reach, dtype=torch.float32), persistent=False)
 
     def flows(self, n_sa: torch.Tensor, dz: torch.Tensor, t: torch.Tensor | None):
-        """``(nhat, served, leaving, stuck)`` [..., Z] of counts ``n_sa`` and zone demand ``dz``:
-        the taxis there for the service, the passengers served (``min(d, nhat)``, or the
-        calibrated service of period t; ``None``: the mean over periods), the taxis that leave
-        with one, and (calibrated) the taxis whose move was not made (busy all period in their zone)."""
+        """``(nhat, served, leaving, carried, stuck)`` [..., Z] of counts ``n_sa`` and zone demand
+        ``dz``: the taxis there for the service, the passengers served (``min(d, nhat)``, or the
+        calibrated service of period t; ``None``: the mean over periods), the taxis that leave each
+        zone with a passenger, the same taxis by their passengers' zone (whose destination split
+        takes them on), and (calibrated) the taxis whose move was not made (busy all period in
+        their zone). Thesis model: a zone's taxis drive its own passengers, one each
+        (``leaving = carried = served``); calibrated: :func:`drivers_t`, as the domain."""
         flat = n_sa.flatten(-2)
         if not self.calibrated:
             nhat = flat @ self.arrive
             served = torch.minimum(dz, nhat)
-            return nhat, served, served, torch.zeros_like(nhat)
+            return nhat, served, served, served, torch.zeros_like(nhat)
         kappa, made = (self.kappa.mean(0), self.made.mean(0)) if t is None else (self.kappa[t], self.made[t])
         made_rows = made[..., self.origin_zone]  # [..., S*A]: the share made of each row's moves
         gone = flat * self.moves * made_rows  # moves made
@@ -238,8 +277,9 @@ class TaxiGlobalCritic(nn.Module):
             cap = kappa * (nhat - (1.0 - self.rho) * moved)
             own = smooth_min_t(dz, cap, self.sharpness)
         offer = (cap - own) @ self.shares
-        served = own + self.beta * smooth_min_t(dz - own, offer, self.sharpness)
-        return nhat, served, torch.minimum(served, nhat), stuck
+        cross = self.beta * smooth_min_t(dz - own, offer, self.sharpness)
+        leaving, carried = drivers_t(nhat, own, cap - own, cross / offer.clamp(min=1e-9), self.shares, self.reach)
+        return nhat, own + cross, leaving, carried, stuck
 
     @torch.no_grad()
     def calibrate(self, n_sa: torch.Tensor, dz: torch.Tensor, reward: torch.Tensor) -> None:
@@ -248,18 +288,25 @@ class TaxiGlobalCritic(nn.Module):
         self.fare_scale.fill_(float(reward.sum().clamp(min=1e-6) / served.clamp(min=1e-6)))
         self.value_scale.fill_(float(reward.mean().clamp(min=1e-6)) / self.Z)
 
+    def next_counts(self, n_sa: torch.Tensor, dz: torch.Tensor, t: torch.Tensor):
+        """``(nhat, served, nhat_next)`` [..., Z]: :meth:`flows`' taxis there and passengers served,
+        and B.2.2's next free-taxi counts, the taxis that stay free (or whose move was not made)
+        plus those that arrive with a passenger by the learned destination split."""
+        nhat, served, leaving, carried, stuck = self.flows(n_sa, dz, t)
+        split = torch.softmax(self.trans, -1)  # w_t^trans(z, z'), rows sum to 1: [H, Z, Z]
+        # Passenger flows dhat^{zz'} = carried(z) w(z, z'): taxis leave with passengers of z and
+        # arrive in z' (calibrated: they leave the zone they were in, which may be a neighbour of
+        # z; a move not made stays where it was).
+        if t.dim() and t.shape[-1] == self.H and bool((t == torch.arange(self.H)).all()):
+            arriving = torch.einsum("...hz,hzk->...hk", carried, split)  # whole episodes: no gather
+        else:
+            arriving = (carried.unsqueeze(-2) @ split[t]).squeeze(-2)
+        return nhat, served, nhat - leaving + arriving + stuck
+
     def forward(self, n_sa: torch.Tensor, dz: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
         """``Q_w`` [...] of counts ``n_sa`` [..., S, A], zone demand ``dz`` [..., Z], period ``t`` [...]."""
         # incoming taxis [..., Z]; dhat_t(z) = min(d_t(z), nhat_t(z)) (or calibrated)
-        nhat, served, leaving, stuck = self.flows(n_sa, dz, t)
-        split = torch.softmax(self.trans, -1)  # w_t^trans(z, z'), rows sum to 1: [H, Z, Z]
-        # Passenger flows dhat^{zz'} = served(z) w(z, z'): taxis leave z with them, arrive in z'
-        # (calibrated: one passenger per taxi that leaves; a move not made stays where it was).
-        if t.dim() and t.shape[-1] == self.H and bool((t == torch.arange(self.H)).all()):
-            arriving = torch.einsum("...hz,hzk->...hk", leaving, split)  # whole episodes: no gather
-        else:
-            arriving = (leaving.unsqueeze(-2) @ split[t]).squeeze(-2)
-        nhat_next = nhat - leaving + arriving + stuck  # B.2.2: next free-taxi counts
+        nhat, served, nhat_next = self.next_counts(n_sa, dz, t)
         fare = self.fare_scale * self.log_fare.exp()
         reward = (fare * served).sum(-1) \
             + self.fare_scale * (self.qos * torch.clamp(nhat - self.alpha * dz, max=0.0)).sum(-1) \
