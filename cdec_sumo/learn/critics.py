@@ -164,33 +164,64 @@ def smooth_min_t(a: torch.Tensor, b: torch.Tensor, p: float) -> torch.Tensor:
 
 
 def drivers_t(nhat: torch.Tensor, own: torch.Tensor, spare: torch.Tensor, frac: torch.Tensor,
-              W: torch.Tensor, reach: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+              slots: "Slots") -> tuple[torch.Tensor, torch.Tensor]:
     """:func:`cdec_sumo.calibration.drivers` in torch, for the taxis' next zones: ``(leaving,
     carried)`` [..., Z], the taxis of each zone n that drive a trip (its ``work``) and the same by
     their trips' zone (``sum_n work[n] trips[n, z] / sum_z trips[n, z]``: a taxi of n that works
     ends where one of its zone's driven trips ends, drawn in proportion, as the domain's
     transitions). The service's stages come in as ``own``, ``spare`` (each zone's capacity left
     after its own passengers) and ``frac`` (the share of each zone's offer taken by its cross
-    stage), all [..., Z]; ``reach`` [Z, Z]: where an idle taxi may drive (``W > 0`` where open,
-    and its own zone). Divisions are kept off 0 so that slopes stay finite."""
+    stage), all [..., Z]. The zone pairs [n, z] are held as n's action slots [n, a] (its own zone
+    and its neighbours: the only zones its taxis serve or drive for without the city-wide
+    stage), ``slots``: A terms per zone, not Z (on grid9, 16 episodes, a critic step with its count
+    gradient took 3.4x the time of one without drivers in the [..., Z, Z] form, 1.8x so).
+    Divisions are kept off 0 so that slopes stay finite."""
     tiny = 1e-9
-    used = spare.unsqueeze(-1) * W * frac.unsqueeze(-2)  # [..., n, z]: trips of z the taxis of n serve
+    to, onto = slots.target, slots.onto
+
+    def by_zone(x: torch.Tensor) -> torch.Tensor:  # [..., Z, A] -> [..., Z]: summed onto each slot's zone
+        return x.flatten(-2) @ onto
+
+    used = spare.unsqueeze(-1) * slots.share * frac[..., to]  # [..., n, a]: trips of to[n, a] n's taxis serve
     served_by = own + used.sum(-1)
-    P = used + torch.diag_embed(own)
+    P = used + own.unsqueeze(-1) * slots.own
     extra = torch.where(served_by > nhat, 1.0 - nhat / served_by.clamp(min=tiny), torch.zeros_like(nhat))
     driven = served_by * (1.0 - extra)
-    left = torch.einsum("...n,...nz->...z", extra, P)
-    V = reach * left.unsqueeze(-2)  # [..., m, z]: an idle taxi's offer, in proportion to the trips left
+    left = by_zone(extra.unsqueeze(-1) * P)  # [..., z]: trips of z the serving taxis have no taxi for
+    V = slots.reach * left[..., to]  # an idle taxi's offer, in proportion to the trips left
     V = V / V.sum(-1, keepdim=True).clamp(min=tiny)
     idle = torch.relu(nhat - driven)
-    offer = torch.einsum("...m,...mz->...z", idle, V)
+    offer = by_zone(idle.unsqueeze(-1) * V)
     take = torch.minimum(left, offer)
     handed = take / left.clamp(min=tiny)  # share of what is left that idle taxis drive
-    taken = idle.unsqueeze(-1) * V * (take / offer.clamp(min=tiny)).unsqueeze(-2)
-    trips = P - extra.unsqueeze(-1) * P * handed.unsqueeze(-2) + taken
+    taken = idle.unsqueeze(-1) * V * (take / offer.clamp(min=tiny))[..., to]
+    trips = P - extra.unsqueeze(-1) * P * handed[..., to] + taken
     work = driven + taken.sum(-1)
-    carried = torch.einsum("...n,...nz->...z", work / trips.sum(-1).clamp(min=tiny), trips)
+    carried = by_zone((work / trips.sum(-1).clamp(min=tiny)).unsqueeze(-1) * trips)
     return work, carried
+
+
+class Slots(nn.Module):
+    """The zone pairs of :func:`drivers_t` as each zone's action slots: ``target`` [Z, A] (the slot's
+    zone), ``share`` [Z, A] (``W[n, to]``, 0 for its own zone and invalid slots), ``own`` [A]
+    (slot 0's one-hot), ``reach`` [Z, A] (where an idle taxi may drive: its own zone, and its
+    neighbours where open) and ``onto`` [Z * A, Z] (each slot's one-hot zone)."""
+
+    def __init__(self, domain, open_to: np.ndarray):
+        super().__init__()
+        Z, A = domain.n_zones, domain.n_actions
+        valid = domain.valid[:Z]
+        to = np.where(valid, domain.target[:Z], np.arange(Z)[:, None])
+        other = valid & (to != np.arange(Z)[:, None])
+        share = np.where(other, domain._shares[np.arange(Z)[:, None], to], 0.0)
+        reach = (other & (share > 0) & np.asarray(open_to, bool)[to])
+        reach[:, 0] = True
+        onto = np.zeros((Z * A, Z), np.float32)
+        onto[np.arange(Z * A), to.ravel()] = valid.ravel()
+        for name, value in (("target", torch.as_tensor(to)), ("share", torch.as_tensor(share, dtype=torch.float32)),
+                            ("own", torch.as_tensor(np.eye(A, dtype=np.float32)[0])),
+                            ("reach", torch.as_tensor(reach, dtype=torch.float32)), ("onto", torch.as_tensor(onto))):
+            self.register_buffer(name, value, persistent=False)
 
 
 class TaxiGlobalCritic(nn.Module):
@@ -245,9 +276,7 @@ class TaxiGlobalCritic(nn.Module):
             self.register_buffer("origin", torch.as_tensor(origin), persistent=False)
             self.register_buffer("origin_zone", torch.as_tensor(np.arange(S * A) // A % Z), persistent=False)
             self.rho, self.sharpness, self.smooth = float(cal.rho), float(cal.sharpness), cal.smooth
-            # where an idle taxi may drive a trip its zone's taxis have no taxi for (drivers)
-            reach = (domain._shares > 0) & cal.open_to()[None, :] | np.eye(Z, dtype=bool)
-            self.register_buffer("reach", torch.as_tensor(reach, dtype=torch.float32), persistent=False)
+            self.slots = Slots(domain, cal.open_to())  # the zone pairs of drivers_t
 
     def flows(self, n_sa: torch.Tensor, dz: torch.Tensor, t: torch.Tensor | None):
         """``(nhat, served, leaving, carried, stuck)`` [..., Z] of counts ``n_sa`` and zone demand
@@ -278,7 +307,7 @@ class TaxiGlobalCritic(nn.Module):
             own = smooth_min_t(dz, cap, self.sharpness)
         offer = (cap - own) @ self.shares
         cross = self.beta * smooth_min_t(dz - own, offer, self.sharpness)
-        leaving, carried = drivers_t(nhat, own, cap - own, cross / offer.clamp(min=1e-9), self.shares, self.reach)
+        leaving, carried = drivers_t(nhat, own, cap - own, cross / offer.clamp(min=1e-9), self.slots)
         return nhat, own + cross, leaving, carried, stuck
 
     @torch.no_grad()
