@@ -192,7 +192,8 @@ def observations(df: pd.DataFrame, zones: list[str]):
     else:
         out = sent_out = None
     return Observations(t=t, nhat=nhat, d=arrays["requests"], own=arrays["own"], cross=arrays["cross"],
-                        moved=moved, out=out, sent_out=sent_out)
+                        moved=moved, out=out, sent_out=sent_out,
+                        group=df.index.get_level_values("seed").to_numpy(int))
 
 
 # ---------------------------------------------------------------------- running
