@@ -499,6 +499,7 @@ def test_calibrate_command_on_a_small_grid(tmp_path, capsys):
     assert main(args) == 0
     printed = capsys.readouterr().out
     assert "largest |error|" in printed and "[calibration]" in printed
+    assert "both chosen in-sample: one fit seed" in printed  # (two or more: on each held out)
     # each test run's line ends with the share served by another zone's taxis, SUMO's and the model's
     report = printed[printed.index("cross SUMO"):].splitlines()[1:3]
     assert len(report) == 2 and all(re.fullmatch(r".* \d+\.\d% +\d+\.\d%", line) for line in report)
