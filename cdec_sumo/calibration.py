@@ -62,7 +62,6 @@ Imports numpy only (and tomllib to read).
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import tomllib
 from dataclasses import dataclass, field
@@ -409,9 +408,7 @@ class Observations:
     and by taxis of a neighbour zone (``cross``), and how many of ``nhat`` moved there this
     period (``moved``; None: not recorded, i.e. none); where the moves were recorded, ``out``
     (taxis of the zone told to move away) and ``sent_out`` (of those, the moves the bridge sent:
-    the others' taxis were busy all period), and then ``nhat`` counts the taxis there (:func:`present`).
-    ``group`` [R]: the SUMO seed of each record's run (None: not known), by which :func:`fit`
-    holds runs out to choose the service's form."""
+    the others' taxis were busy all period), and then ``nhat`` counts the taxis there (:func:`present`)."""
 
     t: np.ndarray
     nhat: np.ndarray
@@ -421,26 +418,12 @@ class Observations:
     moved: np.ndarray | None = None
     out: np.ndarray | None = None
     sent_out: np.ndarray | None = None
-    group: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.t)
 
     def movers(self) -> np.ndarray:
         return np.zeros_like(self.nhat) if self.moved is None else self.moved
-
-    def subset(self, keep: np.ndarray) -> "Observations":
-        """The records where ``keep`` [R] (bool) holds."""
-        return Observations(**{f.name: None if (v := getattr(self, f.name)) is None else v[keep]
-                               for f in dataclasses.fields(self)})
-
-    def held_out(self) -> list[np.ndarray]:
-        """One mask [R] per group, its records (leave one SUMO seed out); none where fewer than
-        two groups are known."""
-        if self.group is None:
-            return []
-        groups = np.unique(self.group)
-        return [self.group == g for g in groups] if len(groups) >= 2 else []
 
     @staticmethod
     def concat(parts: list["Observations"]) -> "Observations":
@@ -449,8 +432,7 @@ class Observations:
         moves = {}
         if all(p.out is not None and p.sent_out is not None for p in parts):
             moves = {k: np.concatenate([getattr(p, k) for p in parts]) for k in ("out", "sent_out")}
-        group = np.concatenate([p.group for p in parts]) if all(p.group is not None for p in parts) else None
-        return Observations(*cols, moved=moved, group=group, **moves)
+        return Observations(*cols, moved=moved, **moves)
 
 
 SMOOTH = ("all", "arrivals")
@@ -527,16 +509,32 @@ def fit(obs: Observations, horizon: int, W: np.ndarray, zones: list[str], sweeps
     the factors in each round.
 
     ``sharpness`` is held fixed through the descent (the other parameters adapt to it, so a
-    descent step on it alone stalls): ``None`` chooses it from ``SHARPNESS_GRID``, and ``smooth``
-    ``None`` the form from ``SMOOTH`` (where the records have taxis that moved in; else
-    ``"all"``), see :func:`_select`. ``made`` is measured, not fitted (:func:`fit_made`).
-    ``progress``: called once after each sweep of any of these fits (:func:`fit_sweeps` of them
-    in all).
+    descent step on it alone stalls): ``None`` tries each of ``SHARPNESS_GRID`` for two
+    sweeps, then fits the ``SCREENED`` best of them (least squared error; ties: the sharper)
+    for ``sweeps`` each and keeps the best of those (two sweeps can rank them wrongly: on noise-free
+    data made with the hard minimum the screen's first, 6, ended at 1.7x the error of the hard
+    minimum fitted in full).
+    ``smooth`` ``None``: each form of ``SMOOTH`` is fitted so (where the records have taxis that
+    moved in), and the one with the least squared error kept (ties: ``"all"``). ``made`` is
+    measured, not fitted (:func:`fit_made`). ``progress``: called once after each sweep of any of
+    these fits (:func:`fit_sweeps` of them in all).
     """
-    forms, grid = _candidates(obs, sharpness, smooth)
-    if len(forms) > 1 or len(grid) > 1:
-        return _select(obs, horizon, W, zones, sweeps, ridge, citywide, forms, grid, progress)
-    smooth, sharpness = forms[0], grid[0]
+    movers = obs.moved is not None and obs.moved.sum() > 0
+    if smooth is None:  # each form fitted in full (a short descent ranks them wrongly), the better kept
+        if not movers:
+            smooth = "all"
+        else:
+            fits = [fit(obs, horizon, W, zones, sweeps, ridge, citywide, sharpness, sm, progress) for sm in SMOOTH]
+            sse = np.asarray([f.meta["fit_sse"] for f in fits])
+            return fits[int(np.flatnonzero(sse <= sse.min() * (1 + 1e-9))[0])]
+    if sharpness is None:  # a short descent screens the grid; the best SCREENED of it are fitted in full
+        sse = np.asarray([fit(obs, horizon, W, zones, 2, ridge, citywide, float(p), smooth, progress).meta["fit_sse"]
+                          for p in SHARPNESS_GRID])
+        order = np.lexsort((-np.arange(len(sse)), sse))[:SCREENED]  # least error first (ties: the sharper)
+        fits = [fit(obs, horizon, W, zones, sweeps, ridge, citywide, float(SHARPNESS_GRID[i]), smooth, progress)
+                for i in order]
+        full = np.asarray([f.meta["fit_sse"] for f in fits])
+        return fits[int(np.flatnonzero(full <= full.min() * (1 + 1e-9))[0])]
     Z = obs.nhat.shape[1]
     served = obs.own + obs.cross
     rho = 1.0
@@ -609,68 +607,10 @@ def fit(obs: Observations, horizon: int, W: np.ndarray, zones: list[str], sweeps
                        made=fit_made(obs, horizon), smooth=smooth)
 
 
-def _candidates(obs: Observations, sharpness: float | None, smooth: str | None) -> tuple[list[str], list[float]]:
-    """The service forms and sharpness values :func:`fit` chooses among."""
-    movers = obs.moved is not None and obs.moved.sum() > 0
-    forms = list(SMOOTH) if smooth is None and movers else [smooth or "all"]
-    grid = [float(p) for p in SHARPNESS_GRID] if sharpness is None else [float(sharpness)]
-    return forms, grid
-
-
-def heldout_error(cal: "Calibration", obs: Observations, W: np.ndarray) -> float:
-    """Squared error of the passengers served per record and zone that ``cal`` predicts for ``obs``."""
-    return float(((predict(cal, obs, W).served - obs.own - obs.cross) ** 2).sum())
-
-
-def _select(obs: Observations, horizon: int, W: np.ndarray, zones: list[str], sweeps: int, ridge: float,
-            citywide: bool, forms: list[str], grid: list[float], progress) -> "Calibration":
-    """:func:`fit` with the service form and sharpness of least error: for each form, a short
-    descent (two sweeps) screens the sharpness grid and the ``SCREENED`` best of it (ties: the
-    sharper) are fitted in full (two sweeps can rank them wrongly: on noise-free data made with
-    the hard minimum the screen's first, 6, ended at 1.7x the error of the hard minimum fitted in
-    full); ties between forms: the first (``"all"``).
-
-    The error is the held-out one where the records come from two SUMO seeds or more
-    (``obs.group``): each seed's runs predicted by the fit to the others' (leave one seed out), then
-    the chosen form fitted to all. In-sample, a sharper minimum's extra freedom won: on grid9 (fit
-    seeds 0 1) the in-sample error chose sharpness 3, while held out 1 had 16% less error
-    (3335 against 3984) and on three unseen seeds 18% less (2397 against 2906). Without groups,
-    the in-sample error (``fit_sse``)."""
-    folds = obs.held_out()
-
-    def score(smooth: str, p: float, n: int) -> tuple[float, "Calibration | None"]:
-        if not folds:
-            cal = fit(obs, horizon, W, zones, n, ridge, citywide, p, smooth, progress)
-            return cal.meta["fit_sse"], cal
-        return sum(heldout_error(fit(obs.subset(~held), horizon, W, zones, n, ridge, citywide, p, smooth, progress),
-                                 obs.subset(held), W) for held in folds), None
-
-    tried: list[tuple[float, str, float, "Calibration | None"]] = []
-    for smooth in forms:
-        best = grid
-        if len(grid) > SCREENED:
-            screen = np.asarray([score(smooth, p, 2)[0] for p in grid])
-            best = [grid[i] for i in np.lexsort((-np.arange(len(grid)), screen))[:SCREENED]]
-        for p in best:
-            err, cal = score(smooth, p, sweeps)
-            tried.append((err, smooth, p, cal))
-    errors = np.asarray([e for e, *_ in tried])
-    err, smooth, p, cal = tried[int(np.flatnonzero(errors <= errors.min() * (1 + 1e-9))[0])]
-    if cal is None:  # chosen on held-out seeds: fitted to them all
-        cal = fit(obs, horizon, W, zones, sweeps, ridge, citywide, p, smooth, progress)
-        cal.meta["heldout_sse"] = round(err, 2)
-        cal.meta["heldout_seeds"] = len(folds)
-    return cal
-
-
 def fit_sweeps(obs: Observations, sweeps: int = 6, sharpness: float | None = None, smooth: str | None = None) -> int:
     """How many sweeps :func:`fit` makes with these arguments (for a progress bar)."""
-    forms, grid = _candidates(obs, sharpness, smooth)
-    if len(forms) == 1 and len(grid) == 1:
-        return sweeps
-    folds = len(obs.held_out())
-    per_form = (2 * len(grid) if len(grid) > SCREENED else 0) + min(len(grid), SCREENED) * sweeps
-    return len(forms) * per_form * max(folds, 1) + (sweeps if folds else 0)
+    forms = len(SMOOTH) if smooth is None and obs.moved is not None and obs.moved.sum() > 0 else 1
+    return forms * ((2 * len(SHARPNESS_GRID) + (SCREENED - 1) * sweeps if sharpness is None else 0) + sweeps)
 
 
 MADE_PRIOR = 10.0  # moves: how many a zone's own share needs to count as much as its period's
@@ -705,6 +645,6 @@ def predict(cal: Calibration, obs: Observations, W: np.ndarray) -> Service:
                    sharpness=cal.sharpness, smooth=cal.smooth)  # (nhat: the taxis there, see Observations)
 
 
-__all__ = ["Calibration", "Observations", "Service", "service", "present", "drivers", "fit_made", "neighbour_shares", "fit", "fit_sweeps", "heldout_error", "predict",
+__all__ = ["Calibration", "Observations", "Service", "service", "present", "drivers", "fit_made", "neighbour_shares", "fit", "fit_sweeps", "predict",
            "load_calibration", "save_calibration", "smooth_min", "KAPPA_GRID", "BETA_GRID", "FACTOR_GRID",
            "RHO_GRID", "SHARPNESS_GRID", "SCREENED"]

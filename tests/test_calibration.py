@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cdec_sumo.calibration import (Calibration, Observations, drivers, fit, fit_made, heldout_error, load_calibration,
+from cdec_sumo.calibration import (Calibration, Observations, drivers, fit, fit_made, load_calibration,
                                    neighbour_shares, present, save_calibration, service, smooth_min)
 from cdec_sumo.domains.taxi import TaxiDomain
 from cdec_sumo.errors import InputError
@@ -337,13 +337,6 @@ def test_the_fits_progress_counts_every_sweep(moves):
     fit(obs, scen.horizon, neighbour_shares(scen.neighbors, Z), list(scen.zone_ids), sweeps=3,
         progress=lambda: calls.append(1))
     assert len(calls) == fit_sweeps(obs, sweeps=3) == (2 if moves else 1) * (2 * 11 + SCREENED * 3)
-    # records of two SUMO seeds: each candidate fitted once per seed held out, then the chosen to all
-    obs = dataclasses.replace(obs, group=np.arange(R) % 2)
-    calls.clear()
-    cal = fit(obs, scen.horizon, neighbour_shares(scen.neighbors, Z), list(scen.zone_ids), sweeps=3,
-              progress=lambda: calls.append(1))
-    assert len(calls) == fit_sweeps(obs, sweeps=3) == (2 if moves else 1) * (2 * 11 + SCREENED * 3) * 2 + 3
-    assert cal.meta["heldout_seeds"] == 2 and cal.meta["heldout_sse"] > 0
 
 def test_native_calibration_with_gamma_round_trips_and_stays_exact(tmp_path):
     """A [native] part with gamma: read back as written, a bad gamma is one line, and the
@@ -442,15 +435,6 @@ def test_fit_recovers_a_smooth_saturation(tmp_path):
     hard = fit(obs, domain.horizon, W, zones, ridge=0.0, sharpness=math.inf)
     assert 0.75 <= cal.sharpness <= 1.5
     assert hard.meta["fit_sse"] > 3 * cal.meta["fit_sse"]
-    # chosen on held-out records (two groups, each predicted by the fit to the other): the same
-    # saturation, and the hard minimum predicts the held-out records far worse
-    halves = dataclasses.replace(obs, group=np.arange(len(obs)) % 2)
-    held = fit(halves, domain.horizon, W, zones, ridge=0.0)
-    assert 0.75 <= held.sharpness <= 1.5 and "heldout_sse" in held.meta
-    masks = halves.held_out()
-    hard_held = sum(heldout_error(fit(halves.subset(~m), domain.horizon, W, zones, ridge=0.0, sharpness=math.inf),
-                                  halves.subset(m), W) for m in masks)
-    assert hard_held > 3 * held.meta["heldout_sse"]
 
 
 def test_only_the_arrivals_saturate_smoothly_in_the_arrivals_form():
@@ -499,7 +483,6 @@ def test_calibrate_command_on_a_small_grid(tmp_path, capsys):
     assert main(args) == 0
     printed = capsys.readouterr().out
     assert "largest |error|" in printed and "[calibration]" in printed
-    assert "both chosen in-sample: one fit seed" in printed  # (two or more: on each held out)
     # each test run's line ends with the share served by another zone's taxis, SUMO's and the model's
     report = printed[printed.index("cross SUMO"):].splitlines()[1:3]
     assert len(report) == 2 and all(re.fullmatch(r".* \d+\.\d% +\d+\.\d%", line) for line in report)

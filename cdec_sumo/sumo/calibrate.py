@@ -192,8 +192,7 @@ def observations(df: pd.DataFrame, zones: list[str]):
     else:
         out = sent_out = None
     return Observations(t=t, nhat=nhat, d=arrays["requests"], own=arrays["own"], cross=arrays["cross"],
-                        moved=moved, out=out, sent_out=sent_out,
-                        group=df.index.get_level_values("seed").to_numpy(int))
+                        moved=moved, out=out, sent_out=sent_out)
 
 
 # ---------------------------------------------------------------------- running
@@ -470,9 +469,7 @@ def run_calibrate(args) -> int:
             f"kappa {cal.kappa.min():.2f}..{cal.kappa.max():.2f} trips per taxi and period, "
             f"beta {cal.beta.min():.2f}..{cal.beta.max():.2f}, rho {cal.rho:.2f} (a mover's share of a stayer's capacity), "
             f"sharpness {cal.sharpness:g} (inf: service saturates abruptly), smooth {cal.smooth} (the capacity that "
-            f"saturates smoothly: all, or only the taxis that moved in; "
-            + ("both chosen on each fit seed held out in turn)" if "heldout_seeds" in cal.meta
-               else "both chosen in-sample: one fit seed)")
+            f"saturates smoothly: all, or only the taxis that moved in)"
             + ("" if cal.made is None else f", made {cal.made.min():.2f}..{cal.made.max():.2f} (the share of "
                f"a zone's moves that taxis make; the others are busy all period)"))
     text = [head]
