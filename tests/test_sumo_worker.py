@@ -105,3 +105,58 @@ def test_input_errors_and_results_come_back_from_the_worker():
 
     out = run_in_child(good)
     assert (out.final, out.last, out.died) == ("all", "half", False)
+
+
+# A parent that runs ``run_in_child`` on a worker streaming large snapshots (a run of a big city
+# sends its whole count tables after every period) and gets Ctrl-C while it reads them. The
+# interrupt goes to the parent alone, as ``kill -INT`` does; it prints what came back.
+_STREAM = r'''
+import json, os, signal, sys, threading
+import numpy as np
+from cdec_sumo.sumo.worker import run_in_child
+
+swallow = sys.argv[1] == "stuck"  # the work ignores the first Ctrl-C, as a hung SUMO would
+
+def work(observer, report):
+    i = 0
+    while True:
+        try:
+            report((i, np.full(500_000, i, dtype=np.int32)))
+            observer.on_period(i)
+            i += 1
+        except KeyboardInterrupt:
+            if not swallow:
+                raise
+
+class Trigger:
+    step_stride_s = 1.0
+    calls = 0
+    def on_period(self, i):
+        self.calls += 1
+        if self.calls in (3, 40):  # the second only matters to a worker that did not stop
+            threading.Timer(0.05, os.kill, (os.getpid(), signal.SIGINT)).start()
+
+out = run_in_child(work, Trigger())
+i, arr = out.last
+print(json.dumps({"interrupted": out.interrupted, "whole": bool((arr == i).all()) and arr.size == 500_000,
+                  "signal": out.signal, "final": out.final}))
+'''
+
+
+@pytest.mark.parametrize("worker", ["stops", "stuck"])
+def test_ctrl_c_while_reading_the_worker_ends_with_the_last_whole_snapshot(worker):
+    """Ctrl-C lands inside the parent's read of a snapshot: the parent neither loses the pipe's
+    framing nor waits for a worker that never heard of it; a worker that will not stop is killed
+    by a second Ctrl-C. Either way the caller gets ``interrupted`` and a whole snapshot."""
+    import subprocess
+    import sys
+
+    proc = subprocess.run([sys.executable, "-c", _STREAM, worker], capture_output=True, text=True, timeout=120,
+                          preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    got = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert got["interrupted"] and got["whole"] and got["final"] is None
+    if worker == "stuck":
+        assert got["signal"] == signal.SIGKILL
+    else:
+        assert got["signal"] is None  # it stopped by itself and reported

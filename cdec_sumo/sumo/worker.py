@@ -11,8 +11,13 @@ forks a worker that does the SUMO run and streams to the parent, over a pipe,
 * the final result, or the exception that ended the work.
 
 If the worker dies (a signal, or an exit without a result) the parent gets the last
-snapshot and how the worker died. Ctrl-C reaches both: the worker stops SUMO cleanly and
-sends what it has; the parent waits for it, then raises ``KeyboardInterrupt``.
+snapshot and how the worker died. Ctrl-C: while it waits on the worker the parent never
+raises inside a read (that would cut a message in two and leave the pipe unreadable); it
+passes the interrupt on to the worker, which stops SUMO cleanly and sends what it has; a
+second Ctrl-C kills the worker, and the parent keeps the last whole snapshot. Either way the
+caller gets ``interrupted`` and saves ``last``. Whatever else ends the wait (an error in the
+parent's observer), the worker is killed and reaped before the error goes on, so no worker
+is left blocked on a full pipe.
 
 Fork (Linux) keeps everything the parent built (policy, torch modules, demand) without
 pickling it; where fork is not available the work runs in this process.
@@ -25,6 +30,7 @@ import multiprocessing as mp
 import os
 import signal
 import sys
+import threading
 import traceback
 from dataclasses import dataclass
 from typing import Any, Callable
@@ -63,10 +69,20 @@ class _ProxyObserver:
         self.step_stride_s = step_stride_s
 
     def on_step(self, *args) -> None:
-        self._conn.send(("on_step", args))
+        _send(self._conn, ("on_step", args))
 
     def on_period(self, *args) -> None:
-        self._conn.send(("on_period", args))
+        _send(self._conn, ("on_period", args))
+
+
+def _send(conn, message) -> None:
+    """Send one whole message: a Ctrl-C that comes meanwhile is raised after it, not inside it
+    (a message cut in two would leave the parent unable to read the pipe)."""
+    signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    try:
+        conn.send(message)
+    finally:
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
 
 
 def can_fork() -> bool:
@@ -96,30 +112,49 @@ def run_in_child(work: Callable[[Any, Callable[[Any], None]], Any], observer=Non
     send.close()  # the parent's copy: EOF on recv once the worker is gone
     out = ChildOutcome()
     error = None
-    interrupted = False
-    while True:
+    interrupts: list[int] = []
+
+    def on_sigint(_signum, _frame) -> None:
+        # Never raise here: an exception inside ``recv`` loses the pipe's framing. The first
+        # Ctrl-C asks the worker to stop (a terminal sends it one too; the worker takes one),
+        # the second ends it.
+        interrupts.append(1)
+        with_signal = signal.SIGINT if len(interrupts) == 1 else signal.SIGKILL
         try:
-            kind, payload = recv.recv()
-        except EOFError:
-            break
-        except KeyboardInterrupt:  # the worker got it too: let it stop SUMO and report
-            interrupted = True
-            continue
-        if kind in ("on_step", "on_period"):
-            if observer is not None:
-                getattr(observer, kind)(*payload)
-        elif kind == "snapshot":
-            out.last = payload
-        elif kind == "final":
-            out.final = payload
-        elif kind == "error":
-            error = payload
-    recv.close()
-    proc.join()
+            os.kill(proc.pid, with_signal)
+        except ProcessLookupError:
+            pass
+
+    previous = None
+    try:
+        if threading.current_thread() is threading.main_thread():  # elsewhere Python delivers no signals
+            previous = signal.signal(signal.SIGINT, on_sigint)
+        while True:
+            try:
+                kind, payload = recv.recv()
+            except (EOFError, OSError):  # the worker is gone (killed mid-message: OSError)
+                break
+            if kind in ("on_step", "on_period"):
+                if observer is not None:
+                    getattr(observer, kind)(*payload)
+            elif kind == "snapshot":
+                out.last = payload
+            elif kind == "final":
+                out.final = payload
+            elif kind == "error":
+                error = payload
+        proc.join()
+    except BaseException:
+        _end(proc)  # the worker may be blocked writing to a pipe nobody reads
+        raise
+    finally:
+        recv.close()
+        if previous is not None:
+            signal.signal(signal.SIGINT, previous)
     out.exitcode = proc.exitcode
     if proc.exitcode is not None and proc.exitcode < 0:
         out.signal = -proc.exitcode
-    if interrupted or (error is not None and error[0] == "interrupt"):
+    if interrupts or (error is not None and error[0] == "interrupt"):
         out.interrupted = True
         return out
     if error is not None:
@@ -130,18 +165,33 @@ def run_in_child(work: Callable[[Any, Callable[[Any], None]], Any], observer=Non
     return out
 
 
+def _end(proc) -> None:
+    """Kill the worker and reap it."""
+    if proc.is_alive():
+        proc.kill()
+    proc.join(timeout=10)
+
+
 def _child(work, conn, stride) -> None:
     observer = _ProxyObserver(conn, stride) if stride is not None else None
+
+    def stop_once(_signum, _frame) -> None:
+        # A Ctrl-C at a terminal reaches the worker twice (its own, and the parent's): the
+        # first stops the work, later ones must not cut the worker's report short.
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGINT, stop_once)
     try:
-        final = work(observer, lambda snap: conn.send(("snapshot", snap)))
-        conn.send(("final", final))
+        final = work(observer, lambda snap: _send(conn, ("snapshot", snap)))
+        _send(conn, ("final", final))
     except KeyboardInterrupt:
-        conn.send(("error", ("interrupt", None)))
+        _send(conn, ("error", ("interrupt", None)))
     except BaseException as err:  # noqa: BLE001 - everything goes back to the parent
         try:
-            conn.send(("error", ("exception", err)))
+            _send(conn, ("error", ("exception", err)))
         except Exception:  # not picklable: send its traceback
-            conn.send(("error", ("traceback", traceback.format_exc())))
+            _send(conn, ("error", ("traceback", traceback.format_exc())))
     finally:
         conn.close()
 
