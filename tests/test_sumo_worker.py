@@ -119,7 +119,7 @@ swallow = sys.argv[1] == "stuck"  # the work ignores the first Ctrl-C, as a hung
 
 def work(observer, report):
     i = 0
-    while True:
+    while i < 20_000:  # ends by itself (~a minute) whatever happens to the parent
         try:
             report((i, np.full(500_000, i, dtype=np.int32)))
             observer.on_period(i)
@@ -160,3 +160,50 @@ def test_ctrl_c_while_reading_the_worker_ends_with_the_last_whole_snapshot(worke
         assert got["signal"] == signal.SIGKILL
     else:
         assert got["signal"] is None  # it stopped by itself and reported
+
+
+def test_a_worker_whose_parent_is_killed_does_not_outlive_it(tmp_path):
+    """``kill -9`` of the CLI while its worker streams: the worker's next send fails (the fork's
+    copy of the read end is closed) and it exits, instead of blocking forever on a full pipe."""
+    import subprocess
+    import sys
+    import time
+
+    pid_file = tmp_path / "worker.pid"
+    script = f'''
+import os, time
+import numpy as np
+from cdec_sumo.sumo.worker import run_in_child
+
+def work(observer, report):
+    open({str(pid_file)!r}, "w").write(str(os.getpid()))
+    for i in range(100_000):
+        report(np.full(100_000, i))
+    return "done"
+
+run_in_child(work)
+'''
+    proc = subprocess.Popen([sys.executable, "-c", script])
+    deadline = time.monotonic() + 60
+    while not pid_file.exists() or not pid_file.read_text():
+        assert time.monotonic() < deadline and proc.poll() is None
+        time.sleep(0.05)
+    worker = int(pid_file.read_text())
+    time.sleep(0.5)
+    proc.kill()
+    proc.wait()
+    deadline = time.monotonic() + 30
+    while _alive(worker):
+        if time.monotonic() > deadline:
+            os.kill(worker, signal.SIGKILL)
+            pytest.fail("the worker outlived its killed parent by 30 s")
+        time.sleep(0.1)
+
+
+def _alive(pid: int) -> bool:
+    """True while ``pid`` runs (a zombie, exited but not reaped, counts as gone)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except FileNotFoundError:
+        return False

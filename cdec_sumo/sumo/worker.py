@@ -106,7 +106,7 @@ def run_in_child(work: Callable[[Any, Callable[[Any], None]], Any], observer=Non
         sys.modules["torch"].set_num_threads(1)
     ctx = mp.get_context("fork")
     recv, send = ctx.Pipe(duplex=False)
-    proc = ctx.Process(target=_child, args=(work, send, None if observer is None else observer.step_stride_s),
+    proc = ctx.Process(target=_child, args=(work, send, recv, None if observer is None else observer.step_stride_s),
                        daemon=True)
     proc.start()
     send.close()  # the parent's copy: EOF on recv once the worker is gone
@@ -172,7 +172,10 @@ def _end(proc) -> None:
     proc.join(timeout=10)
 
 
-def _child(work, conn, stride) -> None:
+def _child(work, conn, parent_end, stride) -> None:
+    # The fork copied the parent's read end: closed here, so a parent that dies (kill -9) takes
+    # the pipe with it and the worker's next send fails, instead of blocking forever on a full pipe.
+    parent_end.close()
     observer = _ProxyObserver(conn, stride) if stride is not None else None
 
     def stop_once(_signum, _frame) -> None:
