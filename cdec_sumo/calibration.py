@@ -35,10 +35,17 @@ One period, per zone (``nhat`` taxis arriving, ``d`` passengers, ``N(n)`` neighb
 
 SUMO's own dispatch (``[native]``) matches city-wide, not only with neighbours: a third stage
 with ``gamma[z]``, the share of what is still unmet that the spare taxis of the whole city serve
-(``gamma`` is fitted for ``[native]`` only; the bridge dispatches to neighbours at most)::
+(``gamma`` is fitted for ``[native]`` only; the bridge dispatches to neighbours at most). A taxi
+sent across the city spends most of a period reaching its passenger, so each spare taxi drives
+at most one such trip per period: the stage offers a zone's spare capacity over ``max(kappa, 1)``
+(its idle taxis where a taxi serves more than one trip a period), not its spare trips. (Offered as trips, the short trips of a busy centre, kappa ~ 10,
+let a few idle taxis there serve the whole city, and the fit had to bend ``kappa`` period by
+period to make SUMO's collapse happen at the fit seeds' time; as taxis, the collapse comes from
+the counts: on held-out seeds the largest served error fell from 8.3% to 4.3% on grid9 and from
+4.0% to 0.1% on grid4-event, whose n_s TV fell from 10% to 6%)::
 
-    unmet2 = unmet - cross;  spare2[n] = spare[n] - sum_z used[n, z];  U = sum_z gamma[z] unmet2[z]
-    far[z] = gamma[z] unmet2[z] min(1, sum spare2 / U);  used[n, z] += far[z] spare2[n] / sum spare2
+    unmet2 = unmet - cross;  idle[n] = (spare[n] - sum_z used[n, z]) / max(kappa[n], 1);  U = sum_z gamma[z] unmet2[z]
+    far[z] = gamma[z] unmet2[z] min(1, sum idle / U);  used[n, z] += far[z] idle[n] / sum idle
 
 Who drives the trips (:func:`drivers`): the capacity may let a zone's taxis serve more trips
 than it has taxis; in SUMO those trips are mostly driven by other free taxis nearby. So each
@@ -200,10 +207,11 @@ def service(nhat: np.ndarray, dz: np.ndarray, kappa: np.ndarray, beta: np.ndarra
     if gamma is not None:
         spare2 = np.maximum(spare - taken, 0.0)  # [B, n]
         want = gamma * (unmet - cross)  # [B, z]
-        pool, total = spare2.sum(-1, keepdims=True), want.sum(-1, keepdims=True)
+        idle = spare2 / np.maximum(kappa, 1.0)  # a far pickup takes a period: one trip per idle taxi at most
+        pool, total = idle.sum(-1, keepdims=True), want.sum(-1, keepdims=True)
         with np.errstate(divide="ignore", invalid="ignore"):
             far = want * np.where(total > 0, np.minimum(1.0, pool / total), 0.0)
-            share = np.where(pool > 0, spare2 / pool, 0.0)
+            share = np.where(pool > 0, idle / pool, 0.0)
         taken = taken + share * far.sum(-1, keepdims=True)
         if pairs:
             used = used + share[..., :, None] * far[..., None, :]

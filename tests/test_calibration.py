@@ -257,8 +257,9 @@ def test_drivers_keep_every_served_trip_and_one_taxi_per_trip():
 
 
 def test_citywide_stage_conserves_trips_and_matches_what_the_city_can_serve():
-    """With gamma = 1 and a neighbourless city (beta = 0) every passenger the city's spare
-    capacity can take is served, wherever the taxis are; gamma = 0 is the two-stage service."""
+    """With gamma = 1 and a neighbourless city (beta = 0) every passenger the city's idle taxis
+    can take (one far trip each) is served, wherever the taxis are; gamma = 0 is the two-stage
+    service."""
     rng = np.random.default_rng(1)
     scen = load_scenario("scenarios/tiny")
     Z = scen.n_zones
@@ -267,9 +268,14 @@ def test_citywide_stage_conserves_trips_and_matches_what_the_city_can_serve():
     dz = rng.poisson(5, (40, Z)).astype(float)
     kappa, beta = rng.uniform(0.5, 2, Z), np.zeros(Z)
     sv = service(nhat, dz, kappa, beta, W, np.ones(Z))
-    np.testing.assert_allclose(sv.served.sum(-1), np.minimum(dz.sum(-1), (kappa * nhat).sum(-1)))
+    own = np.minimum(dz, kappa * nhat)  # each zone's own service (p = inf: the hard minimum)
+    idle = (kappa * nhat - own) / np.maximum(kappa, 1.0)  # one trip across the city per idle taxi at most
+    np.testing.assert_allclose(sv.own, own)
+    np.testing.assert_allclose(sv.served.sum(-1), own.sum(-1) + np.minimum((dz - own).sum(-1), idle.sum(-1)))
     np.testing.assert_allclose(sv.served_by.sum(-1), sv.served.sum(-1))
     assert (sv.served_by <= kappa * nhat + 1e-9).all() and (sv.served <= dz + 1e-9).all()
+    far = sv.served_by - own  # the far trips each zone's taxis drive: at most one per idle taxi
+    assert (far <= idle + 1e-9).all() and (far > 1e-9).any()
     b = rng.uniform(0, 1, Z)
     np.testing.assert_allclose(service(nhat, dz, kappa, b, W, np.zeros(Z)).used, service(nhat, dz, kappa, b, W).used)
 
