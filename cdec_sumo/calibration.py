@@ -38,11 +38,12 @@ with ``gamma[z]``, the share of what is still unmet that the spare taxis of the 
 (``gamma`` is fitted for ``[native]`` only; the bridge dispatches to neighbours at most). A taxi
 sent across the city spends most of a period reaching its passenger, so each spare taxi drives
 at most one such trip per period: the stage offers a zone's spare capacity over ``max(kappa, 1)``
-(its idle taxis where a taxi serves more than one trip a period), not its spare trips. (Offered as trips, the short trips of a busy centre, kappa ~ 10,
-let a few idle taxis there serve the whole city, and the fit had to bend ``kappa`` period by
-period to make SUMO's collapse happen at the fit seeds' time; as taxis, the collapse comes from
-the counts: on held-out seeds the largest served error fell from 8.3% to 4.3% on grid9 and from
-4.0% to 0.1% on grid4-event, whose n_s TV fell from 10% to 6%)::
+(its idle taxis where a taxi serves more than one trip a period), not its spare trips.
+(Offered as trips, the short trips of a busy centre, kappa ~ 10, let a few idle taxis there
+serve the whole city, and the fit had to bend ``kappa`` period by period to make SUMO's
+collapse happen at the fit seeds' time; as taxis, the collapse comes from the counts: on
+held-out seeds the largest served error fell from 8.3% to 4.6% on grid9 and from 4.0% to 1.7%
+on grid4-event, whose n_s TV fell from 9.7% to 7.0%)::
 
     unmet2 = unmet - cross;  idle[n] = (spare[n] - sum_z used[n, z]) / max(kappa[n], 1);  U = sum_z gamma[z] unmet2[z]
     far[z] = gamma[z] unmet2[z] min(1, sum idle / U);  used[n, z] += far[z] idle[n] / sum idle

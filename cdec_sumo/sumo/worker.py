@@ -75,14 +75,22 @@ class _ProxyObserver:
         _send(self._conn, ("on_period", args))
 
 
+_sending = False  # the worker is inside a send: its Ctrl-C handler holds the interrupt back
+_held = False  # a Ctrl-C came during the send
+
+
 def _send(conn, message) -> None:
     """Send one whole message: a Ctrl-C that comes meanwhile is raised after it, not inside it
     (a message cut in two would leave the parent unable to read the pipe)."""
-    signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    global _sending, _held
+    _sending = True
     try:
         conn.send(message)
     finally:
-        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
+        _sending = False
+    if _held:
+        _held = False
+        raise KeyboardInterrupt
 
 
 def can_fork() -> bool:
@@ -181,7 +189,11 @@ def _child(work, conn, parent_end, stride) -> None:
     def stop_once(_signum, _frame) -> None:
         # A Ctrl-C at a terminal reaches the worker twice (its own, and the parent's): the
         # first stops the work, later ones must not cut the worker's report short.
+        global _held
         signal.signal(signal.SIGINT, signal.SIG_IGN)
+        if _sending:
+            _held = True  # raised once the message is whole (_send)
+            return
         raise KeyboardInterrupt
 
     signal.signal(signal.SIGINT, stop_once)
