@@ -12,6 +12,9 @@ import faulthandler
 import json
 import os
 import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -148,9 +151,6 @@ def test_ctrl_c_while_reading_the_worker_ends_with_the_last_whole_snapshot(worke
     """Ctrl-C lands inside the parent's read of a snapshot: the parent neither loses the pipe's
     framing nor waits for a worker that never heard of it; a worker that will not stop is killed
     by a second Ctrl-C. Either way the caller gets ``interrupted`` and a whole snapshot."""
-    import subprocess
-    import sys
-
     proc = subprocess.run([sys.executable, "-c", _STREAM, worker], capture_output=True, text=True, timeout=120,
                           preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     assert proc.returncode == 0, proc.stderr[-2000:]
@@ -165,10 +165,6 @@ def test_ctrl_c_while_reading_the_worker_ends_with_the_last_whole_snapshot(worke
 def test_a_worker_whose_parent_is_killed_does_not_outlive_it(tmp_path):
     """``kill -9`` of the CLI while its worker streams: the worker's next send fails (the fork's
     copy of the read end is closed) and it exits, instead of blocking forever on a full pipe."""
-    import subprocess
-    import sys
-    import time
-
     pid_file = tmp_path / "worker.pid"
     script = f'''
 import os, time
