@@ -87,7 +87,7 @@ def _simulate(args) -> int:
                                 "seed": seed, "episodes_asked": args.episodes, "periods": scen.horizon})
     try:
         result = run_simulation(domain, policy, args.episodes, seed, tables, batch=args.batch,
-                                on_batch=recorder.log_rollout if recorder else None)
+                                progress=not args.no_progress, on_batch=recorder.log_rollout if recorder else None)
     except BaseException:
         with sigint_deferred(), contextlib.suppress(OSError):  # the disk may still be full
             tables.finish("failed")
@@ -112,6 +112,9 @@ def _simulate(args) -> int:
               f"those are saved", file=sys.stderr)
         return 130
     return 0
+
+
+LONG_COMMANDS = ("simulate", "train", "evaluate", "validate", "calibrate", "sweep")  # they take --no-progress
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -152,6 +155,9 @@ def build_parser() -> argparse.ArgumentParser:
             continue
         getattr(mod, adder)(p)
         p.set_defaults(run=getattr(mod, runner))
+    for name, p in sub.choices.items():
+        if name in LONG_COMMANDS:
+            p.add_argument("--no-progress", action="store_true", help="no progress bar (logs, scripts)")
     return parser
 
 

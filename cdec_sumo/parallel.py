@@ -87,15 +87,15 @@ def _reachable(address: str, timeout_s: float = 5.0) -> None:
 
 
 def map_jobs(fn: Callable[..., Any], jobs: list[tuple], *, workers: int = 1, address: str | None = None,
-             label: str = "jobs") -> Iterator[tuple[int, Any]]:
-    """``(k, fn(*jobs[k]))`` for every job, as they finish, with a progress bar.
+             label: str = "jobs", progress: bool = True) -> Iterator[tuple[int, Any]]:
+    """``(k, fn(*jobs[k]))`` for every job, as they finish, with a progress bar (``progress``).
 
     An exception in a job is raised here (Ray's wrapping removed where it can be), after the
     jobs still running have been cancelled.
     """
     if not jobs:
         return
-    bar = tqdm(total=len(jobs), unit="job", desc=label, leave=False)
+    bar = tqdm(total=len(jobs), unit="job", desc=label, leave=False, disable=not progress)
     try:
         if not ray_wanted(workers, address):
             for k, job in enumerate(jobs):
@@ -134,7 +134,8 @@ def map_jobs(fn: Callable[..., Any], jobs: list[tuple], *, workers: int = 1, add
 
 def run_jobs(fn: Callable[..., dict], jobs: list[tuple], cache: Path | None = None, *, workers: int = 1,
              address: str | None = None, describe: Callable[[dict], str] = lambda row: "",
-             label: str = "runs", name: Callable[[tuple], str] | None = None) -> list[dict]:
+             label: str = "runs", name: Callable[[tuple], str] | None = None,
+             progress: bool = True) -> list[dict]:
     """``fn(*job)`` (a JSON-able dict) for every job, in the order of ``jobs``; with ``cache``,
     each result is kept as ``cache/<name(job)>.json`` (default: the job's parts joined by '-')
     and found there next time."""
@@ -152,7 +153,7 @@ def run_jobs(fn: Callable[..., dict], jobs: list[tuple], cache: Path | None = No
     print(f"{len(jobs)} {label}: {len(done)}{where}, {len(pending)} to do, {_how(workers, address)}", flush=True)
     t0 = time.perf_counter()
     for i, (j, row) in enumerate(map_jobs(fn, [jobs[k] for k in pending], workers=workers, address=address,
-                                          label=label), 1):
+                                          label=label, progress=progress), 1):
         k = pending[j]
         if cache is not None:
             tmp = path_of[k].with_suffix(".tmp")

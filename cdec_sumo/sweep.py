@@ -141,7 +141,7 @@ def run_sweep(args) -> int:
         return job_name((*[f"{k}{v:g}" for k, v in over.items()], job[2], job[3]))
 
     rows = run_jobs(cell, jobs, cells, workers=args.workers, address=args.address, name=name, label="cells",
-                    describe=lambda r: f"objective {r['objective']:.1f}"
+                    progress=not args.no_progress, describe=lambda r: f"objective {r['objective']:.1f}"
                                        + (f", served {r['served_share']:.1%}" if "served_share" in r else ""))
     table = pd.DataFrame(rows)
     write_table(table, out / "sweep.parquet")

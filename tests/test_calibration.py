@@ -487,8 +487,10 @@ def test_calibrate_command_on_a_small_grid(tmp_path, capsys):
     args = ["calibrate", "scenarios/grid3", "--out", str(out), "--policies", "stay", "mix0.5",
             "--fit-seeds", "0", "--test-seeds", "1", "--jobs", "2"]
     assert main(args) == 0
-    printed = capsys.readouterr().out
+    captured = capsys.readouterr()
+    printed = captured.out
     assert "largest |error|" in printed and "[calibration]" in printed
+    assert "calibrate grid3" in captured.err and "sweep" in captured.err  # bars: the SUMO runs, the fit
     # each test run's line ends with the share served by another zone's taxis, SUMO's and the model's
     report = printed[printed.index("cross SUMO"):].splitlines()[1:3]
     assert len(report) == 2 and all(re.fullmatch(r".* \d+\.\d% +\d+\.\d%", line) for line in report)
@@ -547,8 +549,10 @@ def test_calibrate_command_on_a_small_grid(tmp_path, capsys):
     assert (tmp_path / "sim.rrd").stat().st_size > 0
     # Resume: the saved runs are used, nothing is rerun; the same parameters come out.
     before = (out / "calibration.toml").read_text()
-    assert main(args) == 0
+    capsys.readouterr()
+    assert main([*args, "--no-progress"]) == 0
     assert (out / "calibration.toml").read_text() == before
+    assert "sweep" not in capsys.readouterr().err  # no bar
 
 
 def test_the_ranking_report_warns_where_the_model_puts_another_policy_first(tmp_path):

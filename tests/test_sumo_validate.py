@@ -33,8 +33,11 @@ def grid3_variant(tmp_path: Path, net=None, taz=None, zones=None, extra: str = "
 def test_validate_writes_model_schema_tables_and_prints_the_comparison(tmp_path, capsys):
     out = tmp_path / "v"
     assert main(["validate", str(GRID3), "--policy", "plus-one", "--out", str(out), "--episodes", "4"]) == 0
-    printed = capsys.readouterr().out
+    captured = capsys.readouterr()
+    printed = captured.out
     assert "SUMO vs count model" in printed and "total" in printed and "n_s TV" in printed
+    # the progress bar (stderr): periods finished and passengers served so far
+    assert re.search(r"SUMO plus-one: .*\d/5 .*period.*served=\d+/\d+", captured.err), captured.err[-500:]
     for name in ("counts_s", "counts_sa", "counts_sas", "kpis", "trips", "compare"):
         assert (out / f"{name}.parquet").exists(), name
     sas = pd.read_parquet(out / "counts_sas.parquet")
@@ -66,8 +69,11 @@ def test_comparison_uses_the_same_demand_and_initial_counts(tmp_path):
 
 
 def test_sumo_native_peer_runs_through_the_cli(tmp_path, capsys):
-    assert main(["validate", str(GRID3), "--sumo-native", "--out", str(tmp_path / "n"), "--episodes", "2"]) == 0
-    assert "sumo-native" in capsys.readouterr().out
+    assert main(["validate", str(GRID3), "--sumo-native", "--out", str(tmp_path / "n"), "--episodes", "2",
+                 "--no-progress"]) == 0
+    captured = capsys.readouterr()
+    assert "sumo-native" in captured.out
+    assert "period" not in captured.err and "served=" not in captured.err  # --no-progress: no bar
 
 
 def _one_line_exit_2(capsys, argv) -> str:

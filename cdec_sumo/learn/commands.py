@@ -62,7 +62,6 @@ def add_train_args(p: argparse.ArgumentParser) -> None:
                    help="set a hyper-parameter (see cdec_sumo.learn.hparams), repeatable")
     p.add_argument("--threads", type=int, default=1,
                    help="torch CPU threads (default 1: the networks are small, the sampler is numpy)")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_scenario_overrides(p)
 
 
@@ -214,7 +213,6 @@ def add_evaluate_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--episodes", type=int, default=96, help="number of episodes (default 96)")
     p.add_argument("--batch", type=int, default=48, help="episodes sampled together (default 48)")
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--rerun", default=None, metavar="PATH.rrd", help="also write a Rerun recording")
     add_scenario_overrides(p)
 

@@ -209,7 +209,7 @@ def one_run(name: str, seed: int, policy, setup) -> tuple[pd.DataFrame, pd.DataF
 
 
 def collect(scen, policies: list[str], seeds: list[int], runs_dir: Path, workers: int = 1,
-            address: str | None = None) -> pd.DataFrame:
+            address: str | None = None, progress: bool = True) -> pd.DataFrame:
     """Every (policy, seed) run's rows, from ``runs_dir`` where a run is there already."""
     from ..outputs import write_table
     from .validate import prepare
@@ -225,7 +225,7 @@ def collect(scen, policies: list[str], seeds: list[int], runs_dir: Path, workers
                 continue
             todo.append((name, seed, exploration_policy(name, scen, setups[seed].domain), setups[seed]))
     for i, (rows, rides, moves, note) in map_jobs(one_run, todo, workers=min(workers, len(todo)), address=address,
-                                           label=f"calibrate {scen.name}"):
+                                           label=f"calibrate {scen.name}", progress=progress):
         name, seed = todo[i][:2]
         if note:
             print(f"  {name} seed {seed}: {note} (its finished periods are used)", flush=True)
@@ -246,7 +246,7 @@ def collected(kind: str, policies: list[str], seeds: list[int], runs_dir: Path) 
     return pd.concat(parts, ignore_index=True) if parts else pd.DataFrame(columns=columns)
 
 
-def fit_scenario(rows: pd.DataFrame, scen):
+def fit_scenario(rows: pd.DataFrame, scen, progress: bool = True):
     """The calibration of scenario ``scen``'s bridged runs in ``rows``, with a ``native`` one
     fitted to the runs of SUMO's own dispatch where there are any. Where the bridge dispatches
     within a zone only (``[sumo] dispatch_scope = "zone"``) no passenger gets a taxi of another
@@ -266,7 +266,7 @@ def fit_scenario(rows: pd.DataFrame, scen):
     obs = observations(bridged, zones)
     obs_native = None if native.empty else observations(native, zones)
     sweeps = fit_sweeps(obs) + (0 if obs_native is None else fit_sweeps(obs_native))
-    with tqdm(total=sweeps, desc="fit", unit="sweep", leave=False) as bar:
+    with tqdm(total=sweeps, desc="fit", unit="sweep", leave=False, disable=not progress) as bar:
         cal = fit(obs, scen.horizon, W if neighbours else np.zeros_like(W), zones, progress=bar.update)
         if not neighbours:
             cal.beta = np.zeros(len(zones))  # (with no neighbours' offer, any beta served the same)
@@ -450,7 +450,8 @@ def run_calibrate(args) -> int:
         exploration_policy(name, scen, dom)
     out = make_out_dir(args.out)
     seeds = list(dict.fromkeys(list(args.fit_seeds) + list(args.test_seeds)))
-    rows = collect(scen, list(args.policies), seeds, out / "runs", workers=args.workers, address=args.address)
+    rows = collect(scen, list(args.policies), seeds, out / "runs", workers=args.workers, address=args.address,
+                   progress=not args.no_progress)
     rows = rows[rows["policy"].isin(args.policies) & rows["seed"].isin(seeds)]
     rows["split"] = np.where(rows["seed"].isin(args.fit_seeds), "fit", "test")
     write_table(rows, out / "observations.parquet")
@@ -458,7 +459,7 @@ def run_calibrate(args) -> int:
     fit_rows = rows[rows["split"] == "fit"]
     if fit_rows.empty:
         raise InputError("calibrate", None, "no finished SUMO period to fit on")
-    cal = fit_scenario(fit_rows, scen)
+    cal = fit_scenario(fit_rows, scen, progress=not args.no_progress)
     cal.meta.update({"scenario": scen.name, "policies": list(args.policies), "fit_seeds": list(args.fit_seeds),
                      "test_seeds": list(args.test_seeds), "period_s": float(scen.period_s),
                      "fleet_size": int(scen.fleet_size)})

@@ -57,7 +57,8 @@ def run_validate(args) -> int:
         observer = SumoRecorder(recording)
     try:
         outcome = run_in_sumo(setup, name, out, native=args.sumo_native, use_traci=args.traci,
-                              policy=None if args.sumo_native else policy, observer=observer)
+                              policy=None if args.sumo_native else policy, observer=observer,
+                              progress=not args.no_progress)
         if args.sumo_native and scen.calibration is not None:  # the stand-in's own service
             import dataclasses
 

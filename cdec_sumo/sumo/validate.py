@@ -31,6 +31,7 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+from tqdm import tqdm
 
 from ..counts import CountTable
 from ..outputs import sigint_deferred, write_json, write_table
@@ -128,12 +129,13 @@ def make_runner(setup: Setup, out: Path, *, native: bool = False, use_traci: boo
 
 def run_in_sumo(setup: Setup, policy_spec: str | None, out_dir: str | Path, *, native: bool = False,
                 use_traci: bool = False, observer: Observer | None = None, policy=None,
-                write: bool = True, isolate: bool = True) -> SumoOutcome:
+                write: bool = True, isolate: bool = True, progress: bool = False) -> SumoOutcome:
     """Run ``policy_spec`` (a registry name or checkpoint) or SUMO's own dispatch in SUMO.
 
     With ``isolate`` (default) SUMO runs in a forked worker process (:mod:`.worker`): if SUMO
     dies there (a segmentation fault in libsumo), the outcome says so (status ``crashed``,
-    the signal and the period) and keeps every finished period.
+    the signal and the period) and keeps every finished period. ``progress``: a bar of the
+    finished periods and the passengers served so far (on stderr).
     """
     from ..registry import make_policy
 
@@ -163,8 +165,19 @@ def run_in_sumo(setup: Setup, policy_spec: str | None, out_dir: str | Path, *, n
             result = bridge.run(on_period_end=period_end)
         return finalise(bridge, result, runner.output("tripinfo"))
 
+    bar = tqdm(total=dom.horizon, unit="period", desc=f"SUMO {Path(name).name}", leave=False, disable=not progress)
+
+    def advance(snap: BridgeResult) -> None:
+        if len(snap.kpis):
+            bar.set_postfix(served=f"{snap.kpis['served'].sum():.0f}/{snap.kpis['requests'].sum():.0f}",
+                            refresh=False)
+        bar.update(snap.periods_done - bar.n)
+
     if isolate:
-        child = run_in_child(work, observer)
+        try:
+            child = run_in_child(work, observer, on_snapshot=advance)
+        finally:
+            bar.close()
         if child.interrupted:  # Ctrl-C: the finished periods' files, all from one snapshot
             if write and child.last is not None:
                 with sigint_deferred():
@@ -176,7 +189,10 @@ def run_in_sumo(setup: Setup, policy_spec: str | None, out_dir: str | Path, *, n
             result.status = "crashed"
             result.message = f"SUMO crashed ({child.death()}) in period {result.periods_done}"
     else:
-        result = work(observer, lambda _snap: None)
+        try:
+            result = work(observer, advance)
+        finally:
+            bar.close()
     outcome = SumoOutcome(name, result, out, time.perf_counter() - t0)
     if write:
         with sigint_deferred():

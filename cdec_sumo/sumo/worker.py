@@ -97,16 +97,24 @@ def can_fork() -> bool:
     return hasattr(os, "fork") and sys.platform.startswith("linux")
 
 
-def run_in_child(work: Callable[[Any, Callable[[Any], None]], Any], observer=None) -> ChildOutcome:
+def run_in_child(work: Callable[[Any, Callable[[Any], None]], Any], observer=None,
+                 on_snapshot: Callable[[Any], None] | None = None) -> ChildOutcome:
     """Run ``work(observer, report)`` in a forked worker and return what came back.
 
     ``work`` gets an observer (a proxy of ``observer``, or None) and ``report(snapshot)``, to
-    call after each finished period. Exceptions raised by ``work`` are raised here again; a
+    call after each finished period; ``on_snapshot(snapshot)`` is called here, in the parent,
+    as each arrives (a progress bar). Exceptions raised by ``work`` are raised here again; a
     Ctrl-C comes back as ``interrupted`` (the caller saves ``last`` and stops).
     """
     if not can_fork():
         last: list = [None]
-        final = work(observer, lambda snap: last.__setitem__(0, snap))
+
+        def keep(snap) -> None:
+            last[0] = snap
+            if on_snapshot is not None:
+                on_snapshot(snap)
+
+        final = work(observer, keep)
         return ChildOutcome(final=final, last=last[0], exitcode=0)
     if "torch" in sys.modules:
         # A torch policy runs in the worker: a fork taken while torch's thread pool is up can
@@ -147,6 +155,8 @@ def run_in_child(work: Callable[[Any, Callable[[Any], None]], Any], observer=Non
                     getattr(observer, kind)(*payload)
             elif kind == "snapshot":
                 out.last = payload
+                if on_snapshot is not None:
+                    on_snapshot(payload)
             elif kind == "final":
                 out.final = payload
             elif kind == "error":
