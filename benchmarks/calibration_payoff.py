@@ -2,12 +2,12 @@
 
 For one scenario: calibrate it (``cdec-sumo calibrate``'s runs and fit on ``--fit-seeds``, or
 the calibration ``benchmarks/fidelity.py`` left in ``--cache``), train fAfC, MCAC and CCAC
-``--train-minutes`` CPU minutes each on the calibrated model and on the thesis model (the
-uncalibrated one), then run in SUMO, on each of ``--seeds`` (never used for fitting): stay,
+``--train-minutes`` CPU minutes (or ``--train-iters`` iterations: the same checkpoints on any
+machine and load) each on the calibrated model and on the thesis model (the uncalibrated one), then run in SUMO, on each of ``--seeds`` (never used for fitting): stay,
 greedy, plus-one, min-cost-flow, SUMO's own dispatch (fleets of at most 500 taxis) and the six
 learned policies, all on the same passengers and initial fleet.
 
-    python benchmarks/calibration_payoff.py --scenario grid9 [--seeds 2 3 4] [--train-minutes 5]
+    python benchmarks/calibration_payoff.py --scenario grid9 [--seeds 2 3 4] [--train-minutes 5 | --train-iters N]
                                             [--workers 2] [--cache benchmarks/_cache/fidelity]
 
 Prints served passengers per seed and policy, means with 95% t-intervals over the seeds, and
@@ -99,7 +99,9 @@ def main(argv=None) -> int:
     ap.add_argument("--scenario", default="grid9", help="scenario folder under scenarios/")
     ap.add_argument("--seeds", type=int, nargs="+", default=[2, 3, 4])
     ap.add_argument("--fit-seeds", type=int, nargs="+", default=[0, 1])
-    ap.add_argument("--train-minutes", type=float, default=5.0)
+    ap.add_argument("--train-minutes", type=float, default=5.0, help="CPU minutes per learner (default 5)")
+    ap.add_argument("--train-iters", type=int, default=None,
+                    help="train each learner this many iterations instead (the same checkpoints on any machine)")
     ap.add_argument("--train-seed", type=int, default=0)
     ap.add_argument("--episodes", type=int, default=8)
     add_parallel_args(ap, default=2)
@@ -117,10 +119,12 @@ def main(argv=None) -> int:
     print(f"{name}: {plain.fleet_size} taxis, {plain.horizon} periods; calibration {cal.calibration} "
           f"(kappa {c.kappa.min():.2f}..{c.kappa.max():.2f}, beta {c.beta.min():.2f}..{c.beta.max():.2f})")
     specs: dict[str, str] = {r: r for r in RULES}  # what make_policy reads in the job: a name or a checkpoint
+    budget = f"{args.train_iters}it" if args.train_iters else f"{args.train_minutes:g}min"
     for algo in LEARNERS:
         for tag, scen, dom in (("", plain, dom_plain), ("-cal", cal, dom_cal)):
-            ckpt = cache / name / f"payoff{tag}-{algo}-{args.train_minutes:g}min-seed{args.train_seed}.pt"
-            sumo_validate.cached_learner(algo, algo + tag, scen, dom, ckpt, args.train_minutes, args.train_seed)
+            ckpt = cache / name / f"payoff{tag}-{algo}-{budget}-seed{args.train_seed}.pt"
+            sumo_validate.cached_learner(algo, algo + tag, scen, dom, ckpt, args.train_minutes, args.train_seed,
+                                         args.train_iters)
             specs[algo + tag] = str(ckpt)
     names = list(specs) + ([NATIVE] if plain.fleet_size <= NATIVE_MAX_TAXIS else [])
     plain_path = str(ROOT / "scenarios" / name)  # the scenario the thesis-model learners were trained for
@@ -128,7 +132,7 @@ def main(argv=None) -> int:
             for seed in args.seeds for n in names]
     def run_name(job: tuple) -> str:  # a learner's runs are its checkpoint's (its training time, seed, bytes)
         spec = Path(job[3])
-        return sumo_validate.run_name(job) + (f"-{args.train_minutes:g}min-seed{args.train_seed}-{digest(spec)}"
+        return sumo_validate.run_name(job) + (f"-{budget}-seed{args.train_seed}-{digest(spec)}"
                                               if spec.suffix == ".pt" else "")
 
     rows = run_jobs(sumo_validate.run_one, jobs, cache / name / "payoff-runs", workers=args.workers,

@@ -10,7 +10,7 @@ zones); per scenario, Kendall's tau between the model's ranking of the policies 
 and SUMO's.
 
 Policies: stay, greedy, plus-one, min-cost-flow, oaa, learned fAfC / MCAC / CCAC (trained
-``--train-minutes`` CPU minutes on the *uncalibrated* count model, or ``--checkpoints
+``--train-minutes`` CPU minutes, or ``--train-iters`` iterations, on the *uncalibrated* count model, or ``--checkpoints
 DIR/<scenario>-<algo>.pt``) and SUMO's own dispatch (``sumo-native``, only where the fleet
 has at most ``--native-max-taxis``; the model's stand-in for it is ``stay``, no repositioning,
 on the service fitted to SUMO's own dispatch runs of the fit seeds).
@@ -18,8 +18,9 @@ on the service fitted to SUMO's own dispatch runs of the fit seeds).
     python benchmarks/fidelity.py [--scenarios grid4-event grid9 lux] [--fit-seeds 0 1]
                                   [--test-seeds 2 3 4] [--workers 2] [--cache benchmarks/_cache/fidelity]
 
-Every SUMO run is cached (``sumo-runs/``: one JSON per run with its counts and KPIs; calibration
-runs as ``cdec-sumo calibrate`` keeps them), so an interrupted benchmark resumes; the count
+Every SUMO run is cached (``sumo-runs/``: one JSON per run with its counts and KPIs, a learner's
+named with its checkpoint's digest, so a retrained learner runs again; calibration runs as
+``cdec-sumo calibrate`` keeps them), so an interrupted benchmark resumes; the count
 models' side is recomputed from them every time (a change of the model needs no SUMO run). Last line:
 ``served_err_max_before=<a> served_err_max_after=<b> ns_tv_after=<c> rank_tau_after=<d>``
 (a, b: largest |served error| over policies, seeds and scenarios; c: largest mean n_s total
@@ -58,7 +59,7 @@ from cdec_sumo.parallel import add_parallel_args, job_name, run_jobs  # noqa: E4
 from tqdm import tqdm  # noqa: E402
 from cdec_sumo.domains.taxi import TaxiDomain  # noqa: E402
 from cdec_sumo.registry import make_policy  # noqa: E402
-from cdec_sumo.scenario import load_scenario  # noqa: E402
+from cdec_sumo.scenario import file_digest, load_scenario  # noqa: E402
 from cdec_sumo.stats import kendall_tau  # noqa: E402
 from cdec_sumo.sumo.calibrate import DEFAULT_POLICIES, NATIVE_MAX_TAXIS, collect, collected, fit_scenario  # noqa: E402
 from cdec_sumo.sumo.validate import NATIVE, compare, model_rollout, prepare, run_in_sumo, total_errors  # noqa: E402
@@ -197,6 +198,8 @@ def main(argv=None) -> int:
                          "mean's own sampling noise adds to n_s TV and moves the rankings; 8 gave TV up to 1.6 points "
                          "higher on grid9)")
     ap.add_argument("--train-minutes", type=float, default=2.0, help="CPU minutes per learner and scenario")
+    ap.add_argument("--train-iters", type=int, default=None,
+                    help="train each learner this many iterations instead (the same checkpoints on any machine)")
     ap.add_argument("--checkpoints", default=None, help="folder of <scenario>-<algo>.pt checkpoints to use")
     ap.add_argument("--native-max-taxis", type=int, default=500)
     add_parallel_args(ap, default=2)
@@ -219,8 +222,10 @@ def main(argv=None) -> int:
             model_side = STAND_IN.get(policy, policy)
             specs[policy] = model_side
             if model_side in LEARNERS:
-                ckpt = (Path(args.checkpoints) if args.checkpoints else cache / name) / f"{name}-{model_side}.pt"
-                cached_learner(model_side, f"{name}: {model_side}", scen, before, ckpt, args.train_minutes)
+                budget = f"-{args.train_iters}it" if args.train_iters and not args.checkpoints else ""
+                ckpt = (Path(args.checkpoints) if args.checkpoints else cache / name) / f"{name}-{model_side}{budget}.pt"
+                cached_learner(model_side, f"{name}: {model_side}", scen, before, ckpt, args.train_minutes,
+                               iters=args.train_iters)
                 specs[policy] = str(ckpt)
         for seed in args.test_seeds:
             for policy in args.policies:
@@ -233,8 +238,10 @@ def main(argv=None) -> int:
     def describe(r: dict) -> str:
         return f"served {r['served']:.0f} of {r['requests']:.0f} ({r['status']})"
 
-    def run_name(job: tuple) -> str:
-        return job_name(job[:3]) + (f"-placed{job[4]}" if len(job) > 4 else "")
+    def run_name(job: tuple) -> str:  # a learner's runs are its checkpoint's: a retrained one runs again
+        spec = Path(job[3])
+        return job_name(job[:3]) + (f"-{file_digest(spec)[:10]}" if spec.suffix == ".pt" else "") + (
+            f"-placed{job[4]}" if len(job) > 4 else "")
 
     runs = run_jobs(sumo_run, todo, cache / "sumo-runs", workers=args.workers, address=args.address,
                     describe=describe, name=run_name)

@@ -70,8 +70,9 @@ REFERENCE = ("oaa",)
 
 
 def learned_policy(algo: str, scenario, domain, checkpoint: str | None, minutes: float, seed: int,
-                   save: Path | None = None):
-    """A checkpoint's policy, or one trained here on the count model for ``minutes`` (saved to ``save``).
+                   save: Path | None = None, iters: int | None = None):
+    """A checkpoint's policy, or one trained here on the count model for ``minutes`` CPU minutes,
+    or ``iters`` iterations where given (the same policy on any machine and load), saved to ``save``.
 
     Torch runs on one thread: the policy is used in forked worker processes, and a fork taken
     after torch started its thread pool can hang the child (it did, loading a checkpoint)."""
@@ -87,16 +88,18 @@ def learned_policy(algo: str, scenario, domain, checkpoint: str | None, minutes:
     from cdec_sumo.learn.loop import run
 
     learner = make_learner(algo, domain, from_scenario(scenario), seed)
-    for _ in run(learner, minutes=minutes, clock="cpu"):  # CPU minutes: the same on a busy machine
+    budget = dict(iters=iters) if iters else dict(minutes=minutes, clock="cpu")  # CPU minutes: alike on a busy machine
+    for _ in run(learner, **budget):
         pass
     if save is not None:
         save_checkpoint(save, learner, scenario)
-    return learner.as_policy(), f"trained {learner.iteration} iterations ({minutes:g} CPU min)"
+    return learner.as_policy(), f"trained {learner.iteration} iterations" + ("" if iters else f" ({minutes:g} CPU min)")
 
 
-def cached_learner(algo: str, label: str, scenario, domain, ckpt: Path, minutes: float, seed: int = 0):
-    """The policy in ``ckpt``, or ``algo`` trained ``minutes`` CPU minutes and saved there; says
-    which. A cached checkpoint made for another version of the scenario (e.g. before its
+def cached_learner(algo: str, label: str, scenario, domain, ckpt: Path, minutes: float, seed: int = 0,
+                   iters: int | None = None):
+    """The policy in ``ckpt``, or ``algo`` trained ``minutes`` CPU minutes (``iters`` iterations
+    where given) and saved there; says which. A cached checkpoint made for another version of the scenario (e.g. before its
     calibration was refitted) is trained again."""
     have = ckpt.exists()
     if have:
@@ -110,7 +113,7 @@ def cached_learner(algo: str, label: str, scenario, domain, ckpt: Path, minutes:
             have = False
     t0 = time.process_time()
     policy, how = learned_policy(algo, scenario, domain, str(ckpt) if have else None, minutes, seed,
-                                 None if have else ckpt)
+                                 None if have else ckpt, iters)
     print(f"{label}: {how} ({time.process_time() - t0:.0f} CPU s)", flush=True)
     return policy
 
