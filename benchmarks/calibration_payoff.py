@@ -1,7 +1,8 @@
 """Does calibration pay? Learners trained on the calibrated count model, against every rule, in SUMO.
 
-For one scenario: calibrate it (``cdec-sumo calibrate``'s runs and fit on ``--fit-seeds``, or
-the calibration ``benchmarks/fidelity.py`` left in ``--cache``), train fAfC, MCAC and CCAC
+For one scenario: calibrate it (``cdec-sumo calibrate``'s runs on ``--fit-seeds``, those
+``benchmarks/fidelity.py`` left in ``--cache`` where it has them, fitted again as fidelity.py fits
+them, so both benchmarks use the current code's fit), train fAfC, MCAC and CCAC
 ``--train-minutes`` CPU minutes (or ``--train-iters`` iterations: the same checkpoints on any
 machine and load) each on the calibrated model and on the thesis model (the uncalibrated one), then run in SUMO, on each of ``--seeds`` (never used for fitting): stay,
 greedy, plus-one, min-cost-flow, SUMO's own dispatch (fleets of at most 500 taxis) and the six
@@ -36,11 +37,11 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-from cdec_sumo.calibration import save_calibration  # noqa: E402
 from cdec_sumo.domains import make_domain  # noqa: E402
 from cdec_sumo.scenario import file_digest, load_scenario  # noqa: E402
-from cdec_sumo.sumo.calibrate import DEFAULT_POLICIES, NATIVE_MAX_TAXIS, collect, fit_scenario  # noqa: E402
+from cdec_sumo.sumo.calibrate import DEFAULT_POLICIES, NATIVE_MAX_TAXIS  # noqa: E402
 from cdec_sumo.sumo.validate import NATIVE  # noqa: E402
+import fidelity  # noqa: E402
 import sumo_validate  # noqa: E402
 from cdec_sumo.stats import mean_ci  # noqa: E402
 from cdec_sumo.parallel import add_parallel_args, run_jobs  # noqa: E402
@@ -50,16 +51,11 @@ LEARNERS = ("fafc", "mcac", "ccac")
 
 
 def calibrated_scenario(name: str, scen, args, cache: Path) -> Path:
-    """A copy of the scenario's TOML naming its calibration (fitted here unless cached)."""
+    """A copy of the scenario's TOML naming its calibration, fitted (again) to the cached runs
+    as ``benchmarks/fidelity.py`` fits it (:func:`fidelity.fit_cached`)."""
     folder = cache / name
-    cal_path = folder / "calibration.toml"
-    if not cal_path.exists():
-        explore = list(DEFAULT_POLICIES) + ([NATIVE] if scen.fleet_size <= NATIVE_MAX_TAXIS else [])
-        rows = collect(scen, explore, list(args.fit_seeds), folder / "calibration-runs", workers=args.workers,
-                       address=args.address)
-        cal = fit_scenario(rows, scen)
-        cal.meta.update({"scenario": name, "policies": explore, "fit_seeds": list(args.fit_seeds)})
-        save_calibration(cal, cal_path)
+    explore = list(DEFAULT_POLICIES) + ([NATIVE] if scen.fleet_size <= NATIVE_MAX_TAXIS else [])
+    _, cal_path = fidelity.fit_cached(name, scen, explore, args.fit_seeds, cache, args.workers, args.address)
     src = Path(scen.source)
     text = src.read_text()
     for rel in ("../../networks", "../networks"):

@@ -125,17 +125,28 @@ def model_errors(row: dict, spec: str, calibration: Path, episodes: int) -> dict
     return out
 
 
-def calibrate(name: str, scen, args, cache: Path) -> Path:
-    """The scenario's calibration file, fitted on the fit seeds (runs cached as calibrate keeps
-    them), with a ``[native]`` part fitted on SUMO's own dispatch where the fleet allows."""
-    explore = list(args.explore) + ([NATIVE] if scen.fleet_size <= min(args.native_max_taxis, NATIVE_MAX_TAXIS)
-                                    and NATIVE in args.policies else [])
-    rows = collect(scen, explore, list(args.fit_seeds), cache / name / "calibration-runs", workers=args.workers,
-                   address=args.address)
+def fit_cached(name: str, scen, explore: list[str], fit_seeds: list[int], cache: Path, workers: int = 1,
+               address: str | None = None):
+    """``(calibration, path)``: the scenario's calibration fitted to the runs of ``explore`` on
+    ``fit_seeds`` (made where missing and kept as ``cdec-sumo calibrate`` keeps them, in
+    ``cache/<name>/calibration-runs``), written to ``cache/<name>/calibration.toml``. Fitted
+    again every time (seconds to minutes), so the file is always the current code's fit of the
+    cached runs; a learner trained on an older fit is trained again (its checkpoint's check)."""
+    rows = collect(scen, explore, list(fit_seeds), cache / name / "calibration-runs", workers=workers,
+                   address=address)
     cal = fit_scenario(rows, scen)
-    cal.meta.update({"scenario": name, "policies": explore, "fit_seeds": list(args.fit_seeds)})
+    cal.meta.update({"scenario": name, "policies": list(explore), "fit_seeds": list(fit_seeds)})
     path = cache / name / "calibration.toml"
     save_calibration(cal, path)
+    return cal, path
+
+
+def calibrate(name: str, scen, args, cache: Path) -> Path:
+    """The scenario's calibration file (:func:`fit_cached`), with a ``[native]`` part fitted on
+    SUMO's own dispatch where the fleet allows."""
+    explore = list(args.explore) + ([NATIVE] if scen.fleet_size <= min(args.native_max_taxis, NATIVE_MAX_TAXIS)
+                                    and NATIVE in args.policies else [])
+    cal, path = fit_cached(name, scen, explore, args.fit_seeds, cache, args.workers, args.address)
     print(f"{name}: calibrated on {len(explore) * len(args.fit_seeds)} SUMO runs ({', '.join(explore)}): kappa "
           f"{cal.kappa.min():.2f}..{cal.kappa.max():.2f}, beta {cal.beta.min():.2f}..{cal.beta.max():.2f}, rho {cal.rho:.2f}, "
           f"sharpness {cal.sharpness:g} ({path})", flush=True)
