@@ -7,7 +7,8 @@ realisation and initial counts, once as the thesis model and once calibrated. Pe
 seed: |served error| and |revenue error| of the episode totals, ``(model - SUMO) / SUMO``, and
 the per-period total variation of the zone counts ``n_s`` (share of the fleet placed in other
 zones); per scenario, Kendall's tau between the model's ranking of the policies (mean served)
-and SUMO's.
+and SUMO's, and the ranking by intervals: of the policy pairs SUMO tells apart (paired over the
+test seeds), how many the model orders as SUMO does.
 
 Policies: stay, greedy, plus-one, min-cost-flow, oaa, learned fAfC / MCAC / CCAC (trained
 ``--train-minutes`` CPU minutes, or ``--train-iters`` iterations, on the *uncalibrated* count model, or ``--checkpoints
@@ -60,7 +61,7 @@ from tqdm import tqdm  # noqa: E402
 from cdec_sumo.domains.taxi import TaxiDomain  # noqa: E402
 from cdec_sumo.registry import make_policy  # noqa: E402
 from cdec_sumo.scenario import file_digest, load_scenario  # noqa: E402
-from cdec_sumo.stats import kendall_tau  # noqa: E402
+from cdec_sumo.stats import kendall_tau, t_halfwidth  # noqa: E402
 from cdec_sumo.sumo.calibrate import DEFAULT_POLICIES, NATIVE_MAX_TAXIS, collect, collected, fit_scenario  # noqa: E402
 from cdec_sumo.sumo.validate import NATIVE, compare, model_rollout, prepare, run_in_sumo, total_errors  # noqa: E402
 from sumo_validate import cached_learner  # noqa: E402
@@ -194,6 +195,26 @@ def sumo_tv(a: dict, b: dict) -> float:
     return float(ns_tv(dom, np.asarray(a["n_s"])[:h], np.asarray(b["n_s"])[:h]).mean())
 
 
+def separated_pairs(name: str, rows: list[dict], policies: list[str], model_rank: dict, seeds: list[int]) -> str:
+    """The policy pairs SUMO tells apart (the 95% t-interval of their served difference, paired
+    by test seed, excludes 0), and how many of them each model orders as SUMO does: the
+    ranking by intervals, where Kendall's tau counts every pair, ties within noise too."""
+    served = np.array([[next((r["served"] for r in rows if r["scenario"] == name and r["policy"] == p
+                              and r["seed"] == s), math.nan) for s in seeds] for p in policies])  # [P, seeds]
+    pairs = [(i, j) for i in range(len(policies)) for j in range(i + 1, len(policies))]
+    apart = []
+    for i, j in pairs:
+        diff = served[i] - served[j]
+        if np.isfinite(diff).all() and len(diff) >= 2 and abs(diff.mean()) > t_halfwidth(diff):
+            apart.append((i, j, np.sign(diff.mean())))
+    if not pairs:
+        return ""
+    agree = {side: sum(np.sign(model_rank[side][i] - model_rank[side][j]) == sign for i, j, sign in apart)
+             for side in ("before", "after")}
+    return (f"{name:<12}policy pairs SUMO tells apart (paired 95% interval over the test seeds): {len(apart)} of "
+            f"{len(pairs)}; the model orders them as SUMO does: before {agree['before']}, after {agree['after']}")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scenarios", nargs="+", default=list(SCENARIOS))
@@ -271,11 +292,12 @@ def main(argv=None) -> int:
     worst = {"before": 0.0, "after": 0.0}
     tv_after, taus = [], []
     for name in args.scenarios:
-        sumo_rank, model_rank = [], {"before": [], "after": []}
+        sumo_rank, model_rank, shown = [], {"before": [], "after": []}, []
         for policy in args.policies:
             rs = [r for r in rows if r["scenario"] == name and r["policy"] == policy]
             if not rs:
                 continue
+            shown.append(policy)
             m = {k: float(np.mean([abs(r[k]) for r in rs])) for k in rs[0] if k.endswith(("_before", "_after"))}
             for side in worst:
                 worst[side] = max(worst[side], max(abs(r[f"served_err_{side}"]) for r in rs))
@@ -299,6 +321,8 @@ def main(argv=None) -> int:
         tb, ta = kendall_tau(model_rank["before"], sumo_rank), kendall_tau(model_rank["after"], sumo_rank)
         taus.append(ta)
         print(f"{name:<12}Kendall's tau of the model's ranking against SUMO's: before {tb:+.2f}, after {ta:+.2f}")
+        if line := separated_pairs(name, rows, shown, model_rank, args.test_seeds):
+            print(line)
         by_seed = [[next((r["served"] for r in rows if r["scenario"] == name and r["policy"] == p and r["seed"] == s),
                          math.nan) for p in args.policies] for s in args.test_seeds]
         by_seed = [np.asarray(v) for v in by_seed]
