@@ -40,7 +40,7 @@ def test_same_seed_same_outputs(tmp_path, capsys):
     for name, flags in (("a", []), ("b", ["--no-progress"])):
         capsys.readouterr()
         assert main(["simulate", "--episodes", "3", "--seed", "9", "--out", str(tmp_path / name), *flags]) == 0
-        bar = "3/3" in capsys.readouterr().err  # the episodes' progress bar, on stderr
+        bar = "/3 [" in capsys.readouterr().err  # the episodes' progress bar (drawn from 0/3 on), on stderr
         assert bar == (not flags), (name, flags)
     for f in ("counts_sas.parquet", "kpis.parquet"):
         pd.testing.assert_frame_equal(pd.read_parquet(tmp_path / "a" / f), pd.read_parquet(tmp_path / "b" / f))

@@ -165,7 +165,8 @@ def run_in_sumo(setup: Setup, policy_spec: str | None, out_dir: str | Path, *, n
             result = bridge.run(on_period_end=period_end)
         return finalise(bridge, result, runner.output("tripinfo"))
 
-    bar = tqdm(total=dom.horizon, unit="period", desc=f"SUMO {Path(name).name}", leave=False, disable=not progress)
+    bar = tqdm(total=dom.horizon, unit="period", desc=f"SUMO {Path(name).name}", leave=False, disable=not progress,
+               mininterval=0)  # a period is seconds of work: each one drawn
 
     def advance(snap: BridgeResult) -> None:
         if len(snap.kpis):
