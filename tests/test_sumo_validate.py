@@ -36,8 +36,8 @@ def test_validate_writes_model_schema_tables_and_prints_the_comparison(tmp_path,
     captured = capsys.readouterr()
     printed = captured.out
     assert "SUMO vs count model" in printed and "total" in printed and "n_s TV" in printed
-    # the progress bar (stderr): periods finished and passengers served so far
-    assert re.search(r"SUMO plus-one: .*\d/5 .*period.*served=\d+/\d+", captured.err), captured.err[-500:]
+    # the progress bar (stderr): periods finished and passengers delivered so far
+    assert re.search(r"SUMO plus-one: .*\d/5 .*period.*delivered=\d+/\d+", captured.err), captured.err[-500:]
     for name in ("counts_s", "counts_sa", "counts_sas", "kpis", "trips", "compare"):
         assert (out / f"{name}.parquet").exists(), name
     sas = pd.read_parquet(out / "counts_sas.parquet")
@@ -73,7 +73,7 @@ def test_sumo_native_peer_runs_through_the_cli(tmp_path, capsys):
                  "--no-progress"]) == 0
     captured = capsys.readouterr()
     assert "sumo-native" in captured.out
-    assert "period" not in captured.err and "served=" not in captured.err  # --no-progress: no bar
+    assert "period" not in captured.err and "delivered=" not in captured.err  # --no-progress: no bar
 
 
 def _one_line_exit_2(capsys, argv) -> str:

@@ -135,7 +135,7 @@ def run_in_sumo(setup: Setup, policy_spec: str | None, out_dir: str | Path, *, n
     With ``isolate`` (default) SUMO runs in a forked worker process (:mod:`.worker`): if SUMO
     dies there (a segmentation fault in libsumo), the outcome says so (status ``crashed``,
     the signal and the period) and keeps every finished period. ``progress``: a bar of the
-    finished periods and the passengers served so far (on stderr).
+    finished periods and the passengers delivered so far, of those who asked (on stderr).
     """
     from ..registry import make_policy
 
@@ -170,7 +170,7 @@ def run_in_sumo(setup: Setup, policy_spec: str | None, out_dir: str | Path, *, n
 
     def advance(snap: BridgeResult) -> None:
         if len(snap.kpis):
-            bar.set_postfix(served=f"{snap.kpis['served'].sum():.0f}/{snap.kpis['requests'].sum():.0f}",
+            bar.set_postfix(delivered=f"{snap.kpis['served'].sum():.0f}/{snap.kpis['requests'].sum():.0f}",
                             refresh=False)
         bar.update(snap.periods_done - bar.n)
 
