@@ -555,6 +555,44 @@ def test_calibrate_command_on_a_small_grid(tmp_path, capsys):
     assert "sweep" not in capsys.readouterr().err  # no bar
 
 
+def test_a_checkpoints_exploration_runs_are_named_by_its_digest(tmp_path):
+    """A learned policy explores too (a checkpoint path in --policies): its kept SUMO run is named
+    by the checkpoint's stem and digest, not by its path (which made folders), and a checkpoint
+    trained again at the same path runs again instead of reusing the old one's run."""
+    import pandas as pd
+
+    from cdec_sumo.learn.algorithms import make_learner
+    from cdec_sumo.learn.checkpoint import save_checkpoint
+    from cdec_sumo.learn.hparams import HyperParams
+    from cdec_sumo.learn.loop import run
+    from cdec_sumo.scenario import file_digest
+    from cdec_sumo.sumo.calibrate import collect, collected, run_stem
+
+    scen = load_scenario("scenarios/grid3")
+    ckpt = tmp_path / "models" / "mine.pt"
+    ckpt.parent.mkdir()
+
+    def train(seed: int) -> str:
+        learner = make_learner("fafc", TaxiDomain(scen), HyperParams(batch=2), seed=seed)
+        list(run(learner, iters=1))
+        save_checkpoint(ckpt, learner, scen)
+        return file_digest(ckpt)[:10]
+
+    first = train(0)
+    assert run_stem(str(ckpt)) == f"mine-{first}" and run_stem("mix0.3") == "mix0.3"
+    runs = tmp_path / "runs"
+    rows = collect(scen, [str(ckpt)], [0], runs, progress=False)
+    assert sorted(p.name for p in runs.iterdir()) == sorted(f"mine-{first}-0.{k}parquet" for k in ("", "moves.", "rides."))
+    assert set(rows["policy"]) == {str(ckpt)} and rows["own"].sum() > 0
+    assert len(collected("rides", [str(ckpt)], [0], runs)) == (rows["own"] + rows["cross"]).sum()
+    kept = pd.read_parquet(runs / f"mine-{first}-0.parquet")
+    assert collect(scen, [str(ckpt)], [0], runs, progress=False).equals(kept)  # resumed: no new run
+    second = train(1)
+    assert second != first
+    collect(scen, [str(ckpt)], [0], runs, progress=False)
+    assert (runs / f"mine-{second}-0.parquet").exists()  # the retrained checkpoint ran
+
+
 def test_the_ranking_report_warns_where_the_model_puts_another_policy_first(tmp_path):
     """Test runs where SUMO serves every passenger under stay and none under min-cost-flow: the
     models (which have min-cost-flow serve more than stay on grid3's demand) put it first, and

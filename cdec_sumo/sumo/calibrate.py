@@ -26,7 +26,8 @@ Writes to ``DIR``:
   median duration in seconds of those that got there.
 - ``runs/<policy>-<seed>.parquet``: each run's rows (and ``.rides.parquet``: its served
   passengers' waits and rides; ``.moves.parquet``: its moves), so that an interrupted
-  calibration resumes.
+  calibration resumes. A checkpoint's runs are named ``<file stem>-<digest>`` (the first 10 hex
+  digits of the file's SHA-256), so that a checkpoint trained again runs again.
 
 Each SUMO run takes what one ``validate`` run takes (Luxembourg: ~2 minutes); ``--workers N``
 runs N at once on a local Ray (``--address``: a Ray cluster), each SUMO in its own process.
@@ -57,10 +58,10 @@ def add_calibrate_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("scenario", help="scenario .toml or directory with a [network]")
     p.add_argument("--out", required=True, help="output folder (calibration.toml, fit report, runs)")
     p.add_argument("--policies", nargs="+", default=None,
-                   help=f"exploration policies: stay|uniform|greedy|plus-one|min-cost-flow|mix<eps> "
-                        f"(stay with 1-eps, uniform with eps)|sumo-native (fitted apart: the model's "
-                        f"stand-in for SUMO's dispatch) (default {' '.join(DEFAULT_POLICIES)}, and "
-                        f"sumo-native for fleets of at most {NATIVE_MAX_TAXIS} taxis)")
+                   help=f"exploration policies: stay|uniform|greedy|plus-one|min-cost-flow|oaa|mix<eps> "
+                        f"(stay with 1-eps, uniform with eps)|a checkpoint path (its learned policy)|"
+                        f"sumo-native (fitted apart: the model's stand-in for SUMO's dispatch) (default "
+                        f"{' '.join(DEFAULT_POLICIES)}, and sumo-native for fleets of at most {NATIVE_MAX_TAXIS} taxis)")
     p.add_argument("--fit-seeds", nargs="+", type=int, default=list(DEFAULT_FIT_SEEDS),
                    help=f"SUMO seeds the parameters are fitted on (default {' '.join(map(str, DEFAULT_FIT_SEEDS))})")
     p.add_argument("--test-seeds", nargs="+", type=int, default=list(DEFAULT_TEST_SEEDS),
@@ -208,6 +209,17 @@ def one_run(name: str, seed: int, policy, setup) -> tuple[pd.DataFrame, pd.DataF
             move_rows(res, name, seed), note)
 
 
+def run_stem(name: str) -> str:
+    """The file name (without seed) of policy ``name``'s runs under ``runs/``: the name itself, or
+    for a checkpoint its file's stem and the first 10 hex digits of its SHA-256 (a checkpoint
+    trained again at the same path runs again, and a path makes no folders)."""
+    if Path(name).suffix != ".pt":
+        return name
+    from ..scenario import file_digest
+
+    return f"{Path(name).stem}-{file_digest(Path(name))[:10]}"
+
+
 def collect(scen, policies: list[str], seeds: list[int], runs_dir: Path, workers: int = 1,
             address: str | None = None, progress: bool = True) -> pd.DataFrame:
     """Every (policy, seed) run's rows, from ``runs_dir`` where a run is there already."""
@@ -219,7 +231,7 @@ def collect(scen, policies: list[str], seeds: list[int], runs_dir: Path, workers
     todo, frames = [], []
     for seed in seeds:
         for name in policies:
-            path = runs_dir / f"{name}-{seed}.parquet"
+            path = runs_dir / f"{run_stem(name)}-{seed}.parquet"
             if path.exists():
                 frames.append(pd.read_parquet(path))
                 continue
@@ -229,9 +241,10 @@ def collect(scen, policies: list[str], seeds: list[int], runs_dir: Path, workers
         name, seed = todo[i][:2]
         if note:
             print(f"  {name} seed {seed}: {note} (its finished periods are used)", flush=True)
-        write_table(rides, runs_dir / f"{name}-{seed}.rides.parquet")
-        write_table(moves, runs_dir / f"{name}-{seed}.moves.parquet")
-        write_table(rows, runs_dir / f"{name}-{seed}.parquet")  # last: its presence marks the run done
+        stem = runs_dir / f"{run_stem(name)}-{seed}"
+        write_table(rides, stem.with_name(stem.name + ".rides.parquet"))
+        write_table(moves, stem.with_name(stem.name + ".moves.parquet"))
+        write_table(rows, stem.with_name(stem.name + ".parquet"))  # last: its presence marks the run done
         frames.append(rows)
     return pd.concat(frames, ignore_index=True) if frames else pd.DataFrame()
 
@@ -240,7 +253,7 @@ def collected(kind: str, policies: list[str], seeds: list[int], runs_dir: Path) 
     """The ``kind`` ("rides" or "moves") records of the runs :func:`collect` kept (runs kept
     before they were recorded have none)."""
     parts = [pd.read_parquet(p) for seed in seeds for name in policies
-             if (p := runs_dir / f"{name}-{seed}.{kind}.parquet").exists()]
+             if (p := runs_dir / f"{run_stem(name)}-{seed}.{kind}.parquet").exists()]
     columns = {"rides": ["policy", "seed", "period", "origin", "destination", "wait_s", "ride_s"],
                "moves": ["policy", "seed", "period", "origin", "target", "duration_s"]}[kind]
     return pd.concat(parts, ignore_index=True) if parts else pd.DataFrame(columns=columns)
@@ -512,5 +525,5 @@ def run_calibrate(args) -> int:
 
 
 __all__ = ["add_calibrate_args", "run_calibrate", "run_rows", "ride_rows", "ride_times", "observations", "collect",
-           "collected", "move_rows", "move_times", "exploration_policy",
+           "collected", "move_rows", "move_times", "exploration_policy", "run_stem",
            "fit_scenario", "DEFAULT_POLICIES", "NATIVE_MAX_TAXIS"]
