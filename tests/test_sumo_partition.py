@@ -310,3 +310,23 @@ def test_cli_from_openstreetmap_writes_network_zones_and_a_starter_scenario_it_n
     (out / "scenario.toml").write_text(re.sub(r"(?m)^fleet_size = \d+", "fleet_size = 7", text))
     assert main([str(out / "lux.net.xml.gz"), "--zones", "4", "--out", str(out)]) == 0
     assert load_scenario(out / "scenario.toml").fleet_size == 7  # the user's edit stays
+
+
+def test_cli_says_at_once_what_check_finds_in_the_network(tmp_path, capsys):
+    """A network whose traffic light never gives one link green (validate refuses it): the
+    partition still writes its zones and starter scenario (exit 0), then prints check's finding
+    with its fix; a clean network prints none."""
+    from test_sumo_check import never_green_at_0
+
+    net = tmp_path / "grid3.net.xml"
+    net.write_text(never_green_at_0("A1")((REPO / "networks" / "grid3.net.xml").read_text()))
+    assert main([str(net), "--zones", "4", "--out", str(tmp_path / "city")]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    found = [line for line in lines if line.startswith("check: ")]
+    assert len(found) == 1 and "tls-no-green" in found[0] and "'A1'" in found[0] and "--tls.rebuild" in found[0]
+    assert lines[-1].startswith("1 findings: validate and calibrate refuse") and (tmp_path / "city" / "scenario.toml").is_file()
+    # the scenario now exists: the network's lights are checked again on a second run
+    assert main([str(net), "--zones", "4", "--out", str(tmp_path / "city")]) == 0
+    assert sum(line.startswith("check: ") for line in capsys.readouterr().out.splitlines()) == 1
+    assert main([str(REPO / "networks" / "grid3.net.xml"), "--zones", "4", "--out", str(tmp_path / "clean")]) == 0
+    assert "check: " not in capsys.readouterr().out

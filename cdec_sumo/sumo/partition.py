@@ -27,7 +27,8 @@ Merging two zones keeps strong connectivity only if each leads into the other, s
 
 CLI: ``python -m cdec_sumo.sumo.partition NET --zones K --out DIR [--name NAME] [--seed S]``
 writes ``DIR/NAME.taz.xml``, ``DIR/NAME.zones.json`` and ``DIR/NAME.zones.png`` and prints the
-summary and the per-zone table; bad input prints one line and exits with 2.
+summary, the per-zone table and what ``cdec-sumo check`` finds (a network a SUMO run refuses is
+known at once); bad input prints one line and exits with 2.
 
 Imports: numpy, scipy, sumolib (via network.py), zone_report.py (matplotlib, for the map
 only) and the standard library. It must NOT import libsumo / traci, nor rerun / torch.
@@ -594,8 +595,10 @@ def main(argv: list[str] | None = None) -> int:
                     write_zones_json(zone_geometry(net, report.zones), out / f"{name}.zones.json"),
                     write_zone_map(net, report.zones, out / f"{name}.zones.png")]
         scenario = out / "scenario.toml"
-        if not scenario.exists():  # a starter scenario; never written over
+        starter = not scenario.exists()
+        if starter:  # a starter scenario; never written over
             written.append(_starter_scenario(scenario, name, net_path, report))
+        found = _check_lines(net_path, out, scenario, starter)
     except InputError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
@@ -603,7 +606,30 @@ def main(argv: list[str] | None = None) -> int:
     print(report.table())
     for path in written:
         print(f"wrote {path}")
+    for line in found:
+        print(line)
     return 0
+
+
+def _check_lines(net_path: Path, out: Path, scenario: Path, starter: bool) -> list[str]:
+    """What ``cdec-sumo check`` finds, run here so that a network no SUMO run accepts (e.g. a
+    traffic light that never gives some link green) is known before the scenario is edited: the
+    whole check of the starter scenario just written, else the network's traffic lights (a
+    scenario already in the folder may name other files)."""
+    from cdec_sumo.sumo.check import ERROR, check_network, check_traffic_lights
+
+    if starter:
+        from cdec_sumo.scenario import load_scenario
+
+        findings = check_network(load_scenario(scenario))
+    else:
+        findings = check_traffic_lights(net_path, fixed_in=out)
+    errors = [f for f in findings if f.level == ERROR]
+    if not errors:
+        return []
+    return [f"check: {f}" for f in errors] + [
+        f"{len(errors)} findings: validate and calibrate refuse this network until they are fixed "
+        f"(then `cdec-sumo check {scenario}`)"]
 
 
 if __name__ == "__main__":
