@@ -215,6 +215,31 @@ def separated_pairs(name: str, rows: list[dict], policies: list[str], model_rank
             f"{len(pairs)}; the model orders them as SUMO does: before {agree['before']}, after {agree['after']}")
 
 
+def policy_specs(name: str, scen, domain, args, cache: Path) -> dict[str, str]:
+    """What make_policy reads for each of ``args.policies`` on the model's side: the name, the
+    stand-in for SUMO's own dispatch, or a learner's checkpoint (``args.checkpoints``' or
+    ``cache/<name>/<name>-<algo>.pt``, trained on the thesis model ``domain`` where missing)."""
+    specs = {}
+    for policy in args.policies:
+        model_side = STAND_IN.get(policy, policy)
+        specs[policy] = model_side
+        if model_side in LEARNERS:
+            budget = f"-{args.train_iters}it" if args.train_iters and not args.checkpoints else ""
+            ckpt = (Path(args.checkpoints) if args.checkpoints else cache / name) / f"{name}-{model_side}{budget}.pt"
+            cached_learner(model_side, f"{name}: {model_side}", scen, domain, ckpt, args.train_minutes,
+                           iters=args.train_iters)
+            specs[policy] = str(ckpt)
+    return specs
+
+
+def add_learner_args(ap: argparse.ArgumentParser) -> None:
+    """The learners' budget and checkpoints (:func:`policy_specs`)."""
+    ap.add_argument("--train-minutes", type=float, default=2.0, help="CPU minutes per learner and scenario")
+    ap.add_argument("--train-iters", type=int, default=None,
+                    help="train each learner this many iterations instead (the same checkpoints on any machine)")
+    ap.add_argument("--checkpoints", default=None, help="folder of <scenario>-<algo>.pt checkpoints to use")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scenarios", nargs="+", default=list(SCENARIOS))
@@ -229,10 +254,7 @@ def main(argv=None) -> int:
                     help="count-model episodes per SUMO run (SUMO's run is set against their mean: with few, the "
                          "mean's own sampling noise adds to n_s TV and moves the rankings; 8 gave TV up to 1.6 points "
                          "higher on grid9)")
-    ap.add_argument("--train-minutes", type=float, default=2.0, help="CPU minutes per learner and scenario")
-    ap.add_argument("--train-iters", type=int, default=None,
-                    help="train each learner this many iterations instead (the same checkpoints on any machine)")
-    ap.add_argument("--checkpoints", default=None, help="folder of <scenario>-<algo>.pt checkpoints to use")
+    add_learner_args(ap)
     ap.add_argument("--native-max-taxis", type=int, default=500)
     add_parallel_args(ap, default=2)
     ap.add_argument("--cache", default=str(ROOT / "benchmarks" / "_cache" / "fidelity"),
@@ -249,16 +271,7 @@ def main(argv=None) -> int:
         scen = load_scenario(ROOT / "scenarios" / name)
         before = TaxiDomain(scen)
         calibrations[name] = calibrate(name, scen, args, cache)
-        specs = {}  # policy -> what make_policy reads for the model's side
-        for policy in args.policies:
-            model_side = STAND_IN.get(policy, policy)
-            specs[policy] = model_side
-            if model_side in LEARNERS:
-                budget = f"-{args.train_iters}it" if args.train_iters and not args.checkpoints else ""
-                ckpt = (Path(args.checkpoints) if args.checkpoints else cache / name) / f"{name}-{model_side}{budget}.pt"
-                cached_learner(model_side, f"{name}: {model_side}", scen, before, ckpt, args.train_minutes,
-                               iters=args.train_iters)
-                specs[policy] = str(ckpt)
+        specs = policy_specs(name, scen, before, args, cache)
         for seed in args.test_seeds:
             for policy in args.policies:
                 if policy == NATIVE and scen.fleet_size > args.native_max_taxis:
