@@ -38,8 +38,8 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
 from cdec_sumo.domains import make_domain  # noqa: E402
-from cdec_sumo.scenario import file_digest, load_scenario  # noqa: E402
-from cdec_sumo.sumo.calibrate import DEFAULT_POLICIES, NATIVE_MAX_TAXIS  # noqa: E402
+from cdec_sumo.scenario import load_scenario  # noqa: E402
+from cdec_sumo.sumo.calibrate import DEFAULT_POLICIES, NATIVE_MAX_TAXIS, checkpoint_tag  # noqa: E402
 from cdec_sumo.sumo.validate import NATIVE  # noqa: E402
 import fidelity  # noqa: E402
 import sumo_validate  # noqa: E402
@@ -65,11 +65,6 @@ def calibrated_scenario(name: str, scen, args, cache: Path) -> Path:
     return out
 
 
-
-
-def digest(path: Path) -> str:
-    """The first 10 hex digits of the file's SHA-256: a retrained checkpoint's SUMO runs are its own."""
-    return file_digest(path)[:10]
 
 
 def model_served(cal_toml: Path, name: str, spec: str, seed: int, episodes: int,
@@ -127,9 +122,8 @@ def main(argv=None) -> int:
     jobs = [(str(cal_toml), seed, n, specs.get(n, n), args.episodes, False, plain_path if n in LEARNERS else None)
             for seed in args.seeds for n in names]
     def run_name(job: tuple) -> str:  # a learner's runs are its checkpoint's (its training time, seed, bytes)
-        spec = Path(job[3])
-        return sumo_validate.run_name(job) + (f"-{budget}-seed{args.train_seed}-{digest(spec)}"
-                                              if spec.suffix == ".pt" else "")
+        tag = checkpoint_tag(job[3])  # a retrained checkpoint's SUMO runs are its own
+        return sumo_validate.run_name(job) + (f"-{budget}-seed{args.train_seed}{tag}" if tag else "")
 
     rows = run_jobs(sumo_validate.run_one, jobs, cache / name / "payoff-runs", workers=args.workers,
                     address=args.address, describe=lambda r: f"served {r['served']:.0f}, status {r['status']}",

@@ -60,9 +60,10 @@ from cdec_sumo.parallel import add_parallel_args, job_name, run_jobs  # noqa: E4
 from tqdm import tqdm  # noqa: E402
 from cdec_sumo.domains.taxi import TaxiDomain  # noqa: E402
 from cdec_sumo.registry import make_policy  # noqa: E402
-from cdec_sumo.scenario import file_digest, load_scenario  # noqa: E402
+from cdec_sumo.scenario import load_scenario  # noqa: E402
 from cdec_sumo.stats import kendall_tau, t_halfwidth  # noqa: E402
-from cdec_sumo.sumo.calibrate import DEFAULT_POLICIES, NATIVE_MAX_TAXIS, collect, collected, fit_scenario  # noqa: E402
+from cdec_sumo.sumo.calibrate import (DEFAULT_POLICIES, NATIVE_MAX_TAXIS, checkpoint_tag, collect, collected,  # noqa: E402
+                                      fit_scenario)  # noqa: E402
 from cdec_sumo.sumo.validate import NATIVE, compare, model_rollout, prepare, run_in_sumo, total_errors  # noqa: E402
 from sumo_validate import cached_learner  # noqa: E402
 
@@ -70,6 +71,7 @@ SCENARIOS = ("grid4-event", "grid9", "lux")
 RULES = ("stay", "greedy", "plus-one", "min-cost-flow", "oaa")
 LEARNERS = ("fafc", "mcac", "ccac")
 STAND_IN = {NATIVE: "stay"}
+NATIVE_COMPARED = 500  # largest fleet whose SUMO dispatch is run and compared (--native-max-taxis)
 FLOOR_POLICY, PLACE_OFFSET = "stay", 1000  # SUMO against itself: stay, placed with seed + 1000  # what the count model runs for SUMO's own dispatch
 
 @dataclass
@@ -255,7 +257,7 @@ def main(argv=None) -> int:
                          "mean's own sampling noise adds to n_s TV and moves the rankings; 8 gave TV up to 1.6 points "
                          "higher on grid9)")
     add_learner_args(ap)
-    ap.add_argument("--native-max-taxis", type=int, default=500)
+    ap.add_argument("--native-max-taxis", type=int, default=NATIVE_COMPARED)
     add_parallel_args(ap, default=2)
     ap.add_argument("--cache", default=str(ROOT / "benchmarks" / "_cache" / "fidelity"),
                     help="SUMO runs, calibrations and checkpoints; delete its sumo-runs and calibration-runs after "
@@ -284,8 +286,7 @@ def main(argv=None) -> int:
         return f"served {r['served']:.0f} of {r['requests']:.0f} ({r['status']})"
 
     def run_name(job: tuple) -> str:  # a learner's runs are its checkpoint's: a retrained one runs again
-        spec = Path(job[3])
-        return job_name(job[:3]) + (f"-{file_digest(spec)[:10]}" if spec.suffix == ".pt" else "") + (
+        return job_name(job[:3]) + checkpoint_tag(job[3]) + (
             f"-placed{job[4]}" if len(job) > 4 else "")
 
     runs = run_jobs(sumo_run, todo, cache / "sumo-runs", workers=args.workers, address=args.address,

@@ -42,7 +42,7 @@ from cdec_sumo.parallel import add_parallel_args  # noqa: E402
 from cdec_sumo.scenario import load_scenario  # noqa: E402
 from cdec_sumo.sumo.calibrate import DEFAULT_POLICIES, collect, observations  # noqa: E402
 from cdec_sumo.sumo.validate import NATIVE  # noqa: E402
-from fidelity import LEARNERS, RULES, add_learner_args, calibrate, policy_specs  # noqa: E402
+from fidelity import LEARNERS, NATIVE_COMPARED, RULES, add_learner_args, calibrate, policy_specs  # noqa: E402
 
 SCENARIOS = ("grid4-event", "grid9")
 POLICIES = ("stay", "uniform") + tuple(p for p in RULES if p != "stay") + LEARNERS
@@ -75,7 +75,7 @@ def main(argv=None) -> int:
     # fidelity.py's calibration, [native] part included where it fits one (the same file, so
     # that neither benchmark makes the other's calibrated checkpoints stale); SUMO's own dispatch
     # itself is not compared here (its runs have no moves and match city-wide)
-    fit_args = argparse.Namespace(**{**vars(args), "policies": [*args.policies, NATIVE], "native_max_taxis": 500})
+    fit_args = argparse.Namespace(**{**vars(args), "policies": [*args.policies, NATIVE], "native_max_taxis": NATIVE_COMPARED})
     cache = Path(args.cache)
     errors: dict[str, dict[str, float]] = {}
     lines = []

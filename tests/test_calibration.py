@@ -566,7 +566,7 @@ def test_a_checkpoints_exploration_runs_are_named_by_its_digest(tmp_path):
     from cdec_sumo.learn.hparams import HyperParams
     from cdec_sumo.learn.loop import run
     from cdec_sumo.scenario import file_digest
-    from cdec_sumo.sumo.calibrate import collect, collected, run_stem
+    from cdec_sumo.sumo.calibrate import collect, collected, run_file
 
     scen = load_scenario("scenarios/grid3")
     ckpt = tmp_path / "models" / "mine.pt"
@@ -579,7 +579,8 @@ def test_a_checkpoints_exploration_runs_are_named_by_its_digest(tmp_path):
         return file_digest(ckpt)[:10]
 
     first = train(0)
-    assert run_stem(str(ckpt)) == f"mine-{first}" and run_stem("mix0.3") == "mix0.3"
+    assert run_file(tmp_path, str(ckpt), 0).name == f"mine-{first}-0.parquet"
+    assert run_file(tmp_path, "mix0.3", 1, "moves").name == "mix0.3-1.moves.parquet"
     runs = tmp_path / "runs"
     rows = collect(scen, [str(ckpt)], [0], runs, progress=False)
     assert sorted(p.name for p in runs.iterdir()) == sorted(f"mine-{first}-0.{k}parquet" for k in ("", "moves.", "rides."))

@@ -209,15 +209,22 @@ def one_run(name: str, seed: int, policy, setup) -> tuple[pd.DataFrame, pd.DataF
             move_rows(res, name, seed), note)
 
 
-def run_stem(name: str) -> str:
-    """The file name (without seed) of policy ``name``'s runs under ``runs/``: the name itself, or
-    for a checkpoint its file's stem and the first 10 hex digits of its SHA-256 (a checkpoint
-    trained again at the same path runs again, and a path makes no folders)."""
-    if Path(name).suffix != ".pt":
-        return name
+def checkpoint_tag(spec: str) -> str:
+    """``-<first 10 hex digits of its SHA-256>`` for a checkpoint file, else "": in a kept run's
+    name, so that a checkpoint trained again at the same path runs again."""
+    if Path(spec).suffix != ".pt":
+        return ""
     from ..scenario import file_digest
 
-    return f"{Path(name).stem}-{file_digest(Path(name))[:10]}"
+    return f"-{file_digest(Path(spec))[:10]}"
+
+
+def run_file(runs_dir: Path, name: str, seed: int, kind: str = "") -> Path:
+    """Where policy ``name``'s run of ``seed`` is kept (``kind``: "rides" or "moves" for those
+    records): under the name itself, or for a checkpoint its file's stem and digest (a path
+    makes no folders, :func:`checkpoint_tag`)."""
+    stem = f"{Path(name).stem}{checkpoint_tag(name)}" if checkpoint_tag(name) else name
+    return runs_dir / f"{stem}-{seed}{'.' + kind if kind else ''}.parquet"
 
 
 def collect(scen, policies: list[str], seeds: list[int], runs_dir: Path, workers: int = 1,
@@ -231,7 +238,7 @@ def collect(scen, policies: list[str], seeds: list[int], runs_dir: Path, workers
     todo, frames = [], []
     for seed in seeds:
         for name in policies:
-            path = runs_dir / f"{run_stem(name)}-{seed}.parquet"
+            path = run_file(runs_dir, name, seed)
             if path.exists():
                 frames.append(pd.read_parquet(path))
                 continue
@@ -241,10 +248,9 @@ def collect(scen, policies: list[str], seeds: list[int], runs_dir: Path, workers
         name, seed = todo[i][:2]
         if note:
             print(f"  {name} seed {seed}: {note} (its finished periods are used)", flush=True)
-        stem = runs_dir / f"{run_stem(name)}-{seed}"
-        write_table(rides, stem.with_name(stem.name + ".rides.parquet"))
-        write_table(moves, stem.with_name(stem.name + ".moves.parquet"))
-        write_table(rows, stem.with_name(stem.name + ".parquet"))  # last: its presence marks the run done
+        write_table(rides, run_file(runs_dir, name, seed, "rides"))
+        write_table(moves, run_file(runs_dir, name, seed, "moves"))
+        write_table(rows, run_file(runs_dir, name, seed))  # last: its presence marks the run done
         frames.append(rows)
     return pd.concat(frames, ignore_index=True) if frames else pd.DataFrame()
 
@@ -253,7 +259,7 @@ def collected(kind: str, policies: list[str], seeds: list[int], runs_dir: Path) 
     """The ``kind`` ("rides" or "moves") records of the runs :func:`collect` kept (runs kept
     before they were recorded have none)."""
     parts = [pd.read_parquet(p) for seed in seeds for name in policies
-             if (p := runs_dir / f"{run_stem(name)}-{seed}.{kind}.parquet").exists()]
+             if (p := run_file(runs_dir, name, seed, kind)).exists()]
     columns = {"rides": ["policy", "seed", "period", "origin", "destination", "wait_s", "ride_s"],
                "moves": ["policy", "seed", "period", "origin", "target", "duration_s"]}[kind]
     return pd.concat(parts, ignore_index=True) if parts else pd.DataFrame(columns=columns)
@@ -525,5 +531,5 @@ def run_calibrate(args) -> int:
 
 
 __all__ = ["add_calibrate_args", "run_calibrate", "run_rows", "ride_rows", "ride_times", "observations", "collect",
-           "collected", "move_rows", "move_times", "exploration_policy", "run_stem",
+           "collected", "move_rows", "move_times", "exploration_policy", "run_file", "checkpoint_tag",
            "fit_scenario", "DEFAULT_POLICIES", "NATIVE_MAX_TAXIS"]
