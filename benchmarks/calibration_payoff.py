@@ -107,7 +107,7 @@ def main(argv=None) -> int:
     cal = load_scenario(cal_toml)
     dom_plain, dom_cal = make_domain(plain), make_domain(cal)
     c = dom_cal.calibration
-    print(f"{name}: {plain.fleet_size} taxis, {plain.horizon} periods; calibration {cal.calibration} "
+    print(f"{name}: {plain.fleet_size} taxis, {plain.horizon} periods; calibration {sumo_validate.shown(cal.calibration)} "
           f"(kappa {c.kappa.min():.2f}..{c.kappa.max():.2f}, beta {c.beta.min():.2f}..{c.beta.max():.2f})")
     specs: dict[str, str] = {r: r for r in RULES}  # what make_policy reads in the job: a name or a checkpoint
     budget = f"{args.train_iters}it" if args.train_iters else f"{args.train_minutes:g}min"

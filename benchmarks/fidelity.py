@@ -27,9 +27,11 @@ models' side is recomputed from them every time (a change of the model needs no 
 (a, b: largest |served error| over policies, seeds and scenarios; c: largest mean n_s total
 variation after calibration; d: smallest Kendall's tau after calibration). Printed beside
 n_s TV: the same for one episode of the calibrated model against its own mean (the model's own
-sampling noise), and SUMO against SUMO: stay run again on the same demand and initial counts
-with passengers and taxis placed in their zones by another seed (``PLACE_OFFSET``), i.e. the
-part of TV that no count model can predict, since it sees zones only. Also each exploration
+sampling noise), and SUMO against SUMO: the same policy run again on the same demand and
+initial counts with passengers and taxis placed in their zones by another seed
+(``PLACE_OFFSET``; every policy where the fleet has at most ``FLOOR_ALL_MAX_TAXIS`` taxis, stay
+alone elsewhere), i.e. the part of TV that no count model can predict, since it sees zones only
+(a model that knew SUMO's mean exactly would show about 1/sqrt(2) of it: one draw against a mean). Also each exploration
 policy's mean passenger wait per period on the fit seeds (:func:`waits`): where SUMO's own
 dispatch lets the waits climb while the bridge's level off, its served count collapses at a
 period that varies by seed.
@@ -65,14 +67,15 @@ from cdec_sumo.stats import kendall_tau, t_halfwidth  # noqa: E402
 from cdec_sumo.sumo.calibrate import (DEFAULT_POLICIES, NATIVE_MAX_TAXIS, checkpoint_tag, collect, collected,  # noqa: E402
                                       fit_scenario)  # noqa: E402
 from cdec_sumo.sumo.validate import NATIVE, compare, model_rollout, prepare, run_in_sumo, total_errors  # noqa: E402
-from sumo_validate import cached_learner  # noqa: E402
+from sumo_validate import cached_learner, shown  # noqa: E402
 
 SCENARIOS = ("grid4-event", "grid9", "lux")
 RULES = ("stay", "greedy", "plus-one", "min-cost-flow", "oaa")
 LEARNERS = ("fafc", "mcac", "ccac")
 STAND_IN = {NATIVE: "stay"}
 NATIVE_COMPARED = 500  # largest fleet whose SUMO dispatch is run and compared (--native-max-taxis)
-FLOOR_POLICY, PLACE_OFFSET = "stay", 1000  # SUMO against itself: stay, placed with seed + 1000  # what the count model runs for SUMO's own dispatch
+FLOOR_POLICY, PLACE_OFFSET = "stay", 1000  # SUMO against itself: placed with seed + 1000 (stay on every scenario)
+FLOOR_ALL_MAX_TAXIS = 500  # and every policy where the fleet has at most this many taxis (cheap runs)
 
 @dataclass
 class Recorded:
@@ -152,7 +155,7 @@ def calibrate(name: str, scen, args, cache: Path) -> Path:
     cal, path = fit_cached(name, scen, explore, args.fit_seeds, cache, args.workers, args.address)
     print(f"{name}: calibrated on {len(explore) * len(args.fit_seeds)} SUMO runs ({', '.join(explore)}): kappa "
           f"{cal.kappa.min():.2f}..{cal.kappa.max():.2f}, beta {cal.beta.min():.2f}..{cal.beta.max():.2f}, rho {cal.rho:.2f}, "
-          f"sharpness {cal.sharpness:g} ({path})", flush=True)
+          f"sharpness {cal.sharpness:g} ({shown(path)})", flush=True)
     return path
 
 
@@ -197,6 +200,32 @@ def sumo_tv(a: dict, b: dict) -> float:
     return float(ns_tv(dom, np.asarray(a["n_s"])[:h], np.asarray(b["n_s"])[:h]).mean())
 
 
+def floor_policies(scen, args) -> list[str]:
+    """The policies whose SUMO runs are run a second time, placed with another seed: every one
+    where the fleet is small enough for the runs to be cheap, else stay alone."""
+    if scen.fleet_size <= FLOOR_ALL_MAX_TAXIS:
+        return [p for p in args.policies if p != NATIVE or scen.fleet_size <= args.native_max_taxis]
+    return [FLOOR_POLICY] if FLOOR_POLICY in args.policies else []
+
+
+def sumo_floors(name: str, rows: list[dict], placed: dict, policies: list[str]) -> str:
+    """Per policy, SUMO's n_s TV against SUMO (the run placed with another seed), the mean over
+    the test seeds, and set against it the calibrated model's: a model that knew SUMO's mean
+    exactly would still show about ``1/sqrt(2)`` of SUMO's own (one draw against a mean, not
+    two draws against each other)."""
+    parts = []
+    for policy in policies:
+        same = [(sumo_tv(r, placed[(name, policy, r["seed"])]), r["ns_tv_after"]) for r in rows
+                if r["scenario"] == name and r["policy"] == policy and (name, policy, r["seed"]) in placed]
+        if same:
+            sumo, model = np.mean(same, axis=0)
+            parts.append(f"{policy} {sumo:.1%} (model {model:.1%})")
+    if not parts:
+        return ""
+    return (f"{name:<12}n_s TV of SUMO against SUMO (same demand and n_s(0), passengers and taxis placed in their "
+            f"zones with another seed), per policy, and the calibrated model's: " + "; ".join(parts))
+
+
 def separated_pairs(name: str, rows: list[dict], policies: list[str], model_rank: dict, seeds: list[int]) -> str:
     """The policy pairs SUMO tells apart (the 95% t-interval of their served difference, paired
     by test seed, excludes 0), and how many of them each model orders as SUMO does: the
@@ -213,8 +242,11 @@ def separated_pairs(name: str, rows: list[dict], policies: list[str], model_rank
         return ""
     agree = {side: sum(np.sign(model_rank[side][i] - model_rank[side][j]) == sign for i, j, sign in apart)
              for side in ("before", "after")}
+    wrong = [f"{policies[i]} {'>' if sign > 0 else '<'} {policies[j]}" for i, j, sign in apart
+             if np.sign(model_rank["after"][i] - model_rank["after"][j]) != sign]
     return (f"{name:<12}policy pairs SUMO tells apart (paired 95% interval over the test seeds): {len(apart)} of "
-            f"{len(pairs)}; the model orders them as SUMO does: before {agree['before']}, after {agree['after']}")
+            f"{len(pairs)}; the model orders them as SUMO does: before {agree['before']}, after {agree['after']}"
+            + (f" (after, ordered otherwise than SUMO's {', '.join(wrong)})" if wrong else ""))
 
 
 def policy_specs(name: str, scen, domain, args, cache: Path) -> dict[str, str]:
@@ -279,8 +311,8 @@ def main(argv=None) -> int:
                 if policy == NATIVE and scen.fleet_size > args.native_max_taxis:
                     continue
                 todo.append((name, policy, seed, specs[policy]))
-            if FLOOR_POLICY in args.policies:  # SUMO against itself: the same run, placed otherwise
-                todo.append((name, FLOOR_POLICY, seed, FLOOR_POLICY, seed + PLACE_OFFSET))
+            for policy in floor_policies(scen, args):  # SUMO against itself: the same run, placed otherwise
+                todo.append((name, policy, seed, specs[policy], seed + PLACE_OFFSET))
 
     def describe(r: dict) -> str:
         return f"served {r['served']:.0f} of {r['requests']:.0f} ({r['status']})"
@@ -291,7 +323,7 @@ def main(argv=None) -> int:
 
     runs = run_jobs(sumo_run, todo, cache / "sumo-runs", workers=args.workers, address=args.address,
                     describe=describe, name=run_name)
-    placed = {(job[0], job[2]): r for r, job in zip(runs, todo) if len(job) > 4}
+    placed = {(job[0], job[1], job[2]): r for r, job in zip(runs, todo) if len(job) > 4}
     runs, todo = zip(*[(r, job) for r, job in zip(runs, todo) if len(job) == 4])
     rows = [model_errors(r, job[3], calibrations[job[0]], args.episodes)
             for r, job in zip(tqdm(runs, desc="count models", leave=False), todo)]
@@ -327,11 +359,8 @@ def main(argv=None) -> int:
         floor = tv_floor(name, calibrations[name], args.test_seeds, args.episodes)
         print(f"{name:<12}n_s TV of one model episode against the model's mean (sampling noise alone, stay): "
               f"{floor:.1%}")
-        same = [sumo_tv(r, placed[(name, r["seed"])]) for r in rows
-                if r["scenario"] == name and r["policy"] == FLOOR_POLICY and (name, r["seed"]) in placed]
-        if same:
-            print(f"{name:<12}n_s TV of SUMO against SUMO (same demand and n_s(0), passengers and taxis placed "
-                  f"in their zones with another seed; {FLOOR_POLICY}): {np.mean(same):.1%}")
+        if line := sumo_floors(name, rows, placed, shown):
+            print(line)
         tb, ta = kendall_tau(model_rank["before"], sumo_rank), kendall_tau(model_rank["after"], sumo_rank)
         taus.append(ta)
         print(f"{name:<12}Kendall's tau of the model's ranking against SUMO's: before {tb:+.2f}, after {ta:+.2f}")

@@ -98,7 +98,7 @@ def main(argv=None) -> int:
             plain = served_by_period(thesis, obs, W, H)[0]
             moved = obs.movers().sum() / max(obs.nhat.sum(), 1e-9)
             with np.errstate(divide="ignore", invalid="ignore"):
-                per = np.where(sumo > 0, model / sumo - 1.0, np.nan)
+                per = np.round(np.where(sumo > 0, model / sumo - 1.0, np.nan), 3) + 0.0  # (+ 0.0: no "-0.0%")
             err = model.sum() / sumo.sum() - 1.0
             errors[name][policy] = err
             lines.append(f"{name:<12}{policy:<15}{sumo.sum():>8.0f}{plain.sum() / sumo.sum() - 1.0:>+9.1%}"

@@ -69,6 +69,15 @@ LEARNED = ("fafc", "mcac", "ccac")
 REFERENCE = ("oaa",)
 
 
+def shown(path) -> str:
+    """``path`` as a report prints it: relative to the working directory where it lies under it
+    (the benchmarks' caches), else as it is."""
+    try:
+        return str(Path(path).resolve().relative_to(Path.cwd().resolve()))
+    except ValueError:
+        return str(path)
+
+
 def learned_policy(algo: str, scenario, domain, checkpoint: str | None, minutes: float, seed: int,
                    save: Path | None = None, iters: int | None = None):
     """A checkpoint's policy, or one trained here on the count model for ``minutes`` CPU minutes,
@@ -80,7 +89,7 @@ def learned_policy(algo: str, scenario, domain, checkpoint: str | None, minutes:
 
     torch.set_num_threads(1)
     if checkpoint:
-        return make_policy(checkpoint, scenario, domain), f"checkpoint {checkpoint}"
+        return make_policy(checkpoint, scenario, domain), f"checkpoint {shown(checkpoint)}"
     # Trained in this process on the count model; needs cdec_sumo.learn (torch).
     from cdec_sumo.learn.algorithms import make_learner
     from cdec_sumo.learn.checkpoint import save_checkpoint

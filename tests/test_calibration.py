@@ -566,7 +566,8 @@ def test_a_checkpoints_exploration_runs_are_named_by_its_digest(tmp_path):
     from cdec_sumo.learn.hparams import HyperParams
     from cdec_sumo.learn.loop import run
     from cdec_sumo.scenario import file_digest
-    from cdec_sumo.sumo.calibrate import collect, collected, run_file
+    from cdec_sumo.calibration import Calibration, neighbour_shares
+    from cdec_sumo.sumo.calibrate import collect, collected, fit_report, run_file
 
     scen = load_scenario("scenarios/grid3")
     ckpt = tmp_path / "models" / "mine.pt"
@@ -588,6 +589,9 @@ def test_a_checkpoints_exploration_runs_are_named_by_its_digest(tmp_path):
     assert len(collected("rides", [str(ckpt)], [0], runs)) == (rows["own"] + rows["cross"]).sum()
     kept = pd.read_parquet(runs / f"mine-{first}-0.parquet")
     assert collect(scen, [str(ckpt)], [0], runs, progress=False).equals(kept)  # resumed: no new run
+    cal = Calibration.thesis(list(scen.zone_ids), scen.horizon)
+    text, _ = fit_report(cal, rows, list(scen.zone_ids), neighbour_shares(scen.neighbors, len(scen.zone_ids)))
+    assert f"mine.pt    0" in text and str(tmp_path) not in text  # the report names it by its file, not its path
     second = train(1)
     assert second != first
     collect(scen, [str(ckpt)], [0], runs, progress=False)

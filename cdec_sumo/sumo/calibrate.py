@@ -219,6 +219,12 @@ def checkpoint_tag(spec: str) -> str:
     return f"-{file_digest(Path(spec))[:10]}"
 
 
+def policy_label(spec: str) -> str:
+    """How a report names policy ``spec``: a checkpoint by its file name (its path can fill a
+    line), any other policy as it is."""
+    return Path(spec).name if Path(spec).suffix == ".pt" else spec
+
+
 def run_file(runs_dir: Path, name: str, seed: int, kind: str = "") -> Path:
     """Where policy ``name``'s run of ``seed`` is kept (``kind``: "rides" or "moves" for those
     records): under the name itself, or for a checkpoint its file's stem and digest (a path
@@ -321,7 +327,7 @@ def fit_report(cal, test: pd.DataFrame, zones: list[str], W: np.ndarray) -> tupl
         ea, eb = (a - sumo) / sumo if sumo else math.nan, (b - sumo) / sumo if sumo else math.nan
         worst["thesis"] = max(worst["thesis"], abs(ea))
         worst["calibrated"] = max(worst["calibrated"], abs(eb))
-        lines.append(f"{policy:>14} {seed:>4d} {sumo:>8.0f} {a:>8.0f} {ea:>+7.1%} {b:>10.0f} {eb:>+7.1%}"
+        lines.append(f"{policy_label(policy):>14} {seed:>4d} {sumo:>8.0f} {a:>8.0f} {ea:>+7.1%} {b:>10.0f} {eb:>+7.1%}"
                      + "".join(f" {'-' if math.isnan(v) else format(v, '.1%'):>10}" for v in (cross_s, cross_m)))
     lines.append(f"largest |error|: thesis model {worst['thesis']:.1%}, calibrated {worst['calibrated']:.1%}")
     return "\n".join(lines), worst
@@ -362,7 +368,7 @@ def ranking_report(scen, cal_path: Path, test: pd.DataFrame, episodes: int) -> t
     lines = [f"{'policy':>14} {'SUMO':>8} {'thesis':>8} {'err':>7} {'calibrated':>10} {'err':>7}"]
     for k, n in enumerate(names):
         s0, a, b = mean["sumo"][k], mean["thesis"][k], mean["calibrated"][k]
-        lines.append(f"{n:>14} {s0:>8.0f} {a:>8.0f} {(a - s0) / s0 if s0 else math.nan:>+7.1%} "
+        lines.append(f"{policy_label(n):>14} {s0:>8.0f} {a:>8.0f} {(a - s0) / s0 if s0 else math.nan:>+7.1%} "
                      f"{b:>10.0f} {(b - s0) / s0 if s0 else math.nan:>+7.1%}")
     tau = {side: kendall_tau(mean[side], mean["sumo"]) for side in ("thesis", "calibrated")}
     order = {side: [names[k] for k in np.argsort(-mean[side], kind="stable")] for side in mean}
@@ -372,16 +378,17 @@ def ranking_report(scen, cal_path: Path, test: pd.DataFrame, episodes: int) -> t
         def shown(v: float) -> str:
             return "n/a (SUMO serves as many under every policy)" if math.isnan(v) else f"{v:+.2f}"
 
-        lines.append(f"most served first: SUMO {', '.join(order['sumo'])}; calibrated model "
-                     f"{', '.join(order['calibrated'])}; Kendall's tau against SUMO: thesis model "
+        lines.append(f"most served first: SUMO {', '.join(map(policy_label, order['sumo']))}; calibrated model "
+                     f"{', '.join(map(policy_label, order['calibrated']))}; Kendall's tau against SUMO: thesis model "
                      f"{shown(tau['thesis'])}, calibrated {shown(tau['calibrated'])}")
         top, mine = out["best_sumo"], out["best_calibrated"]
         a, b = np.array(served[top]["sumo"]), np.array(served[mine]["sumo"])
         if top != mine and len(a) == len(b) and (a > b).all():  # SUMO's best serves more on every test seed
             gap = a.sum() / b.sum() - 1.0 if b.sum() else math.inf
-            lines.append(f"warning: the calibrated model ranks {mine} first, SUMO {top} ({gap:+.1%} served in SUMO "
-                         f"against {mine}): a policy learned on this model may lose to {top} in SUMO; validate "
-                         f"it there against {top} (and add test seeds: with few, SUMO's own ranking is noisy)")
+            top_, mine_ = policy_label(top), policy_label(mine)
+            lines.append(f"warning: the calibrated model ranks {mine_} first, SUMO {top_} ({gap:+.1%} served in SUMO "
+                         f"against {mine_}): a policy learned on this model may lose to {top_} in SUMO; validate "
+                         f"it there against {top_} (and add test seeds: with few, SUMO's own ranking is noisy)")
     if "requests" in test and len(names):
         lines += headroom_lines(test, served, order["sumo"][0])
     return "\n".join(lines), out
@@ -396,6 +403,7 @@ def headroom_lines(test: pd.DataFrame, served: dict, best: str) -> list[str]:
     if asked <= 0:
         return []
     left = asked - got
+    best = policy_label(best)
     lines = [f"headroom: SUMO's best, {best}, leaves {left:.0f} of {asked:.0f} requests unserved on the test seeds "
              f"({left / asked:.1%}): the most any policy can serve beyond it"]
     if left < SHORT_FLEET * asked:
@@ -531,5 +539,5 @@ def run_calibrate(args) -> int:
 
 
 __all__ = ["add_calibrate_args", "run_calibrate", "run_rows", "ride_rows", "ride_times", "observations", "collect",
-           "collected", "move_rows", "move_times", "exploration_policy", "run_file", "checkpoint_tag",
+           "collected", "move_rows", "move_times", "exploration_policy", "run_file", "checkpoint_tag", "policy_label",
            "fit_scenario", "DEFAULT_POLICIES", "NATIVE_MAX_TAXIS"]
