@@ -161,6 +161,29 @@ def test_policies_decide_and_native_never_repositions(greedy, native, planner):
     assert n_sa[..., 1:].sum() == 0  # every taxi on slot 0 (stay) in the native run
 
 
+def test_the_fleets_time_by_state_is_what_the_observer_sees(greedy, native, setup):
+    """The ``<state>_share`` KPIs: every period's shares sum to 1, SUMO's own dispatch never
+    repositions, greedy does, and each share is the one of the taxi states the observer saw
+    during the period (sampled at other instants, so near, not equal)."""
+    from cdec_sumo.sumo.fleet import REPOSITIONING, STATE_NAMES
+
+    cols = [f"{n}_share" for n in STATE_NAMES]
+    for out in (greedy[0], native):
+        k = out.result.kpis
+        assert np.allclose(k[cols].sum(axis=1), 1.0)
+        assert (k["occupied_share"] > 0).all() and (k["served"] > 0).all()
+    assert (native.result.kpis["repositioning_share"] == 0).all()
+    k = greedy[0].result.kpis
+    assert (k["repositioning_share"] > 0).any()
+    period_s = setup.scenario.period_s
+    for t in range(len(k)):
+        seen = np.array([np.bincount(st, minlength=len(STATE_NAMES)) for ts, _, _, st in greedy[1].steps
+                         if t * period_s <= ts < (t + 1) * period_s], float)
+        share = seen.sum(0) / seen.sum()
+        assert np.allclose(k.loc[t, cols].to_numpy(float), share, atol=0.05), t
+        assert (share[REPOSITIONING] > 0) == (k.loc[t, "repositioning_share"] > 0) or share[REPOSITIONING] < 0.02
+
+
 def test_observer_sees_every_period_and_the_fleet(greedy, setup):
     out, rec = greedy
     H, M, Z = setup.domain.horizon, setup.domain.fleet_size, setup.domain.n_zones

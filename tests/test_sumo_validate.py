@@ -36,6 +36,8 @@ def test_validate_writes_model_schema_tables_and_prints_the_comparison(tmp_path,
     captured = capsys.readouterr()
     printed = captured.out
     assert "SUMO vs count model" in printed and "total" in printed and "n_s TV" in printed
+    shares = re.search(r"fleet time: free (\d+)%, to pickup (\d+)%, occupied (\d+)%, repositioning (\d+)%", printed)
+    assert shares and abs(sum(map(int, shares.groups())) - 100) <= 2, printed  # the fleet's time, by state
     # the progress bar (stderr): periods finished and passengers delivered so far
     assert re.search(r"SUMO plus-one: .*\d/5 .*period.*delivered=\d+/\d+", captured.err), captured.err[-500:]
     for name in ("counts_s", "counts_sa", "counts_sas", "kpis", "trips", "compare"):
@@ -44,7 +46,8 @@ def test_validate_writes_model_schema_tables_and_prints_the_comparison(tmp_path,
     assert list(sas.columns) == ["episode", "period", "zone", "action", "next_zone", "count"]
     kpis = pd.read_parquet(out / "kpis.parquet")
     for col in ("episode", "period", "requests", "served", "unserved", "revenue", "move_cost", "qos_penalty",
-                "objective", "lost", "empty_km", "teleports"):
+                "objective", "lost", "empty_km", "teleports", "free_share", "to_pickup_share", "occupied_share",
+                "repositioning_share"):
         assert col in kpis.columns, col
     trips = pd.read_parquet(out / "trips.parquet")
     for col in ("person", "origin", "destination", "request_s", "pickup_s", "dropoff_s", "taxi", "fare",

@@ -47,7 +47,7 @@ import pandas as pd
 from ..counts import CountTable
 from ..sampler import draw_rows, row_cdf
 from .demand import ZoneMap
-from .fleet import Fleet
+from .fleet import STATE_NAMES, Fleet
 from .runner import SumoRunner, SumoTrouble
 
 PENDING, SERVED, LOST = 0, 1, 2
@@ -149,6 +149,7 @@ class Bridge:
         self.unstuck = np.zeros(self.H, int)  # taxis moved off a lane that does not lead on (Fleet.unstick)
         self.restopped = np.zeros(self.H, int)  # taxis SUMO left with no stop, given one (Fleet.restop)
         self.free_start = np.zeros(self.H, int)
+        self.time_by_state = np.zeros((self.H, len(STATE_NAMES)))  # taxis in each state, summed over dispatch rounds
         self.present = np.zeros(self.H + 1, int)
         self.wall = np.zeros(self.H)
         self.sim_start = np.zeros(self.H)
@@ -223,6 +224,8 @@ class Bridge:
         while now < end_s - 1e-9:
             if now >= nxt["dispatch"]:
                 period = min(int(now // self.period_s), self.H - 1)
+                if now < self.H * self.period_s:  # where the fleet's time goes (not in the drain)
+                    self.time_by_state[period] += np.bincount(self.fleet.states(), minlength=len(STATE_NAMES))
                 self.restopped[period] += self.fleet.restop(redispatch=not self.native,
                                                             park_free=s.native_idle == "stop")
                 self._check_fleet(now)
@@ -482,6 +485,18 @@ class Bridge:
             wall_routing_s=self.fleet.stats.routing_s, collisions=self.runner.stats.collisions, moves=self.move_table())
 
 
+def fleet_time_shares(time_by_state: np.ndarray) -> dict[str, np.ndarray]:
+    """``<state>_share`` per period: the share of the fleet's time in each taxi state (free,
+    to_pickup, occupied, repositioning), from the taxis counted in each state at every dispatch
+    round (each row of ``time_by_state`` [H, 4] sums to taxis x rounds); NaN for a period with no
+    round. A policy that repositions much in a fleet with no free taxi spends here what the
+    passengers wait for."""
+    total = time_by_state.sum(-1, keepdims=True)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        share = np.where(total > 0, time_by_state / total, np.nan)
+    return {f"{name}_share": share[:, k] for k, name in enumerate(STATE_NAMES)}
+
+
 def period_kpis(bridge: Bridge, trips: pd.DataFrame) -> pd.DataFrame:
     """KPIs per finished period from the trip records (by request period) and the fleet counters."""
     h = bridge.periods_done
@@ -513,6 +528,7 @@ def period_kpis(bridge: Bridge, trips: pd.DataFrame) -> pd.DataFrame:
         "free_at_start": bridge.free_start[:h], "taxis_in_network": bridge.present[:h],
         "teleports": teleports.astype(int), "unstuck": bridge.unstuck[:h],
         "restopped": bridge.restopped[:h],
+        **fleet_time_shares(bridge.time_by_state[:h]),
         "model_served": np.array([m["served"][0] for m in model]) if h else np.zeros(0),
         "model_move_cost": np.array([m["move_cost"][0] for m in model]) if h else np.zeros(0),
         "sim_start_s": bridge.sim_start[:h], "wall_s": bridge.wall[:h],

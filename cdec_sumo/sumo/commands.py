@@ -85,6 +85,8 @@ def run_validate(args) -> int:
     print(f"served {tot['served']:.0f}/{tot['requests']:.0f} ({rate:.1%})" if not math.isnan(rate) else "no requests",
           f"revenue {tot['revenue']:.1f}, empty {tot['empty_km']:.1f} km, teleports {res.teleports}, "
           f"real-time factor {outcome.real_time_factor:.0f}")
+    if line := fleet_time_line(res.kpis):
+        print(line)
     print(f"outputs: {out}")
     if res.status != "ok":
         print(f"cdec-sumo validate: {res.message}; the {res.periods_done} finished periods are saved",
@@ -92,6 +94,18 @@ def run_validate(args) -> int:
     elif res.teleports:
         print(f"cdec-sumo validate: SUMO teleported {res.teleports} vehicles (see kpis.parquet)", file=sys.stderr)
     return outcome.exit_code
+
+
+def fleet_time_line(kpis) -> str:
+    """The fleet's time by taxi state over the run (the mean of the periods' ``<state>_share``
+    KPIs), one line; "" where no period has them."""
+    from .fleet import STATE_NAMES
+
+    cols = [f"{n}_share" for n in STATE_NAMES]
+    if not len(kpis) or not set(cols) <= set(kpis.columns) or kpis[cols].isna().all().all():
+        return ""
+    mean = kpis[cols].mean()
+    return "fleet time: " + ", ".join(f"{n.replace('_', ' ')} {mean[c]:.0%}" for n, c in zip(STATE_NAMES, cols))
 
 
 def _preflight(scen, path, command: str = "validate") -> None:
