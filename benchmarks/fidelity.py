@@ -30,8 +30,11 @@ n_s TV: the same for one episode of the calibrated model against its own mean (t
 sampling noise), and SUMO against SUMO: the same policy run again on the same demand and
 initial counts with passengers and taxis placed in their zones by another seed
 (``PLACE_OFFSET``; every policy where the fleet has at most ``FLOOR_ALL_MAX_TAXIS`` taxis, stay
-alone elsewhere), i.e. the part of TV that no count model can predict, since it sees zones only
-(a model that knew SUMO's mean exactly would show about 1/sqrt(2) of it: one draw against a mean). Also each exploration
+alone elsewhere), i.e. the part of TV that no count model can predict, since it sees zones only;
+where every policy is placed, it is placed a second time (``PLACE_OFFSET_2``), and from the three
+runs the file prints what a model that knew SUMO's mean exactly would still show against one run
+(:func:`perfect_floor`; about 1/sqrt(2) of SUMO against SUMO: one draw against a mean), and the
+largest such floor over the policies. Also each exploration
 policy's mean passenger wait per period on the fit seeds (:func:`waits`): where SUMO's own
 dispatch lets the waits climb while the bridge's level off, its served count collapses at a
 period that varies by seed.
@@ -75,6 +78,7 @@ LEARNERS = ("fafc", "mcac", "ccac")
 STAND_IN = {NATIVE: "stay"}
 NATIVE_COMPARED = 500  # largest fleet whose SUMO dispatch is run and compared (--native-max-taxis)
 FLOOR_POLICY, PLACE_OFFSET = "stay", 1000  # SUMO against itself: placed with seed + 1000 (stay on every scenario)
+PLACE_OFFSET_2 = 2000  # and with seed + 2000 where every policy is placed: the floor of a perfect model
 FLOOR_ALL_MAX_TAXIS = 500  # and every policy where the fleet has at most this many taxis (cheap runs)
 
 @dataclass
@@ -208,22 +212,58 @@ def floor_policies(scen, args) -> list[str]:
     return [FLOOR_POLICY] if FLOOR_POLICY in args.policies else []
 
 
-def sumo_floors(name: str, rows: list[dict], placed: dict, policies: list[str]) -> str:
-    """Per policy, SUMO's n_s TV against SUMO (the run placed with another seed), the mean over
-    the test seeds, and set against it the calibrated model's: a model that knew SUMO's mean
-    exactly would still show about ``1/sqrt(2)`` of SUMO's own (one draw against a mean, not
-    two draws against each other)."""
-    parts = []
+def zone_series(row: dict) -> np.ndarray:
+    """A SUMO run's taxis per zone at the start of each finished period [periods_done, Z]."""
+    from cdec_sumo.sumo.validate import _zone_counts
+
+    dom = TaxiDomain(load_scenario(ROOT / "scenarios" / row["scenario"]))
+    return _zone_counts(dom, np.asarray(row["n_s"], float)[: row["periods_done"]]), dom.fleet_size
+
+
+def perfect_floor(runs: list[dict]) -> float:
+    """The n_s TV a model that knew SUMO's mean exactly would show against one SUMO run, from
+    three runs of one policy, demand and ``n_s(0)`` placed with three seeds: per period, the
+    mean TV of a run against another (``a``) and against the mean of the other two (``b``)
+    fit ``TV_k^2 = alpha + beta / k`` (k runs averaged: sampling noise adding up like
+    variances), whose ``k -> inf`` limit is ``sqrt(2 b^2 - a^2)``; the mean over the periods."""
+    series = [zone_series(r) for r in runs]
+    h = min(len(z) for z, _ in series)
+    z = np.stack([z[:h] for z, _ in series])  # [3, h, Z]
+    M = series[0][1]
+
+    def tv(x, y):
+        return np.abs(x - y).sum(-1) / (2 * M)
+
+    a = np.mean([tv(z[i], z[j]) for i in range(3) for j in range(i + 1, 3)], axis=0)
+    b = np.mean([tv(z[i], z[[j for j in range(3) if j != i]].mean(0)) for i in range(3)], axis=0)
+    return float(np.sqrt(np.maximum(2 * b ** 2 - a ** 2, 0.0)).mean())
+
+
+def sumo_floors(name: str, rows: list[dict], placed: dict, policies: list[str]) -> tuple[str, list[float]]:
+    """Per policy (means over the test seeds): SUMO's n_s TV against SUMO (the run placed with
+    another seed), where the run is placed twice the TV a perfect zone-level model would still
+    show (:func:`perfect_floor`), and the calibrated model's; and those floors."""
+    parts, floors = [], []
     for policy in policies:
-        same = [(sumo_tv(r, placed[(name, policy, r["seed"])]), r["ns_tv_after"]) for r in rows
-                if r["scenario"] == name and r["policy"] == policy and (name, policy, r["seed"]) in placed]
-        if same:
-            sumo, model = np.mean(same, axis=0)
-            parts.append(f"{policy} {sumo:.1%} (model {model:.1%})")
+        mine = [r for r in rows if r["scenario"] == name and r["policy"] == policy
+                and (name, policy, r["seed"], PLACE_OFFSET) in placed]
+        if not mine:
+            continue
+        sumo = np.mean([sumo_tv(r, placed[(name, policy, r["seed"], PLACE_OFFSET)]) for r in mine])
+        model = np.mean([r["ns_tv_after"] for r in mine])
+        twice = [r for r in mine if (name, policy, r["seed"], PLACE_OFFSET_2) in placed]
+        if twice:
+            floor = np.mean([perfect_floor([r, placed[(name, policy, r["seed"], PLACE_OFFSET)],
+                                            placed[(name, policy, r["seed"], PLACE_OFFSET_2)]]) for r in twice])
+            floors.append(float(floor))
+            parts.append(f"{policy} {sumo:.1%}, perfect {floor:.1%}, model {model:.1%}")
+        else:
+            parts.append(f"{policy} {sumo:.1%}, model {model:.1%}")
     if not parts:
-        return ""
+        return "", floors
     return (f"{name:<12}n_s TV of SUMO against SUMO (same demand and n_s(0), passengers and taxis placed in their "
-            f"zones with another seed), per policy, and the calibrated model's: " + "; ".join(parts))
+            f"zones with another seed), of a perfect zone-level model against one SUMO run (placed three ways: "
+            f"perfect_floor), and of the calibrated model, per policy: " + "; ".join(parts)), floors
 
 
 def separated_pairs(name: str, rows: list[dict], policies: list[str], model_rank: dict, seeds: list[int]) -> str:
@@ -313,6 +353,8 @@ def main(argv=None) -> int:
                 todo.append((name, policy, seed, specs[policy]))
             for policy in floor_policies(scen, args):  # SUMO against itself: the same run, placed otherwise
                 todo.append((name, policy, seed, specs[policy], seed + PLACE_OFFSET))
+                if scen.fleet_size <= FLOOR_ALL_MAX_TAXIS:
+                    todo.append((name, policy, seed, specs[policy], seed + PLACE_OFFSET_2))
 
     def describe(r: dict) -> str:
         return f"served {r['served']:.0f} of {r['requests']:.0f} ({r['status']})"
@@ -323,7 +365,7 @@ def main(argv=None) -> int:
 
     runs = run_jobs(sumo_run, todo, cache / "sumo-runs", workers=args.workers, address=args.address,
                     describe=describe, name=run_name)
-    placed = {(job[0], job[1], job[2]): r for r, job in zip(runs, todo) if len(job) > 4}
+    placed = {(job[0], job[1], job[2], job[4] - job[2]): r for r, job in zip(runs, todo) if len(job) > 4}
     runs, todo = zip(*[(r, job) for r, job in zip(runs, todo) if len(job) == 4])
     rows = [model_errors(r, job[3], calibrations[job[0]], args.episodes)
             for r, job in zip(tqdm(runs, desc="count models", leave=False), todo)]
@@ -336,7 +378,7 @@ def main(argv=None) -> int:
     print(f"{'scenario':<12}{'policy':<15}{'served':>8}{'|served err|':>22}{'|revenue err|':>22}{'n_s TV':>18}")
     print(f"{'':<35}{'before':>11}{'after':>11}{'before':>11}{'after':>11}{'before':>9}{'after':>9}")
     worst = {"before": 0.0, "after": 0.0}
-    tv_after, taus = [], []
+    tv_after, taus, perfect = [], [], []
     for name in args.scenarios:
         sumo_rank, model_rank, shown = [], {"before": [], "after": []}, []
         for policy in args.policies:
@@ -359,8 +401,10 @@ def main(argv=None) -> int:
         floor = tv_floor(name, calibrations[name], args.test_seeds, args.episodes)
         print(f"{name:<12}n_s TV of one model episode against the model's mean (sampling noise alone, stay): "
               f"{floor:.1%}")
-        if line := sumo_floors(name, rows, placed, shown):
+        line, floors = sumo_floors(name, rows, placed, shown)
+        if line:
             print(line)
+        perfect.extend(floors)
         tb, ta = kendall_tau(model_rank["before"], sumo_rank), kendall_tau(model_rank["after"], sumo_rank)
         taus.append(ta)
         print(f"{name:<12}Kendall's tau of the model's ranking against SUMO's: before {tb:+.2f}, after {ta:+.2f}")
@@ -378,6 +422,9 @@ def main(argv=None) -> int:
         r = max(rows, key=lambda r: abs(r["served_err_after"]))
         print(f"largest |served error| after calibration: {r['scenario']} {r['policy']} seed {r['seed']} "
               f"({r['served_err_after']:+.1%}; before {r['served_err_before']:+.1%})")
+    if perfect:
+        print(f"largest n_s TV a perfect zone-level model would show against one SUMO run (the policies placed three "
+              f"ways): {max(perfect):.3f}")
     print(f"served_err_max_before={worst['before']:.3f} served_err_max_after={worst['after']:.3f} "
           f"ns_tv_after={max(tv_after) if tv_after else math.nan:.3f} "
           f"rank_tau_after={min(taus) if taus else math.nan:.2f}")
