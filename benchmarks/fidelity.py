@@ -45,6 +45,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import dataclasses
+import functools
 import io
 import math
 import sys
@@ -195,11 +196,17 @@ def tv_floor(name: str, calibration: Path, seeds: list[int], episodes: int) -> f
     return float(np.mean(vals))
 
 
+@functools.lru_cache(maxsize=None)
+def thesis_domain(scenario: str) -> TaxiDomain:
+    """The thesis model of ``scenarios/<scenario>`` (its zones and states), made once."""
+    return TaxiDomain(load_scenario(ROOT / "scenarios" / scenario))
+
+
 def sumo_tv(a: dict, b: dict) -> float:
     """Mean per-period n_s total variation between two SUMO runs of one scenario."""
     from cdec_sumo.sumo.validate import ns_tv
 
-    dom = TaxiDomain(load_scenario(ROOT / "scenarios" / a["scenario"]))
+    dom = thesis_domain(a["scenario"])
     h = min(a["periods_done"], b["periods_done"])
     return float(ns_tv(dom, np.asarray(a["n_s"])[:h], np.asarray(b["n_s"])[:h]).mean())
 
@@ -216,8 +223,7 @@ def zone_series(row: dict) -> np.ndarray:
     """A SUMO run's taxis per zone at the start of each finished period [periods_done, Z]."""
     from cdec_sumo.sumo.validate import _zone_counts
 
-    dom = TaxiDomain(load_scenario(ROOT / "scenarios" / row["scenario"]))
-    return _zone_counts(dom, np.asarray(row["n_s"], float)[: row["periods_done"]]), dom.fleet_size
+    return _zone_counts(thesis_domain(row["scenario"]), np.asarray(row["n_s"], float)[: row["periods_done"]])
 
 
 def perfect_floor(runs: list[dict]) -> float:
@@ -227,9 +233,9 @@ def perfect_floor(runs: list[dict]) -> float:
     fit ``TV_k^2 = alpha + beta / k`` (k runs averaged: sampling noise adding up like
     variances), whose ``k -> inf`` limit is ``sqrt(2 b^2 - a^2)``; the mean over the periods."""
     series = [zone_series(r) for r in runs]
-    h = min(len(z) for z, _ in series)
-    z = np.stack([z[:h] for z, _ in series])  # [3, h, Z]
-    M = series[0][1]
+    h = min(len(z) for z in series)
+    z = np.stack([z[:h] for z in series])  # [3, h, Z]
+    M = thesis_domain(runs[0]["scenario"]).fleet_size
 
     def tv(x, y):
         return np.abs(x - y).sum(-1) / (2 * M)
