@@ -225,7 +225,8 @@ class Bridge:
             if now >= nxt["dispatch"]:
                 period = min(int(now // self.period_s), self.H - 1)
                 if now < self.H * self.period_s:  # where the fleet's time goes (not in the drain)
-                    self.time_by_state[period] += np.bincount(self.fleet.states(), minlength=len(STATE_NAMES))
+                    here = self.fleet.in_network_mask()  # (a taxi not yet inserted is in no state)
+                    self.time_by_state[period] += np.bincount(self.fleet.states()[here], minlength=len(STATE_NAMES))
                 self.restopped[period] += self.fleet.restop(redispatch=not self.native,
                                                             park_free=s.native_idle == "stop")
                 self._check_fleet(now)
@@ -487,8 +488,8 @@ class Bridge:
 
 def fleet_time_shares(time_by_state: np.ndarray) -> dict[str, np.ndarray]:
     """``<state>_share`` per period: the share of the fleet's time in each taxi state (free,
-    to_pickup, occupied, repositioning), from the taxis counted in each state at every dispatch
-    round (each row of ``time_by_state`` [H, 4] sums to taxis x rounds); NaN for a period with no
+    to_pickup, occupied, repositioning), from the taxis in the simulation counted in each state at
+    every dispatch round (each row of ``time_by_state`` [H, 4] sums to taxis x rounds); NaN for a period with no
     round. A policy that repositions much in a fleet with no free taxi spends here what the
     passengers wait for."""
     total = time_by_state.sum(-1, keepdims=True)

@@ -106,6 +106,13 @@ class Fleet:
                 mask[k] = True
         return mask
 
+    def in_network_mask(self) -> np.ndarray:
+        """[N] bool: the taxi is in the simulation (inserted, not removed)."""
+        mask = np.zeros(self.n, bool)
+        hit = [self.index[v] for v in self.api.vehicle.getTaxiFleet(-1) if v in self.index]
+        mask[hit] = True
+        return mask
+
     def customers(self, k: int) -> list[str]:
         """The persons taxi k is to pick up or has on board, in SUMO's order (its last drop-off last)."""
         return self.api.vehicle.getParameter(self.ids[k], "device.taxi.currentCustomers").split()
