@@ -17,7 +17,12 @@ share of taxis moved credits moves with passengers SUMO does not serve; a sanity
 stay moves none, uniform moves most at random.
 
     python benchmarks/service_bias.py [--scenarios grid4-event grid9] [--test-seeds 2 3 4]
-                                      [--workers 1] [--cache benchmarks/_cache/fidelity]
+                                      [--runs test|fit] [--workers 1] [--cache benchmarks/_cache/fidelity]
+
+``--runs fit`` looks at the calibration's own runs instead (the exploration policies on the fit
+seeds, no new SUMO run): the fit's residual by policy, for a city whose runs take minutes each
+(``--scenarios lux --runs fit``). A form that fits its own data with an error that grows with the
+share of taxis moved is wrong in the form, not for want of data.
 
 Last line: ``service_err_min=<a> service_err_max=<b> service_err_spread=<b - a>`` (the
 calibrated service's served error over policies and scenarios; spread: the largest difference
@@ -64,6 +69,10 @@ def main(argv=None) -> int:
     ap.add_argument("--explore", nargs="+", default=list(DEFAULT_POLICIES), help="calibration's exploration policies")
     ap.add_argument("--fit-seeds", type=int, nargs="+", default=[0, 1])
     ap.add_argument("--test-seeds", type=int, nargs="+", default=[2, 3, 4])
+    ap.add_argument("--runs", choices=["test", "fit"], default="test",
+                    help="test: every policy run on --test-seeds (default); fit: the calibration's own runs of the "
+                         "exploration policies on --fit-seeds (the fit's residual by policy, no new SUMO run: "
+                         "e.g. Luxembourg, whose runs take minutes each)")
     add_learner_args(ap)
     add_parallel_args(ap, default=1)
     ap.add_argument("--cache", default=str(ROOT / "benchmarks" / "_cache" / "fidelity"),
@@ -82,14 +91,21 @@ def main(argv=None) -> int:
     for name in args.scenarios:
         scen = load_scenario(ROOT / "scenarios" / name)
         path = calibrate(name, scen, fit_args, cache)
-        specs = policy_specs(name, scen, TaxiDomain(scen), args, cache)
-        rows = collect(scen, [specs[p] for p in args.policies], list(args.test_seeds), cache / name / "service-runs",
-                       workers=args.workers, address=args.address)
+        if args.runs == "fit":  # the runs the calibration was fitted to (collect finds them all kept)
+            policies = list(args.explore)
+            specs = {p: p for p in policies}
+            rows = collect(scen, policies, list(args.fit_seeds), cache / name / "calibration-runs",
+                           workers=args.workers, address=args.address)
+        else:
+            policies = list(args.policies)
+            specs = policy_specs(name, scen, TaxiDomain(scen), args, cache)
+            rows = collect(scen, [specs[p] for p in policies], list(args.test_seeds), cache / name / "service-runs",
+                           workers=args.workers, address=args.address)
         zones, H = list(scen.zone_ids), scen.horizon
         cal, thesis = load_calibration(path, zones, H), Calibration.thesis(zones, H)
         W = neighbour_shares(scen.neighbors, len(zones))
         errors[name] = {}
-        for policy in args.policies:
+        for policy in policies:
             mine = rows[rows["policy"] == specs[policy]]
             if mine.empty:
                 continue
@@ -103,7 +119,8 @@ def main(argv=None) -> int:
             errors[name][policy] = err
             lines.append(f"{name:<12}{policy:<15}{sumo.sum():>8.0f}{plain.sum() / sumo.sum() - 1.0:>+9.1%}"
                          f"{err:>+9.1%}   {' '.join(f'{v:+6.1%}' for v in per)}   {moved:>5.0%}")
-    print(f"served in SUMO on test seeds {' '.join(map(str, args.test_seeds))}, and by each model's service given "
+    seeds = args.fit_seeds if args.runs == "fit" else args.test_seeds
+    print(f"served in SUMO on {args.runs} seeds {' '.join(map(str, seeds))}, and by each model's service given "
           f"SUMO's own counts of every period (err = (model - SUMO) / SUMO):")
     print(f"{'scenario':<12}{'policy':<15}{'SUMO':>8}{'thesis':>9}{'calibr.':>9}   calibrated, period by period   moved in")
     print("\n".join(lines))
