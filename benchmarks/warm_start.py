@@ -49,7 +49,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
 from cdec_sumo.parallel import add_parallel_args, run_jobs  # noqa: E402
-from cdec_sumo.scenario import load_scenario  # noqa: E402
+from cdec_sumo.scenario import file_digest, load_scenario  # noqa: E402
 from cdec_sumo.stats import mean_ci  # noqa: E402
 
 PLANNER = "min-cost-flow"
@@ -238,13 +238,18 @@ def main(argv=None) -> int:
              args.critic_warmup, args.lr_scale, args.episodes, args.eval_seed, list(args.hp),
              str(cache / name / f"warm-{algo}-{start}{'-' + '-'.join(args.hp) if args.hp else ''}.pt"))
             for algo in args.algos for start in ("usual", "cloned")]
-    from cdec_sumo.scenario import file_digest
-
     fit = file_digest(cache / name / "calibration.toml")[:10]  # a learner's result is its calibration's
-    rows = run_jobs(one_learner, jobs, cache / name / "warm-learners", workers=args.workers, address=args.address,
-                    label="learners", name=lambda job: (f"{Path(job[-1]).stem}-{job[3]:g}min-seed{job[4]}-clone{job[5]}x{job[6]}"
-                                                        f"-warm{job[7]}-lr{job[8]:g}-eval{job[9]}at{job[10]}-{fit}"),
-                    describe=lambda r: f"served {np.mean(r['trained']['served']):.1f}")
+    kept = cache / name / "warm-learners"
+
+    def learner_name(job: tuple) -> str:
+        return (f"{Path(job[-1]).stem}-{job[3]:g}min-seed{job[4]}-clone{job[5]}x{job[6]}-warm{job[7]}"
+                f"-lr{job[8]:g}-eval{job[9]}at{job[10]}-{fit}")
+
+    for job in jobs:  # a kept result whose checkpoint is gone is trained again (SUMO runs the checkpoint)
+        if not Path(job[-1]).exists():
+            (kept / f"{learner_name(job)}.json").unlink(missing_ok=True)
+    rows = run_jobs(one_learner, jobs, kept, workers=args.workers, address=args.address, label="learners",
+                    name=learner_name, describe=lambda r: f"served {np.mean(r['trained']['served']):.1f}")
 
     base = rules[PLANNER]
     print(f"{name}: the calibrated count model ({cal_toml.name}), {args.episodes} episodes (demand seed "
