@@ -25,6 +25,15 @@ stays exact; every learner runs unchanged):
   passenger who finds no free taxi in time gives up): served is the smooth minimum
   ``m_p(d, c) = min(d, c) (1 + r^p)^(-1/p)``, ``r = min / max``, which is ``min`` at
   ``p = inf`` (the thesis model) and ``d c / (d + c)`` at ``p = 1``.
+- the fleet stage ``(K, eta, p_f)`` (optional): the fleet's time, city-wide. A taxi drives
+  passengers only while it is not moving, and the zones' capacities do not see that where
+  they never bind (a busy centre's short trips): the city serves at most
+  ``K (sum nhat - eta sum moved)`` trips a period (eta: the share of a period a move takes),
+  and every zone's service is scaled by one factor to the smooth minimum of that and the
+  zones' total (:func:`fleet_factor`). On Luxembourg's own runs the zones' service alone
+  over-predicted the policy that moves most (uniform) by 2.8% and under-predicted stay by
+  2.2%; with the stage, fitted K = 1.21 and eta = 0.35 (SUMO's moves took ~3 of the period's
+  10 minutes), -0.2% and -1.6%. Kept only where it pays for its parameters (:func:`fit`).
 
 One period, per zone (``nhat`` taxis arriving, ``d`` passengers, ``N(n)`` neighbours of n)::
 
@@ -48,6 +57,10 @@ on grid4-event, whose n_s TV fell from 9.7% to 7.0%)::
     unmet2 = unmet - cross;  idle[n] = (spare[n] - sum_z used[n, z]) / max(kappa[n], 1);  U = sum_z gamma[z] unmet2[z]
     far[z] = gamma[z] unmet2[z] min(1, sum idle / U);  used[n, z] += far[z] idle[n] / sum idle
 
+and last, with a fleet stage, every zone's own, cross, used and served_by times::
+
+    f = m_{p_f}(sum_z served[z], K max(sum_z nhat[z] - eta sum_z moved[z], 0)) / sum_z served[z]
+
 Who drives the trips (:func:`drivers`): the capacity may let a zone's taxis serve more trips
 than it has taxis; in SUMO those trips are mostly driven by other free taxis nearby. So each
 taxi drives at most one trip, zone n's taxis a share ``min(1, nhat / served_by)`` of each of
@@ -59,12 +72,13 @@ A taxi has had work with probability (its zone's taxis that drive a trip) / ``nh
 in the destination of one of its zone's driven trips (drawn in proportion). The zone's fares
 are its taxis' local rewards, shared by the capacity each brings (1 for a taxi that stayed,
 ``rho`` for one that moved in: ``TaxiDomain.local_reward``). This moves no passenger: what is served is the service's. With ``kappa = 1``, ``beta = 0`` (and
-``rho = 1``, ``p = inf``, ``made`` None) this is eq. A.1 exactly; a scenario with no ``[calibration]`` does not
+``rho = 1``, ``p = inf``, ``made`` None, no fleet stage) this is eq. A.1 exactly; a scenario with no ``[calibration]`` does not
 use this module at all.
 
 The file (``calibration.toml``, written by ``cdec-sumo calibrate``, named by a scenario's
 ``[calibration] file``) holds ``zones``, ``kappa`` (one row per period) and ``beta`` (and
-optionally ``rho``, ``sharpness``, ``made``), plus how they were fitted. :func:`fit` estimates the parameters from per-period, per-zone observations.
+optionally ``rho``, ``sharpness``, ``smooth``, ``made``, and ``fleet_trips``, ``move_time``,
+``fleet_sharpness`` together), plus how they were fitted. :func:`fit` estimates the parameters from per-period, per-zone observations.
 Imports numpy only (and tomllib to read).
 """
 
@@ -98,6 +112,13 @@ class Calibration:
     sharpness: float = math.inf  # p of the smooth minimum of demand and capacity (inf: min)
     smooth: str = "all"  # which capacity saturates smoothly: "all", or "arrivals" (the taxis that moved in)
     made: np.ndarray | None = None  # [H, Z] share of a zone's moves in a period that are made; None: all
+    fleet_trips: float = math.inf  # K of the fleet stage: trips per taxi there per period, city-wide (inf: no stage)
+    move_time: float = 0.0  # eta of the fleet stage: the share of its period a move made takes from its taxi
+    fleet_sharpness: float = math.inf  # p of the fleet stage's smooth minimum
+
+    def fleet(self) -> tuple[float, float, float] | None:
+        """``(K, eta, p)`` of the fleet stage (:func:`fleet_factor`), None where it has none."""
+        return None if math.isinf(self.fleet_trips) else (self.fleet_trips, self.move_time, self.fleet_sharpness)
 
     @classmethod
     def thesis(cls, zones: list[str], horizon: int) -> "Calibration":
@@ -185,14 +206,15 @@ def smooth_min(a: np.ndarray, b: np.ndarray, p: float | np.ndarray = math.inf) -
 def service(nhat: np.ndarray, dz: np.ndarray, kappa: np.ndarray, beta: np.ndarray, W: np.ndarray,
             gamma: np.ndarray | None = None, pairs: bool = True, moved: np.ndarray | None = None,
             rho: float | np.ndarray = 1.0, sharpness: float | np.ndarray = math.inf,
-            smooth: str = "all") -> Service:
+            smooth: str = "all", fleet: tuple | None = None) -> Service:
     """The calibrated service of one period from ``nhat`` and zone demand ``dz`` (both [B, Z]);
     ``gamma`` [Z] adds the city-wide stage (SUMO's own dispatch); ``moved`` [B, Z]: how many of
     ``nhat`` moved in this period, each with ``rho`` of a stayer's capacity; ``sharpness``: p of
     the smooth minimum (:func:`smooth_min`); ``smooth``: which capacity saturates smoothly,
     ``"all"`` or only the taxis that moved in (``"arrivals"``: the zone's passengers are served
     first by the taxis already there, up to the hard minimum, then by those arriving through the
-    period, whom a passenger may miss). ``pairs=False`` leaves out ``used`` (the [B, Z, Z] zone
+    period, whom a passenger may miss); ``fleet``: ``(K, eta, p)`` of the fleet stage
+    (:func:`fleet_factor`; None: none). ``pairs=False`` leaves out ``used`` (the [B, Z, Z] zone
     pairs), which the fit does not need."""
     nhat = np.asarray(nhat, float)
     dz = np.asarray(dz, float)
@@ -217,7 +239,32 @@ def service(nhat: np.ndarray, dz: np.ndarray, kappa: np.ndarray, beta: np.ndarra
         if pairs:
             used = used + share[..., :, None] * far[..., None, :]
         cross = cross + far
-    return Service(own=own, cross=cross, used=used, served_by=own + taken)
+    served_by = own + taken
+    if fleet is not None:  # every zone's service scaled by the fleet's budget (used too: who serves stays)
+        f = fleet_factor((own + cross).sum(-1), nhat.sum(-1), 0.0 if moved is None else np.asarray(moved, float).sum(-1),
+                         *fleet)[..., None]
+        own, cross, served_by = own * f, cross * f, served_by * f
+        used = None if used is None else used * f[..., None]
+    return Service(own=own, cross=cross, used=used, served_by=served_by)
+
+
+def fleet_factor(total: np.ndarray, taxis: np.ndarray, moves: np.ndarray | float, trips, move_time, p) -> np.ndarray:
+    """The fleet stage's share of the zones' service that the fleet's time allows, per period
+    (elementwise; ``trips``, ``move_time``, ``p`` may be arrays): the zones' service ``total``
+    (summed over the city), the taxis there ``taxis`` and the moves made ``moves`` (summed too)::
+
+        budget = K * max(taxis - eta * moves, 0);  factor = m_p(total, budget) / total
+
+    A taxi drives passengers only in the time it is not moving: the fleet as a whole can drive
+    at most K trips per taxi-period that no move takes (eta: the share of a period one move
+    takes). The zones' service alone does not see it: where capacity per zone is plentiful
+    (a busy centre's short trips) it never binds, but a fleet that moves many taxis has less
+    time to serve (on Luxembourg, the zones' service alone over-predicted the policy that moves
+    most by 2.8% and under-predicted stay by 2.2% on their own runs). 1 where ``total`` is 0."""
+    total = np.asarray(total, float)
+    budget = np.asarray(trips, float) * np.maximum(np.asarray(taxis, float) - np.asarray(move_time, float) * moves, 0.0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(total > 0, smooth_min(total, budget, p) / np.where(total > 0, total, 1.0), 1.0)
 
 
 def _own_service(nhat, dz, kappa, moved, rho, sharpness, smooth: str) -> tuple[np.ndarray, np.ndarray]:
@@ -310,6 +357,12 @@ def save_calibration(cal: Calibration, path: Path) -> None:
     lines.append(f"sharpness = {num(cal.sharpness)}")
     lines.append('# smooth: which capacity saturates smoothly: "all", or "arrivals" (only the taxis that moved in)')
     lines.append(f"smooth = {_toml_str(cal.smooth)}")
+    if cal.fleet() is not None:
+        lines.append("# the fleet stage: at most fleet_trips trips per taxi there and period, city-wide, less")
+        lines.append("# move_time of a period for each move made; fleet_sharpness: p of its smooth minimum")
+        lines.append(f"fleet_trips = {num(cal.fleet_trips)}")
+        lines.append(f"move_time = {num(cal.move_time)}")
+        lines.append(f"fleet_sharpness = {num(cal.fleet_sharpness)}")
     if cal.made is not None:
         lines.append("# made: share of the moves out of a zone that taxis make (the others are busy all period), one row per period")
         lines.append("made = [")
@@ -372,13 +425,22 @@ def load_calibration(path: Path, zone_ids: list[str], horizon: int) -> Calibrati
             made = np.full(0, np.nan)
         if made.shape != kappa.shape or not (np.isfinite(made).all() and (made >= 0).all() and (made <= 1).all()):
             raise InputError(str(path), "made", f"must be {horizon} rows of {len(zone_ids)} numbers in [0, 1]")
+    fleet = {}
+    if "fleet_trips" in raw:
+        for key, lo, hi in (("fleet_trips", 1e-3, 1e3), ("move_time", 0.0, 1.0), ("fleet_sharpness", 0.1, math.inf)):
+            v = raw.get(key)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not lo <= v <= hi:  # (also NaN)
+                raise InputError(str(path), key, f"must be a number in [{lo:g}, {hi:g}] (the fleet stage: fleet_trips, "
+                                                 "move_time and fleet_sharpness together)")
+            fleet[key] = float(v)
     meta = {k: v for k, v in raw.items()
-            if k not in ("format", "version", "zones", "kappa", "beta", "native", "rho", "sharpness", "made", "smooth")}
+            if k not in ("format", "version", "zones", "kappa", "beta", "native", "rho", "sharpness", "made", "smooth",
+                         "fleet_trips", "move_time", "fleet_sharpness")}
     smooth = raw.get("smooth", "all")
     if smooth not in SMOOTH:
         raise InputError(str(path), "smooth", f"must be one of {', '.join(map(repr, SMOOTH))}")
     return Calibration(list(zones), kappa, beta, meta, native, rho=float(rho), sharpness=_sharpness(raw, path, ""),
-                       made=made, smooth=smooth)
+                       made=made, smooth=smooth, **fleet)
 
 
 def _sharpness(raw: dict, path: Path, prefix: str) -> float:
@@ -450,16 +512,18 @@ RHO_GRID = np.linspace(0.0, 1.0, 21)
 SHARPNESS_GRID = np.array([0.5, 0.75, 1.0, 1.5, 2.0, 3.0, 4.0, 6.0, 8.0, 16.0, math.inf])
 SCREENED = 3  # sharpness values of the screen fitted in full (see fit)
 FACTOR_GRID = np.exp(np.linspace(math.log(0.25), math.log(4.0), 81))
+FLEET_GRID = np.exp(np.linspace(math.log(0.2), math.log(20.0), 121))  # K of the fleet stage (and inf: none)
 
 
 def _served_loss(obs: Observations, kappa: np.ndarray, beta: np.ndarray, W: np.ndarray,
                  gamma: np.ndarray | None = None, rho: float | np.ndarray = 1.0,
-                 sharpness: float | np.ndarray = math.inf, smooth: str = "all") -> np.ndarray:
+                 sharpness: float | np.ndarray = math.inf, smooth: str = "all",
+                 fleet: tuple | None = None) -> np.ndarray:
     """Squared error of the served passengers per record and zone, for candidate parameters
     ``kappa`` [K, R, Z] (or broadcastable), ``beta`` and ``gamma`` [K, 1, Z], ``rho`` and
-    ``sharpness`` [K, 1, 1]: [K]."""
+    ``sharpness`` [K, 1, 1], the fleet stage ``fleet`` (held): [K]."""
     sv = service(obs.nhat[None], obs.d[None], kappa, beta, W, gamma, pairs=False, moved=obs.movers()[None],
-                 rho=rho, sharpness=sharpness, smooth=smooth)
+                 rho=rho, sharpness=sharpness, smooth=smooth, fleet=fleet)
     return ((sv.served - (obs.own + obs.cross)[None]) ** 2).sum((1, 2))
 
 
@@ -468,10 +532,13 @@ class _OneZone:
     takes each of several values, without the city-wide stage (``gamma`` None): zone z's
     ``kappa`` changes the service of z and of the zones its spare taxis are offered to
     (``W[z] > 0``), its ``beta`` that of z alone, so only those columns are computed again
-    (the fit's cost on a city of many zones; the same numbers as the whole city's, to rounding)."""
+    (the fit's cost on a city of many zones; the same numbers as the whole city's, to rounding).
+    The fleet stage scales a record's every zone by one factor of the record's sum, so the error
+    is kept as per-record sums (of the service, its square, its product with what was seen)
+    that a change of a few columns updates."""
 
     def __init__(self, obs: Observations, kappa: np.ndarray, beta: np.ndarray, W: np.ndarray, rho: float,
-                 sharpness: float, smooth: str):
+                 sharpness: float, smooth: str, fleet: tuple | None = None):
         self.obs, self.beta, self.W, self.rho, self.p, self.smooth = obs, beta, W, rho, sharpness, smooth
         self.seen = obs.own + obs.cross  # [R, Z]
         self.m = obs.movers()
@@ -479,31 +546,47 @@ class _OneZone:
         self.unmet, self.spare = obs.d - self.own, cap - self.own
         self.offer = self.spare @ W
         self.bound = smooth_min(self.unmet, self.offer, sharpness)  # what cross would be at beta = 1
-        self.err = ((self.own + beta * self.bound - self.seen) ** 2).sum(0)  # [Z]
-        self.total = float(self.err.sum())
+        self.served = self.own + beta * self.bound  # [R, Z], before the fleet stage
+        self.fleet, self.taxis, self.moves = fleet, obs.nhat.sum(-1), self.m.sum(-1)
+        self.S, self.Q = self.served.sum(-1), (self.served ** 2).sum(-1)
+        self.P, self.T2 = (self.served * self.seen).sum(-1), float((self.seen ** 2).sum())
+        self.total = float(self._loss(self.S, self.Q, self.P))
+
+    def _loss(self, S: np.ndarray, Q: np.ndarray, P: np.ndarray) -> np.ndarray:
+        """The error of per-record sums [..., R] of the service, its square and its product with
+        what was seen: [...]."""
+        if self.fleet is None:
+            return (Q - 2.0 * P).sum(-1) + self.T2
+        f = fleet_factor(S, self.taxis, self.moves, *self.fleet)
+        return (f * f * Q - 2.0 * f * P).sum(-1) + self.T2
+
+    def _swap(self, cols: np.ndarray, new: np.ndarray) -> np.ndarray:
+        """[K]: the error with the service of columns ``cols`` replaced by ``new`` [K, R, len(cols)]."""
+        old = self.served[:, cols]
+        return self._loss(self.S + (new - old).sum(-1), self.Q + (new ** 2 - old ** 2).sum(-1),
+                          self.P + ((new - old) * self.seen[:, cols]).sum(-1))
 
     def kappa(self, z: int, kappa_z: np.ndarray) -> np.ndarray:
         """[K]: the error with zone z's ``kappa`` of each record ``kappa_z`` [K, R]."""
         o = self.obs
         own, cap = _own_service(o.nhat[:, z], o.d[:, z], kappa_z, self.m[:, z], self.rho, self.p, self.smooth)
         nbs = np.flatnonzero(self.W[z] > 0)
-        served_z = own + self.beta[z] * smooth_min(o.d[:, z] - own, self.offer[:, z], self.p)
-        loss = self.total - self.err[z] - self.err[nbs].sum() + ((served_z - self.seen[:, z]) ** 2).sum(-1)
-        if len(nbs):
-            offer = self.offer[:, nbs] + ((cap - own) - self.spare[:, z])[..., None] * self.W[z, nbs]  # [K, R, n]
-            served = self.own[:, nbs] + self.beta[nbs] * smooth_min(self.unmet[:, nbs], offer, self.p)
-            loss = loss + ((served - self.seen[:, nbs]) ** 2).sum((-2, -1))
-        return loss
+        served_z = own + self.beta[z] * smooth_min(o.d[:, z] - own, self.offer[:, z], self.p)  # [K, R]
+        if not len(nbs):
+            return self._swap(np.array([z]), served_z[..., None])
+        offer = self.offer[:, nbs] + ((cap - own) - self.spare[:, z])[..., None] * self.W[z, nbs]  # [K, R, n]
+        served = self.own[:, nbs] + self.beta[nbs] * smooth_min(self.unmet[:, nbs], offer, self.p)
+        return self._swap(np.concatenate([[z], nbs]), np.concatenate([served_z[..., None], served], -1))
 
     def beta_of(self, z: int, beta_z: np.ndarray) -> np.ndarray:
         """[K]: the error with zone z's ``beta`` each of ``beta_z`` [K]."""
         served = self.own[:, z] + beta_z[:, None] * self.bound[:, z]
-        return self.total - self.err[z] + ((served - self.seen[:, z]) ** 2).sum(-1)
+        return self._swap(np.array([z]), served[..., None])
 
 
 def fit(obs: Observations, horizon: int, W: np.ndarray, zones: list[str], sweeps: int = 6,
         ridge: float = 1.0, citywide: bool = False, sharpness: float | None = None,
-        smooth: str | None = None, progress=None) -> Calibration:
+        smooth: str | None = None, progress=None, fleet: bool = True, _staged: bool = False) -> Calibration:
     """Least-squares fit of ``kappa[h, z] = g[h] k[z]`` and ``beta[z]`` to the passengers served
     per record and zone (own zone's taxis and neighbours' together), by coordinate descent on
     grids: each zone's ``k`` (``KAPPA_GRID``), then each zone's ``beta`` (``BETA_GRID``), then each
@@ -517,6 +600,14 @@ def fit(obs: Observations, horizon: int, W: np.ndarray, zones: list[str], sweeps
     dispatch. Where the records have taxis that moved in, also ``rho`` (``RHO_GRID``), after
     the factors in each round.
 
+    ``fleet`` (not with ``citywide``): the whole fit is made twice, without and with the fleet
+    stage (fitted after ``rho`` in each round: its ``(K, eta, p)`` given the zones' service,
+    :func:`fit_fleet`; the zones' parameters of the next round are fitted under it), and the
+    stage kept only where it pays for its three parameters by the Bayesian information
+    criterion, ``n ln(SSE_stage / SSE) + 3 ln n < 0`` over the n records x zones (:func:`keeps_fleet`):
+    on Luxembourg's runs it lowered the error by 7% (n = 1920), on grid9's by 0.7% (n = 4860:
+    kept, by a small margin), and on grid4-event's the descent with it ended higher (not kept).
+
     ``sharpness`` is held fixed through the descent (the other parameters adapt to it, so a
     descent step on it alone stalls): ``None`` tries each of ``SHARPNESS_GRID`` for two
     sweeps, then fits the ``SCREENED`` best of them (least squared error; ties: the sharper)
@@ -528,20 +619,25 @@ def fit(obs: Observations, horizon: int, W: np.ndarray, zones: list[str], sweeps
     measured, not fitted (:func:`fit_made`). ``progress``: called once after each sweep of any of
     these fits (:func:`fit_sweeps` of them in all).
     """
+    if fleet and not citywide and not _staged:  # with and without the fleet stage, each in full
+        plain = fit(obs, horizon, W, zones, sweeps, ridge, citywide, sharpness, smooth, progress, fleet=False)
+        staged = fit(obs, horizon, W, zones, sweeps, ridge, citywide, sharpness, smooth, progress, True, _staged=True)
+        return staged if keeps_fleet(plain, staged, obs.nhat.size) else plain
     movers = obs.moved is not None and obs.moved.sum() > 0
     if smooth is None:  # each form fitted in full (a short descent ranks them wrongly), the better kept
         if not movers:
             smooth = "all"
         else:
-            fits = [fit(obs, horizon, W, zones, sweeps, ridge, citywide, sharpness, sm, progress) for sm in SMOOTH]
+            fits = [fit(obs, horizon, W, zones, sweeps, ridge, citywide, sharpness, sm, progress, fleet, _staged)
+                    for sm in SMOOTH]
             sse = np.asarray([f.meta["fit_sse"] for f in fits])
             return fits[int(np.flatnonzero(sse <= sse.min() * (1 + 1e-9))[0])]
     if sharpness is None:  # a short descent screens the grid; the best SCREENED of it are fitted in full
-        sse = np.asarray([fit(obs, horizon, W, zones, 2, ridge, citywide, float(p), smooth, progress).meta["fit_sse"]
-                          for p in SHARPNESS_GRID])
+        sse = np.asarray([fit(obs, horizon, W, zones, 2, ridge, citywide, float(p), smooth, progress,
+                              fleet, _staged).meta["fit_sse"] for p in SHARPNESS_GRID])
         order = np.lexsort((-np.arange(len(sse)), sse))[:SCREENED]  # least error first (ties: the sharper)
-        fits = [fit(obs, horizon, W, zones, sweeps, ridge, citywide, float(SHARPNESS_GRID[i]), smooth, progress)
-                for i in order]
+        fits = [fit(obs, horizon, W, zones, sweeps, ridge, citywide, float(SHARPNESS_GRID[i]), smooth, progress, fleet,
+                    _staged) for i in order]
         full = np.asarray([f.meta["fit_sse"] for f in fits])
         return fits[int(np.flatnonzero(full <= full.min() * (1 + 1e-9))[0])]
     Z = obs.nhat.shape[1]
@@ -550,10 +646,11 @@ def fit(obs: Observations, horizon: int, W: np.ndarray, zones: list[str], sweeps
     fit_rho = obs.moved is not None and obs.moved.sum() > 0
 
     sharp = float(sharpness)
+    stage = None  # the fleet stage (K, eta, p): none until the first round fits it
 
     def loss(kappa, beta_, gamma_=None, rho_=None, sharp_=None):
         return _served_loss(obs, kappa, beta_, W, gamma_, rho if rho_ is None else rho_,
-                            sharp if sharp_ is None else sharp_, smooth)
+                            sharp if sharp_ is None else sharp_, smooth, stage)
 
     tot_nhat = obs.nhat.sum()
     k0 = float(served.sum() / tot_nhat) if tot_nhat > 0 else 1.0
@@ -574,7 +671,7 @@ def fit(obs: Observations, horizon: int, W: np.ndarray, zones: list[str], sweeps
         return float(grid[ok[np.argmin(np.abs(np.log(grid[ok] + 1e-12) - np.log(current + 1e-12)))]])
 
     def one_zone() -> _OneZone:  # the error with the current parameters, to vary one zone's
-        return _OneZone(obs, k[None] * g[t][:, None], beta, W, rho, sharp, smooth)
+        return _OneZone(obs, k[None] * g[t][:, None], beta, W, rho, sharp, smooth, stage)
 
     for _ in range(sweeps):
         for z in range(Z):
@@ -607,19 +704,70 @@ def fit(obs: Observations, horizon: int, W: np.ndarray, zones: list[str], sweeps
         if fit_rho:
             kap = (k[None] * g[t][:, None])[None]
             rho = pick(RHO_GRID, loss(kap, beta[None, None], _grid(gamma), RHO_GRID[:, None, None]), rho)
+        if _staged:
+            zonal = service(obs.nhat, obs.d, k[None] * g[t][:, None], beta, W, moved=obs.movers(), rho=rho,
+                            sharpness=sharp, smooth=smooth, pairs=False).served
+            stage = fit_fleet(obs, zonal)
         if progress is not None:
             progress()
     kappa = np.clip(g[:, None] * k[None, :], 0.0, 1e3)
     sse = float(loss(kappa[t][None], beta[None, None], _grid(gamma))[0])
     meta = {"records": int(len(obs)), "fit_sse": sse, "served_per_taxi": k0}
+    K, eta, p = (math.inf, 0.0, math.inf) if stage is None else stage
     return Calibration(list(zones), kappa, beta, meta, gamma=gamma, rho=float(rho), sharpness=sharp,
-                       made=fit_made(obs, horizon), smooth=smooth)
+                       made=fit_made(obs, horizon), smooth=smooth, fleet_trips=K, move_time=eta, fleet_sharpness=p)
 
 
-def fit_sweeps(obs: Observations, sweeps: int = 6, sharpness: float | None = None, smooth: str | None = None) -> int:
+def keeps_fleet(plain: Calibration, staged: Calibration, n: int) -> bool:
+    """Whether the fit with the fleet stage (``staged``) is kept over the one without
+    (``plain``), both fitted to ``n`` records x zones: it has a stage, and the Bayesian information
+    criterion of Gaussian errors favours it, ``n ln(SSE_staged / SSE_plain) + 3 ln n < 0``."""
+    a, b = float(plain.meta["fit_sse"]), float(staged.meta["fit_sse"])
+    if staged.fleet() is None or n < 2 or b <= 0 or a <= 0:
+        return staged.fleet() is not None and b < a
+    return n * math.log(b / a) + 3.0 * math.log(n) < 0.0
+
+
+def fit_fleet(obs: Observations, zonal: np.ndarray) -> tuple[float, float, float] | None:
+    """The fleet stage ``(K, eta, p)`` (:func:`fleet_factor`) of least squared error given the
+    zones' service ``zonal`` [R, Z] of the records: K on ``FLEET_GRID``, eta on ``RHO_GRID``
+    (held at 0 where no taxi moved), p on ``SHARPNESS_GRID``, searched on every sixth K and
+    every other eta first, then on every K and eta near the best of those with its p and the
+    p beside it (a fifth of the whole grid's cost; ties: the smaller K, then eta). None where no
+    candidate errs less than none at all."""
+    seen = obs.own + obs.cross
+    S, Q, P = zonal.sum(-1), (zonal ** 2).sum(-1), (zonal * seen).sum(-1)  # [R]
+    taxis, moves = obs.nhat.sum(-1), obs.movers().sum(-1)
+    etas = RHO_GRID if moves.sum() > 0 else np.zeros(1)
+    best, where = float((Q - 2.0 * P).sum()), None
+    tol = 1e-9 * max(1.0, abs(best) + float((seen ** 2).sum()))
+
+    def search(ks: np.ndarray, es: np.ndarray, ps: np.ndarray) -> None:
+        nonlocal best, where
+        for ip in ps:
+            f = fleet_factor(S, taxis, moves, FLEET_GRID[ks, None, None], etas[es][None, :, None],
+                             float(SHARPNESS_GRID[ip]))  # [K, E, R]
+            err = (f * f * Q - 2.0 * f * P).sum(-1)  # [K, E]
+            i = np.unravel_index(int(np.argmin(err)), err.shape)
+            if err[i] < best - tol:
+                best, where = float(err[i]), (int(ks[i[0]]), int(es[i[1]]), int(ip))
+
+    search(np.arange(0, len(FLEET_GRID), 6), np.arange(0, len(etas), 2), np.arange(len(SHARPNESS_GRID)))
+    if where is None:
+        return None
+    k, _, ip = where
+    search(np.arange(max(k - 6, 0), min(k + 7, len(FLEET_GRID))), np.arange(len(etas)),
+           np.arange(max(ip - 1, 0), min(ip + 2, len(SHARPNESS_GRID))))
+    k, e, ip = where
+    return float(FLEET_GRID[k]), float(etas[e]), float(SHARPNESS_GRID[ip])
+
+
+def fit_sweeps(obs: Observations, sweeps: int = 6, sharpness: float | None = None, smooth: str | None = None,
+               citywide: bool = False, fleet: bool = True) -> int:
     """How many sweeps :func:`fit` makes with these arguments (for a progress bar)."""
     forms = len(SMOOTH) if smooth is None and obs.moved is not None and obs.moved.sum() > 0 else 1
-    return forms * ((2 * len(SHARPNESS_GRID) + (SCREENED - 1) * sweeps if sharpness is None else 0) + sweeps)
+    stages = 2 if fleet and not citywide else 1
+    return stages * forms * ((2 * len(SHARPNESS_GRID) + (SCREENED - 1) * sweeps if sharpness is None else 0) + sweeps)
 
 
 MADE_PRIOR = 10.0  # moves: how many a zone's own share needs to count as much as its period's
@@ -651,9 +799,9 @@ def predict(cal: Calibration, obs: Observations, W: np.ndarray) -> Service:
     """The calibrated model's service for each observation record (its ``nhat`` and ``d``)."""
     kappa = cal.kappa[np.minimum(obs.t, len(cal.kappa) - 1)]
     return service(obs.nhat, obs.d, kappa, cal.beta, W, cal.gamma, moved=obs.moved, rho=cal.rho,
-                   sharpness=cal.sharpness, smooth=cal.smooth)  # (nhat: the taxis there, see Observations)
+                   sharpness=cal.sharpness, smooth=cal.smooth, fleet=cal.fleet())  # (nhat: the taxis there, see Observations)
 
 
-__all__ = ["Calibration", "Observations", "Service", "service", "present", "drivers", "fit_made", "neighbour_shares", "fit", "fit_sweeps", "predict",
+__all__ = ["Calibration", "Observations", "Service", "service", "fleet_factor", "fit_fleet", "present", "drivers", "fit_made", "neighbour_shares", "fit", "fit_sweeps", "predict",
            "load_calibration", "save_calibration", "smooth_min", "KAPPA_GRID", "BETA_GRID", "FACTOR_GRID",
-           "RHO_GRID", "SHARPNESS_GRID", "SCREENED"]
+           "RHO_GRID", "SHARPNESS_GRID", "SCREENED", "FLEET_GRID"]

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cdec_sumo.calibration import (Calibration, Observations, drivers, fit, fit_made, load_calibration,
+from cdec_sumo.calibration import (Calibration, Observations, drivers, fit, fit_made, fleet_factor, load_calibration,
                                    neighbour_shares, present, save_calibration, service, smooth_min)
 from cdec_sumo.domains.taxi import TaxiDomain
 from cdec_sumo.errors import InputError
@@ -22,13 +22,16 @@ from cdec_sumo.scenario import load_scenario
 from test_sampler import _agreement_pvalues
 
 
-def _calibrated(tmp_path, kappa, beta, rho=1.0, sharpness=math.inf, made=None, smooth="all", **overrides) -> TaxiDomain:
+def _calibrated(tmp_path, kappa, beta, rho=1.0, sharpness=math.inf, made=None, smooth="all", fleet=None,
+                **overrides) -> TaxiDomain:
+    """The tiny scenario calibrated with these parameters (``fleet``: the fleet stage's (K, eta, p))."""
     scen = load_scenario("scenarios/tiny", **overrides)
     shape = (scen.horizon, scen.n_zones)
+    stage = {} if fleet is None else dict(zip(("fleet_trips", "move_time", "fleet_sharpness"), fleet))
     cal = Calibration(list(scen.zone_ids), np.broadcast_to(np.asarray(kappa, float), shape).copy(),
                       np.broadcast_to(np.asarray(beta, float), (scen.n_zones,)).copy(), rho=rho, sharpness=sharpness,
                       made=None if made is None else np.broadcast_to(np.asarray(made, float), shape).copy(),
-                      smooth=smooth)
+                      smooth=smooth, **stage)
     path = tmp_path / "calibration.toml"
     save_calibration(cal, path)
     return TaxiDomain(dataclasses.replace(scen, calibration=path))
@@ -79,6 +82,19 @@ def test_file_round_trip_and_bad_files(tmp_path):
     save_calibration(cal, tmp_path / "arr.toml")
     assert load_calibration(tmp_path / "arr.toml", list(scen.zone_ids), scen.horizon).smooth == "arrivals"
     cal.smooth = "all"
+    assert back.fleet() is None and "fleet_trips" not in text  # no fleet stage: none written
+    cal.fleet_trips, cal.move_time, cal.fleet_sharpness = 1.25, 0.35, 16.0
+    save_calibration(cal, tmp_path / "fleet.toml")
+    assert load_calibration(tmp_path / "fleet.toml", list(scen.zone_ids), scen.horizon).fleet() == (1.25, 0.35, 16.0)
+    fleet_text = (tmp_path / "fleet.toml").read_text()
+    for old, new, key in (("move_time = 0.35", "move_time = 1.5", "move_time"),
+                          ("fleet_trips = 1.25", "fleet_trips = -1", "fleet_trips"),
+                          ("fleet_sharpness = 16", 'fleet_sharpness = "sharp"', "fleet_sharpness"),
+                          ("move_time = 0.35\n", "", "move_time")):  # (one of the three missing)
+        assert old in fleet_text
+        (tmp_path / "bad_fleet.toml").write_text(fleet_text.replace(old, new))
+        with pytest.raises(InputError, match=key):
+            load_calibration(tmp_path / "bad_fleet.toml", list(scen.zone_ids), scen.horizon)
     (tmp_path / "junk.toml").write_text("kappa = [")
     with pytest.raises(InputError, match="cannot read"):
         load_calibration(tmp_path / "junk.toml", list(scen.zone_ids), scen.horizon)
@@ -130,26 +146,40 @@ def test_calibration_changes_the_model(tmp_path):
     assert served[1] > 1.3 * served[0]
 
 
-@pytest.mark.parametrize("busy, made", [(0, False), (2, False), (0, True), (2, True)],
-                         ids=["C=0", "C=2", "C=0-made", "C=2-made"])
-def test_calibrated_sampler_matches_agent_based_in_distribution(tmp_path, busy, made):
-    """(``made``: moves not all made, a share per period and zone; with the "arrivals" form.)"""
+@pytest.mark.parametrize("busy, made, fleet", [(0, False, False), (2, False, False), (0, True, False), (2, True, False),
+                                               (0, True, True)],
+                         ids=["C=0", "C=2", "C=0-made", "C=2-made", "C=0-made-fleet"])
+def test_calibrated_sampler_matches_agent_based_in_distribution(tmp_path, busy, made, fleet):
+    """(``made``: moves not all made, a share per period and zone; with the "arrivals" form.
+    ``fleet``: with a fleet stage that binds, 0.6 trips per taxi there less 0.4 a move.)"""
     kw = dict(max_busy_periods=2, period_s=240.0) if busy else {}
     rng = np.random.default_rng(1)
     kappa, beta = rng.uniform(0.8, 2.5, 9), rng.uniform(0.2, 0.9, 9)
     H = load_scenario("scenarios/tiny").horizon
     domain = _calibrated(tmp_path, kappa, beta, rho=0.5, sharpness=1.5, fleet_size=30,
                          made=rng.uniform(0.3, 1.0, (H, 9)) if made else None,
-                         smooth="arrivals" if made else "all", **kw)
+                         smooth="arrivals" if made else "all", fleet=(0.6, 0.4, 4.0) if fleet else None, **kw)
+    if fleet:  # the stage binds: it serves less than the zones' service alone
+        ro = sample_episodes(domain, Greedy(), 4, np.random.default_rng(0))
+        n_sa, d_t = ro.counts.n_sa[:, 1].astype(float), ro.demand[:, 1]
+        assert domain._pickup(n_sa, d_t, 1)[4].sum() < 0.95 * _without_fleet(domain)._pickup(n_sa, d_t, 1)[4].sum()
     pvals = _agreement_pvalues(domain, Greedy(), episodes=600, seed=11)
     assert pvals.min() > 1e-3 / len(pvals), f"min p = {pvals.min():.2g} over {len(pvals)} tests"
 
 
-def test_calibrated_episodes_are_in_omega(tmp_path):
+def _without_fleet(domain: TaxiDomain) -> TaxiDomain:
+    """The same calibrated domain with no fleet stage."""
+    other = TaxiDomain(domain.scenario)
+    other.calibration = dataclasses.replace(domain.calibration, fleet_trips=math.inf)
+    return other
+
+
+@pytest.mark.parametrize("fleet", [None, (0.8, 0.5, 2.0)], ids=["zones", "fleet"])
+def test_calibrated_episodes_are_in_omega(tmp_path, fleet):
     rng = np.random.default_rng(2)
     kappa, beta = rng.uniform(0.5, 3.0, 9), rng.uniform(0, 1, 9)
     domain = _calibrated(tmp_path, kappa, beta, fleet_size=40, max_busy_periods=1, period_s=600.0,
-                         made=rng.uniform(0.2, 1.0, 9))
+                         made=rng.uniform(0.2, 1.0, 9), fleet=fleet)
     ro = sample_episodes(domain, Mixture(0.5), 8, np.random.default_rng(4))
     ro.counts.validate(40, domain.valid)
     # The transition of every (state, action) is a distribution, and the served trips never
@@ -342,7 +372,12 @@ def test_the_fits_progress_counts_every_sweep(moves):
     calls = []
     fit(obs, scen.horizon, neighbour_shares(scen.neighbors, Z), list(scen.zone_ids), sweeps=3,
         progress=lambda: calls.append(1))
-    assert len(calls) == fit_sweeps(obs, sweeps=3) == (2 if moves else 1) * (2 * 11 + SCREENED * 3)
+    # (each fitted without and with the fleet stage; with movers, each of the two forms)
+    assert len(calls) == fit_sweeps(obs, sweeps=3) == 2 * (2 if moves else 1) * (2 * 11 + SCREENED * 3)
+    calls.clear()
+    fit(obs, scen.horizon, neighbour_shares(scen.neighbors, Z), list(scen.zone_ids), sweeps=3,
+        progress=lambda: calls.append(1), fleet=False)
+    assert len(calls) == fit_sweeps(obs, sweeps=3, fleet=False) == (2 if moves else 1) * (2 * 11 + SCREENED * 3)
 
 def test_native_calibration_with_gamma_round_trips_and_stays_exact(tmp_path):
     """A [native] part with gamma: read back as written, a bad gamma is one line, and the
@@ -398,7 +433,7 @@ def test_fit_recovers_known_parameters_from_the_models_own_data(tmp_path):
     domain = _calibrated(tmp_path, k_true, b_true, rho=rho_true, fleet_size=25)
     W = neighbour_shares(domain.scenario.neighbors, Z)
     obs = _model_data(domain, W, rng, rho=rho_true)
-    cal = fit(obs, domain.horizon, W, list(domain.scenario.zone_ids), ridge=0.0)
+    cal = fit(obs, domain.horizon, W, list(domain.scenario.zone_ids), ridge=0.0, fleet=False)  # (the stage: below)
     assert abs(cal.rho - rho_true) <= 0.1
     binding = ((obs.d - obs.own) > 0.5).sum(0) >= 20
     assert binding.sum() >= 5
@@ -414,7 +449,7 @@ def test_fit_recovers_known_parameters_from_the_models_own_data(tmp_path):
                   - seen) ** 2).sum())
     thesis = float(((service(obs.nhat, obs.d, np.ones(Z), np.zeros(Z), W).served - seen) ** 2).sum())
     blind = fit(dataclasses.replace(obs, moved=None), domain.horizon, W, list(domain.scenario.zone_ids), ridge=0.0,
-                sharpness=cal.sharpness)
+                sharpness=cal.sharpness, fleet=False)
     assert blind.rho == 1.0 and thesis > 20 * sse and blind.meta["fit_sse"] > 3 * sse
     assert cal.sharpness >= 8.0  # data made with the hard minimum
 
@@ -437,8 +472,8 @@ def test_fit_recovers_a_smooth_saturation(tmp_path):
             parts.append(Observations(np.full(len(nhat), t), nhat, dz, sv.own, sv.cross))
     obs = Observations.concat(parts)
     zones = list(domain.scenario.zone_ids)
-    cal = fit(obs, domain.horizon, W, zones, ridge=0.0)
-    hard = fit(obs, domain.horizon, W, zones, ridge=0.0, sharpness=math.inf)
+    cal = fit(obs, domain.horizon, W, zones, ridge=0.0, fleet=False)
+    hard = fit(obs, domain.horizon, W, zones, ridge=0.0, sharpness=math.inf, fleet=False)
     assert 0.75 <= cal.sharpness <= 1.5
     assert hard.meta["fit_sse"] > 3 * cal.meta["fit_sse"]
 
@@ -470,11 +505,73 @@ def test_fit_recovers_the_arrivals_form(tmp_path):
     W = neighbour_shares(domain.scenario.neighbors, Z)
     obs = _model_data(domain, W, rng, rho=0.7, sharpness=1.0, smooth="arrivals")
     zones = list(domain.scenario.zone_ids)
-    cal = fit(obs, domain.horizon, W, zones, ridge=0.0)
+    cal = fit(obs, domain.horizon, W, zones, ridge=0.0, fleet=False)
     assert cal.smooth == "arrivals" and 0.75 <= cal.sharpness <= 1.5
-    other = fit(obs, domain.horizon, W, zones, ridge=0.0, smooth="all")
+    other = fit(obs, domain.horizon, W, zones, ridge=0.0, smooth="all", fleet=False)
     assert other.meta["fit_sse"] > 2 * cal.meta["fit_sse"]
-    assert fit(dataclasses.replace(obs, moved=None), domain.horizon, W, zones, sweeps=2).smooth == "all"
+    assert fit(dataclasses.replace(obs, moved=None), domain.horizon, W, zones, sweeps=2, fleet=False).smooth == "all"
+
+
+def test_the_fleet_stage_serves_what_the_fleets_time_allows():
+    """The fleet stage scales every zone's service (and who serves it) by one factor, so that
+    the city serves ``m_p(zones' total, K (taxis - eta moves))``; it never serves more than the
+    zones alone, serves less the more taxis move, and with a budget that does not bind it
+    changes nothing (a sanity check of the factor: 1 where the budget is far above)."""
+    rng = np.random.default_rng(5)
+    Z = 9
+    W = neighbour_shares(load_scenario("scenarios/tiny").neighbors, Z)
+    nhat = rng.poisson(6, (4, Z)).astype(float)
+    moved = np.floor(nhat * rng.uniform(0, 1, (4, Z)))
+    dz = rng.poisson(8, (4, Z)).astype(float)
+    kappa, beta = rng.uniform(1.0, 3.0, Z), rng.uniform(0.2, 0.9, Z)
+    zones = service(nhat, dz, kappa, beta, W, moved=moved, rho=0.5)
+    K, eta, p = 0.8, 0.5, 4.0
+    staged = service(nhat, dz, kappa, beta, W, moved=moved, rho=0.5, fleet=(K, eta, p))
+    budget = K * (nhat.sum(-1) - eta * moved.sum(-1))
+    np.testing.assert_allclose(staged.served.sum(-1), smooth_min(zones.served.sum(-1), budget, p), rtol=1e-12)
+    f = staged.served.sum(-1) / zones.served.sum(-1)
+    assert (f < 1.0).all()  # it binds here
+    for a, b in ((staged.own, zones.own), (staged.cross, zones.cross), (staged.served_by, zones.served_by)):
+        np.testing.assert_allclose(a, b * f[:, None], rtol=1e-12)
+    np.testing.assert_allclose(staged.used, zones.used * f[:, None, None], rtol=1e-12)
+    trips, work = drivers(nhat, staged, W)
+    np.testing.assert_allclose(trips.sum(1), staged.served, rtol=1e-9)  # every served trip has a driver
+    assert (work <= nhat + 1e-9).all()
+    more = service(nhat, dz, kappa, beta, W, moved=np.minimum(moved + 2, nhat), rho=0.5, fleet=(K, eta, p))
+    assert (more.served.sum(-1) < staged.served.sum(-1)).all()  # more moves, less time to serve
+    loose = service(nhat, dz, kappa, beta, W, moved=moved, rho=0.5, fleet=(1e3, eta, math.inf))
+    np.testing.assert_array_equal(loose.served, zones.served)
+    np.testing.assert_array_equal(fleet_factor(np.zeros(2), np.ones(2), 0.0, K, eta, p), 1.0)
+
+
+def test_fit_recovers_a_fleet_stage_and_adds_none_to_data_without_one(tmp_path):
+    """Data made by a model with a fleet stage that binds (0.9 trips per taxi there, a move
+    taking 0.4 of a period) give back K and eta near theirs, and a much smaller error than the
+    fit without the stage; data made with no stage (in whole passengers) get none: it does not
+    pay for its parameters."""
+    rng = np.random.default_rng(10)
+    Z = 9
+    k_true, b_true = rng.uniform(1.5, 3.0, Z), rng.uniform(0.2, 0.9, Z)
+    K, eta = 0.9, 0.4
+    domain = _calibrated(tmp_path, k_true, b_true, rho=0.8, fleet_size=40, fleet=(K, eta, math.inf))
+    W = neighbour_shares(domain.scenario.neighbors, Z)
+    zones = list(domain.scenario.zone_ids)
+    obs = _model_data(domain, W, rng, rho=0.8, fleet=(K, eta, math.inf))
+    bound = fleet_factor((obs.own + obs.cross).sum(-1) + 1e-9, obs.nhat.sum(-1), obs.moved.sum(-1), K, eta, math.inf)
+    assert 0.2 < (bound < 1.0).mean() < 0.95  # binds in some records, not all
+    hard = dict(ridge=0.0, sharpness=math.inf, smooth="all")  # (the data's; the search over them: above)
+    cal = fit(obs, domain.horizon, W, zones, **hard)
+    assert cal.fleet() is not None, "the fleet stage was not kept"
+    assert abs(cal.fleet_trips / K - 1) < 0.1 and abs(cal.move_time - eta) <= 0.1, cal.fleet()
+    plain = fit(obs, domain.horizon, W, zones, **hard, fleet=False)
+    assert plain.meta["fit_sse"] > 3 * cal.meta["fit_sse"]
+    # the same counts served by the zones alone, in whole passengers as SUMO's (noise-free data
+    # would reward any stage that takes up the grids' rounding): no stage
+    seen = service(obs.nhat, obs.d, domain.calibration.kappa_at(obs.t), domain.calibration.beta, W, moved=obs.moved,
+                   rho=0.8)
+    none = fit(dataclasses.replace(obs, own=rng.poisson(seen.own).astype(float), cross=rng.poisson(seen.cross).astype(float)),
+               domain.horizon, W, zones, **hard)
+    assert none.fleet() is None, none.fleet()
 
 
 def test_calibrate_command_on_a_small_grid(tmp_path, capsys):

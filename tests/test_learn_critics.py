@@ -92,8 +92,8 @@ def test_global_critic_calibration_puts_parameters_at_unit_scale(write_scenario)
     assert float(critic.value_scale) == pytest.approx(90.0 / domain.n_zones)
 
 
-@pytest.mark.parametrize("smooth,sharpness", [("all", 0.75), ("arrivals", 1.5)])
-def test_a_calibrated_critic_serves_what_the_calibrated_domain_serves(tmp_path, smooth, sharpness):
+@pytest.mark.parametrize("smooth,sharpness,fleet", [("all", 0.75, None), ("arrivals", 1.5, None), ("all", 1.5, (0.7, 0.4, 4.0))])
+def test_a_calibrated_critic_serves_what_the_calibrated_domain_serves(tmp_path, smooth, sharpness, fleet):
     """Under calibration the global critic's structure is the domain's own service (capacity per
     taxi, a moved taxi's share of it, the moves made, the smooth saturation, the neighbours'
     stage), so MCAC's and CCAC's count gradients follow the model they learn on; its slopes stay
@@ -104,7 +104,7 @@ def test_a_calibrated_critic_serves_what_the_calibrated_domain_serves(tmp_path, 
     probe = _calibrated(tmp_path, 1.0, 0.0)
     Z, S, A, H = probe.n_zones, probe.n_states, probe.n_actions, probe.horizon
     domain = _calibrated(tmp_path, rng.uniform(0.8, 2.5, Z), rng.uniform(0.2, 0.9, Z), rho=0.4,
-                         sharpness=sharpness, made=rng.uniform(0.3, 1.0, Z), smooth=smooth)
+                         sharpness=sharpness, made=rng.uniform(0.3, 1.0, Z), smooth=smooth, fleet=fleet)
     critic = TaxiGlobalCritic(domain).double()
     B = 6
     d = domain.sample_global(rng, B)  # [B, H, Z, Z]

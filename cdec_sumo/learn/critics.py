@@ -31,7 +31,7 @@
   changes they reach 1155k and 1158k by iteration 40 (stay: 1152k).
   On a calibrated domain the served trips are the domain's own calibrated service (fitted trips
   per taxi, a moved taxi's share ``rho`` of a stayer's capacity, the moves made, the smooth
-  saturation, the neighbours' stage: :mod:`cdec_sumo.calibration`), the taxis that leave with a
+  saturation, the neighbours' stage, the fleet stage: :mod:`cdec_sumo.calibration`), the taxis that leave with a
   passenger are the domain's drivers (one trip per taxi; trips a zone has no taxis for driven
   by idle taxis of the zones around it, who leave from there: :func:`drivers_t`), and a move not
   made keeps its taxi in its zone, so the critic's next counts are the domain's expected next
@@ -276,6 +276,7 @@ class TaxiGlobalCritic(nn.Module):
             self.register_buffer("origin", torch.as_tensor(origin), persistent=False)
             self.register_buffer("origin_zone", torch.as_tensor(np.arange(S * A) // A % Z), persistent=False)
             self.rho, self.sharpness, self.smooth = float(cal.rho), float(cal.sharpness), cal.smooth
+            self.fleet = cal.fleet()  # the fleet stage (K, eta, p), or None
             self.slots = Slots(domain, cal.open_to())  # the zone pairs of drivers_t
 
     def flows(self, n_sa: torch.Tensor, dz: torch.Tensor, t: torch.Tensor | None):
@@ -307,6 +308,12 @@ class TaxiGlobalCritic(nn.Module):
             own = smooth_min_t(dz, cap, self.sharpness)
         offer = (cap - own) @ self.shares
         cross = self.beta * smooth_min_t(dz - own, offer, self.sharpness)
+        if self.fleet is not None:  # every zone's service scaled by the fleet's budget, as the domain's
+            K, eta, p = self.fleet
+            total = (own + cross).sum(-1, keepdim=True)
+            budget = K * (nhat.sum(-1, keepdim=True) - eta * moved.sum(-1, keepdim=True)).clamp(min=0.0)
+            f = smooth_min_t(total, budget, p) / total.clamp(min=1e-6)
+            own, cross = own * f, cross * f
         leaving, carried = drivers_t(nhat, own, cap - own, cross / offer.clamp(min=1e-9), self.slots)
         return nhat, own + cross, leaving, carried, stuck
 

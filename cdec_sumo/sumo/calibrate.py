@@ -290,7 +290,7 @@ def fit_scenario(rows: pd.DataFrame, scen, progress: bool = True):
         raise InputError("--policies", None, "needs at least one policy besides sumo-native")
     obs = observations(bridged, zones)
     obs_native = None if native.empty else observations(native, zones)
-    sweeps = fit_sweeps(obs) + (0 if obs_native is None else fit_sweeps(obs_native))
+    sweeps = fit_sweeps(obs) + (0 if obs_native is None else fit_sweeps(obs_native, citywide=True))
     with tqdm(total=sweeps, desc="fit", unit="sweep", leave=False, disable=not progress) as bar:
         cal = fit(obs, scen.horizon, W if neighbours else np.zeros_like(W), zones, progress=bar.update)
         if not neighbours:
@@ -499,7 +499,11 @@ def run_calibrate(args) -> int:
             f"sharpness {cal.sharpness:g} (inf: service saturates abruptly), smooth {cal.smooth} (the capacity that "
             f"saturates smoothly: all, or only the taxis that moved in)"
             + ("" if cal.made is None else f", made {cal.made.min():.2f}..{cal.made.max():.2f} (the share of "
-               f"a zone's moves that taxis make; the others are busy all period)"))
+               f"a zone's moves that taxis make; the others are busy all period)")
+            + ("; no fleet stage (it did not lower the error enough to pay for its parameters)" if cal.fleet() is None
+               else f"; fleet stage: the city serves at most {cal.fleet_trips:.2f} trips per taxi there and period, "
+                    f"less {cal.move_time:.2f} of a period ({cal.move_time * scen.period_s:.0f} s) per move made "
+                    f"(sharpness {cal.fleet_sharpness:g})"))
     text = [head]
     rides = collected("rides", list(args.policies), list(args.fit_seeds), out / "runs")
     if len(rides):
