@@ -6,7 +6,8 @@ exploration policies of ``--explore``), then run every policy of ``--policies`` 
 realisation and initial counts, once as the thesis model and once calibrated. Per policy and
 seed: |served error| and |revenue error| of the episode totals, ``(model - SUMO) / SUMO``, and
 the per-period total variation of the zone counts ``n_s`` (share of the fleet placed in other
-zones); per scenario, Kendall's tau between the model's ranking of the policies (mean served)
+zones), and the calibrated model's mean served (its ranking's numbers); per scenario, Kendall's
+tau between the model's ranking of the policies (mean served)
 and SUMO's, and the ranking by intervals: of the policy pairs SUMO tells apart (paired over the
 test seeds), how many the model orders as SUMO does.
 
@@ -384,8 +385,9 @@ def main(argv=None) -> int:
             f"{k}_{side}" for k in ("served_err", "revenue_err", "ns_tv") for side in ("before", "after")]
         pd.DataFrame(rows)[cols].to_csv(args.rows, index=False, float_format="%.5g")
     print()
-    print(f"{'scenario':<12}{'policy':<15}{'served':>8}{'|served err|':>22}{'|revenue err|':>22}{'n_s TV':>18}")
-    print(f"{'':<35}{'before':>11}{'after':>11}{'before':>11}{'after':>11}{'before':>9}{'after':>9}")
+    print(f"{'scenario':<12}{'policy':<15}{'served':>8}{'|served err|':>22}{'|revenue err|':>22}{'n_s TV':>18}"
+          f"{'served':>10}")
+    print(f"{'':<35}{'before':>11}{'after':>11}{'before':>11}{'after':>11}{'before':>9}{'after':>9}{'model':>10}")
     worst = {"before": 0.0, "after": 0.0}
     tv_after, taus, perfect = [], [], []
     for name in args.scenarios:
@@ -404,7 +406,7 @@ def main(argv=None) -> int:
             print(f"{name:<12}{policy:<15}{np.mean([r['served'] for r in rs]):>8.0f}"
                   f"{m['served_err_before']:>11.1%}{m['served_err_after']:>11.1%}"
                   f"{m['revenue_err_before']:>11.1%}{m['revenue_err_after']:>11.1%}"
-                  f"{m['ns_tv_before']:>9.1%}{m['ns_tv_after']:>9.1%}")
+                  f"{m['ns_tv_before']:>9.1%}{m['ns_tv_after']:>9.1%}{model_rank['after'][-1]:>10.0f}")
         if line := waits(name, args, cache):
             print(line)
         floor = tv_floor(name, calibrations[name], args.test_seeds, args.episodes)
