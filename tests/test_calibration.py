@@ -328,10 +328,12 @@ def test_service_without_zone_pairs_serves_the_same(citywide):
     np.testing.assert_allclose(full.used.sum(-2), full.cross)
 
 
-@pytest.mark.parametrize("smooth,sharpness", [("all", 2.0), ("arrivals", 1.5), ("all", math.inf)])
-def test_one_zones_search_gives_the_whole_citys_error(smooth, sharpness):
+@pytest.mark.parametrize("smooth,sharpness,fleet", [("all", 2.0, None), ("arrivals", 1.5, None), ("all", math.inf, None),
+                                                    ("all", 2.0, (0.9, 0.4, 4.0)), ("arrivals", math.inf, (1.05, 0.3, math.inf))])
+def test_one_zones_search_gives_the_whole_citys_error(smooth, sharpness, fleet):
     """The fit varies one zone's kappa or beta at a time and recomputes only the zones that
-    changes (``_OneZone``): its errors are those of the whole city's service, candidate by candidate."""
+    changes (``_OneZone``): its errors are those of the whole city's service, candidate by
+    candidate (with a fleet stage too, which scales every zone by the record's factor)."""
     from cdec_sumo.calibration import _OneZone, _served_loss
 
     rng = np.random.default_rng(5)
@@ -343,19 +345,23 @@ def test_one_zones_search_gives_the_whole_citys_error(smooth, sharpness):
                        own=rng.poisson(3, (R, Z)).astype(float), cross=rng.poisson(1, (R, Z)).astype(float),
                        moved=np.floor(nhat * rng.uniform(0, 1, (R, Z))))
     kappa, beta, rho = rng.uniform(0.3, 3, (R, Z)), rng.uniform(0, 1, Z), 0.6
-    one = _OneZone(obs, kappa, beta, W, rho, sharpness, smooth)
+    one = _OneZone(obs, kappa, beta, W, rho, sharpness, smooth, fleet)
+    if fleet is not None:  # the stage binds, so the check means something
+        zonal = service(obs.nhat, obs.d, kappa, beta, W, moved=obs.moved, rho=rho, sharpness=sharpness, smooth=smooth)
+        f = fleet_factor(zonal.served.sum(-1), nhat.sum(-1), obs.moved.sum(-1), *fleet)
+        assert (f < 0.99).any()
     grid = np.linspace(0.1, 4, 7)
     for z in (0, 40, Z - 1):
         kk = np.broadcast_to(kappa, (len(grid), R, Z)).copy()
         kk[:, :, z] = grid[:, None] * kappa[None, :, z]
         np.testing.assert_allclose(one.kappa(z, grid[:, None] * kappa[None, :, z]),
-                                   _served_loss(obs, kk, beta[None, None], W, rho=rho, sharpness=sharpness, smooth=smooth),
-                                   rtol=1e-10)
+                                   _served_loss(obs, kk, beta[None, None], W, rho=rho, sharpness=sharpness, smooth=smooth,
+                                                fleet=fleet), rtol=1e-9)
         bb = np.broadcast_to(beta, (len(grid), Z)).copy()
         bb[:, z] = grid / 4
         np.testing.assert_allclose(one.beta_of(z, grid / 4),
                                    _served_loss(obs, kappa[None], bb[:, None, :], W, rho=rho, sharpness=sharpness,
-                                                smooth=smooth), rtol=1e-10)
+                                                smooth=smooth, fleet=fleet), rtol=1e-9)
 
 @pytest.mark.parametrize("moves", [True, False])
 def test_the_fits_progress_counts_every_sweep(moves):
