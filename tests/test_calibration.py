@@ -593,6 +593,7 @@ def test_calibrate_command_on_a_small_grid(tmp_path, capsys):
     captured = capsys.readouterr()
     printed = captured.out
     assert "largest |error|" in printed and "[calibration]" in printed
+    assert ("no fleet stage" in printed) != ("fleet stage: the city serves at most" in printed)  # says which
     assert "calibrate grid3" in captured.err and "sweep" in captured.err  # bars: the SUMO runs, the fit
     # each test run's line ends with the share served by another zone's taxis, SUMO's and the model's
     report = printed[printed.index("cross SUMO"):].splitlines()[1:3]
