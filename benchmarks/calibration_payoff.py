@@ -55,7 +55,8 @@ def calibrated_scenario(name: str, scen, args, cache: Path) -> Path:
     as ``benchmarks/fidelity.py`` fits it (:func:`fidelity.fit_cached`)."""
     folder = cache / name
     explore = list(DEFAULT_POLICIES) + ([NATIVE] if scen.fleet_size <= NATIVE_MAX_TAXIS else [])
-    _, cal_path = fidelity.fit_cached(name, scen, explore, args.fit_seeds, cache, args.workers, args.address)
+    _, cal_path = fidelity.fit_cached(name, scen, explore, args.fit_seeds, cache, args.workers, args.address,
+                                      args.fleet_stage)
     src = Path(scen.source)
     text = src.read_text()
     for rel in ("../../networks", "../networks"):
@@ -97,6 +98,7 @@ def main(argv=None) -> int:
     ap.add_argument("--episodes", type=int, default=8)
     add_parallel_args(ap, default=2)
     ap.add_argument("--cache", default=str(ROOT / "benchmarks" / "_cache" / "fidelity"))
+    fidelity.add_fleet_arg(ap)
     args = ap.parse_args(argv)
     if set(args.seeds) & set(args.fit_seeds):
         ap.error("--seeds must differ from --fit-seeds")

@@ -138,7 +138,7 @@ def model_errors(row: dict, spec: str, calibration: Path, episodes: int) -> dict
 
 
 def fit_cached(name: str, scen, explore: list[str], fit_seeds: list[int], cache: Path, workers: int = 1,
-               address: str | None = None):
+               address: str | None = None, fleet: bool = False):
     """``(calibration, path)``: the scenario's calibration fitted to the runs of ``explore`` on
     ``fit_seeds`` (made where missing and kept as ``cdec-sumo calibrate`` keeps them, in
     ``cache/<name>/calibration-runs``), written to ``cache/<name>/calibration.toml``. Fitted
@@ -146,7 +146,7 @@ def fit_cached(name: str, scen, explore: list[str], fit_seeds: list[int], cache:
     cached runs; a learner trained on an older fit is trained again (its checkpoint's check)."""
     rows = collect(scen, explore, list(fit_seeds), cache / name / "calibration-runs", workers=workers,
                    address=address)
-    cal = fit_scenario(rows, scen)
+    cal = fit_scenario(rows, scen, fleet=fleet)  # (fleet: --fleet-stage)
     cal.meta.update({"scenario": name, "policies": list(explore), "fit_seeds": list(fit_seeds)})
     path = cache / name / "calibration.toml"
     save_calibration(cal, path)
@@ -158,7 +158,8 @@ def calibrate(name: str, scen, args, cache: Path) -> Path:
     SUMO's own dispatch where the fleet allows."""
     explore = list(args.explore) + ([NATIVE] if scen.fleet_size <= min(args.native_max_taxis, NATIVE_MAX_TAXIS)
                                     and NATIVE in args.policies else [])
-    cal, path = fit_cached(name, scen, explore, args.fit_seeds, cache, args.workers, args.address)
+    cal, path = fit_cached(name, scen, explore, args.fit_seeds, cache, args.workers, args.address,
+                           getattr(args, "fleet_stage", False))
     print(f"{name}: calibrated on {len(explore) * len(args.fit_seeds)} SUMO runs ({', '.join(explore)}): kappa "
           f"{cal.kappa.min():.2f}..{cal.kappa.max():.2f}, beta {cal.beta.min():.2f}..{cal.beta.max():.2f}, rho {cal.rho:.2f}, "
           f"sharpness {cal.sharpness:g}, "
@@ -324,6 +325,12 @@ def add_learner_args(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--checkpoints", default=None, help="folder of <scenario>-<algo>.pt checkpoints to use")
 
 
+def add_fleet_arg(ap: argparse.ArgumentParser) -> None:
+    """``--fleet-stage``: the calibrations try the fleet stage too (``calibrate --fleet-stage``)."""
+    ap.add_argument("--fleet-stage", action="store_true",
+                    help="fit the calibrations with the fleet stage tried too (as calibrate --fleet-stage)")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scenarios", nargs="+", default=list(SCENARIOS))
@@ -339,6 +346,7 @@ def main(argv=None) -> int:
                          "mean's own sampling noise adds to n_s TV and moves the rankings; 8 gave TV up to 1.6 points "
                          "higher on grid9)")
     add_learner_args(ap)
+    add_fleet_arg(ap)
     ap.add_argument("--native-max-taxis", type=int, default=NATIVE_COMPARED)
     add_parallel_args(ap, default=2)
     ap.add_argument("--cache", default=str(ROOT / "benchmarks" / "_cache" / "fidelity"),

@@ -47,7 +47,7 @@ from cdec_sumo.parallel import add_parallel_args  # noqa: E402
 from cdec_sumo.scenario import load_scenario  # noqa: E402
 from cdec_sumo.sumo.calibrate import DEFAULT_POLICIES, collect, observations  # noqa: E402
 from cdec_sumo.sumo.validate import NATIVE  # noqa: E402
-from fidelity import LEARNERS, NATIVE_COMPARED, RULES, add_learner_args, calibrate, policy_specs  # noqa: E402
+from fidelity import LEARNERS, NATIVE_COMPARED, RULES, add_fleet_arg, add_learner_args, calibrate, policy_specs  # noqa: E402
 
 SCENARIOS = ("grid4-event", "grid9")
 POLICIES = ("stay", "uniform") + tuple(p for p in RULES if p != "stay") + LEARNERS
@@ -74,6 +74,7 @@ def main(argv=None) -> int:
                          "exploration policies on --fit-seeds (the fit's residual by policy, no new SUMO run: "
                          "e.g. Luxembourg, whose runs take minutes each)")
     add_learner_args(ap)
+    add_fleet_arg(ap)
     add_parallel_args(ap, default=1)
     ap.add_argument("--cache", default=str(ROOT / "benchmarks" / "_cache" / "fidelity"),
                     help="fidelity.py's cache: its calibration runs and checkpoints; these runs go to "

@@ -33,7 +33,9 @@ stays exact; every learner runs unchanged):
   zones' total (:func:`fleet_factor`). On Luxembourg's own runs the zones' service alone
   over-predicted the policy that moves most (uniform) by 2.8% and under-predicted stay by
   2.2%; with the stage, fitted K = 1.21 and eta = 0.35 (SUMO's moves took ~3 of the period's
-  10 minutes), -0.2% and -1.6%. Kept only where it pays for its parameters (:func:`fit`).
+  10 minutes), -0.2% and -1.6%. Fitted on request only (``fit(..., fleet=True)``, ``calibrate
+  --fleet-stage``), and then kept only where it pays for its parameters: out of sample it has
+  not paid yet (README, "Calibrating the count model").
 
 One period, per zone (``nhat`` taxis arriving, ``d`` passengers, ``N(n)`` neighbours of n)::
 
@@ -586,7 +588,7 @@ class _OneZone:
 
 def fit(obs: Observations, horizon: int, W: np.ndarray, zones: list[str], sweeps: int = 6,
         ridge: float = 1.0, citywide: bool = False, sharpness: float | None = None,
-        smooth: str | None = None, progress=None, fleet: bool = True, _staged: bool = False) -> Calibration:
+        smooth: str | None = None, progress=None, fleet: bool = False, _staged: bool = False) -> Calibration:
     """Least-squares fit of ``kappa[h, z] = g[h] k[z]`` and ``beta[z]`` to the passengers served
     per record and zone (own zone's taxis and neighbours' together), by coordinate descent on
     grids: each zone's ``k`` (``KAPPA_GRID``), then each zone's ``beta`` (``BETA_GRID``), then each
@@ -600,7 +602,7 @@ def fit(obs: Observations, horizon: int, W: np.ndarray, zones: list[str], sweeps
     dispatch. Where the records have taxis that moved in, also ``rho`` (``RHO_GRID``), after
     the factors in each round.
 
-    ``fleet`` (not with ``citywide``): the whole fit is made twice, without and with the fleet
+    ``fleet`` (not with ``citywide``; off by default, ``cdec-sumo calibrate --fleet-stage``): the whole fit is made twice, without and with the fleet
     stage (fitted after ``rho`` in each round: its ``(K, eta, p)`` given the zones' service,
     :func:`fit_fleet`; the zones' parameters of the next round are fitted under it), and the
     stage kept only where it pays for its three parameters by the Bayesian information
@@ -763,7 +765,7 @@ def fit_fleet(obs: Observations, zonal: np.ndarray) -> tuple[float, float, float
 
 
 def fit_sweeps(obs: Observations, sweeps: int = 6, sharpness: float | None = None, smooth: str | None = None,
-               citywide: bool = False, fleet: bool = True) -> int:
+               citywide: bool = False, fleet: bool = False) -> int:
     """How many sweeps :func:`fit` makes with these arguments (for a progress bar)."""
     forms = len(SMOOTH) if smooth is None and obs.moved is not None and obs.moved.sum() > 0 else 1
     stages = 2 if fleet and not citywide else 1

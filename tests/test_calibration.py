@@ -378,12 +378,12 @@ def test_the_fits_progress_counts_every_sweep(moves):
     calls = []
     fit(obs, scen.horizon, neighbour_shares(scen.neighbors, Z), list(scen.zone_ids), sweeps=3,
         progress=lambda: calls.append(1))
-    # (each fitted without and with the fleet stage; with movers, each of the two forms)
-    assert len(calls) == fit_sweeps(obs, sweeps=3) == 2 * (2 if moves else 1) * (2 * 11 + SCREENED * 3)
+    # (with movers, each of the two forms; with the fleet stage tried, each without and with it)
+    assert len(calls) == fit_sweeps(obs, sweeps=3) == (2 if moves else 1) * (2 * 11 + SCREENED * 3)
     calls.clear()
     fit(obs, scen.horizon, neighbour_shares(scen.neighbors, Z), list(scen.zone_ids), sweeps=3,
-        progress=lambda: calls.append(1), fleet=False)
-    assert len(calls) == fit_sweeps(obs, sweeps=3, fleet=False) == (2 if moves else 1) * (2 * 11 + SCREENED * 3)
+        progress=lambda: calls.append(1), fleet=True)
+    assert len(calls) == fit_sweeps(obs, sweeps=3, fleet=True) == 2 * (2 if moves else 1) * (2 * 11 + SCREENED * 3)
 
 def test_native_calibration_with_gamma_round_trips_and_stays_exact(tmp_path):
     """A [native] part with gamma: read back as written, a bad gamma is one line, and the
@@ -439,7 +439,7 @@ def test_fit_recovers_known_parameters_from_the_models_own_data(tmp_path):
     domain = _calibrated(tmp_path, k_true, b_true, rho=rho_true, fleet_size=25)
     W = neighbour_shares(domain.scenario.neighbors, Z)
     obs = _model_data(domain, W, rng, rho=rho_true)
-    cal = fit(obs, domain.horizon, W, list(domain.scenario.zone_ids), ridge=0.0, fleet=False)  # (the stage: below)
+    cal = fit(obs, domain.horizon, W, list(domain.scenario.zone_ids), ridge=0.0)
     assert abs(cal.rho - rho_true) <= 0.1
     binding = ((obs.d - obs.own) > 0.5).sum(0) >= 20
     assert binding.sum() >= 5
@@ -455,7 +455,7 @@ def test_fit_recovers_known_parameters_from_the_models_own_data(tmp_path):
                   - seen) ** 2).sum())
     thesis = float(((service(obs.nhat, obs.d, np.ones(Z), np.zeros(Z), W).served - seen) ** 2).sum())
     blind = fit(dataclasses.replace(obs, moved=None), domain.horizon, W, list(domain.scenario.zone_ids), ridge=0.0,
-                sharpness=cal.sharpness, fleet=False)
+                sharpness=cal.sharpness)
     assert blind.rho == 1.0 and thesis > 20 * sse and blind.meta["fit_sse"] > 3 * sse
     assert cal.sharpness >= 8.0  # data made with the hard minimum
 
@@ -478,8 +478,8 @@ def test_fit_recovers_a_smooth_saturation(tmp_path):
             parts.append(Observations(np.full(len(nhat), t), nhat, dz, sv.own, sv.cross))
     obs = Observations.concat(parts)
     zones = list(domain.scenario.zone_ids)
-    cal = fit(obs, domain.horizon, W, zones, ridge=0.0, fleet=False)
-    hard = fit(obs, domain.horizon, W, zones, ridge=0.0, sharpness=math.inf, fleet=False)
+    cal = fit(obs, domain.horizon, W, zones, ridge=0.0)
+    hard = fit(obs, domain.horizon, W, zones, ridge=0.0, sharpness=math.inf)
     assert 0.75 <= cal.sharpness <= 1.5
     assert hard.meta["fit_sse"] > 3 * cal.meta["fit_sse"]
 
@@ -511,11 +511,11 @@ def test_fit_recovers_the_arrivals_form(tmp_path):
     W = neighbour_shares(domain.scenario.neighbors, Z)
     obs = _model_data(domain, W, rng, rho=0.7, sharpness=1.0, smooth="arrivals")
     zones = list(domain.scenario.zone_ids)
-    cal = fit(obs, domain.horizon, W, zones, ridge=0.0, fleet=False)
+    cal = fit(obs, domain.horizon, W, zones, ridge=0.0)
     assert cal.smooth == "arrivals" and 0.75 <= cal.sharpness <= 1.5
-    other = fit(obs, domain.horizon, W, zones, ridge=0.0, smooth="all", fleet=False)
+    other = fit(obs, domain.horizon, W, zones, ridge=0.0, smooth="all")
     assert other.meta["fit_sse"] > 2 * cal.meta["fit_sse"]
-    assert fit(dataclasses.replace(obs, moved=None), domain.horizon, W, zones, sweeps=2, fleet=False).smooth == "all"
+    assert fit(dataclasses.replace(obs, moved=None), domain.horizon, W, zones, sweeps=2).smooth == "all"
 
 
 def test_the_fleet_stage_serves_what_the_fleets_time_allows():
@@ -565,11 +565,11 @@ def test_fit_recovers_a_fleet_stage_and_adds_none_to_data_without_one(tmp_path):
     obs = _model_data(domain, W, rng, rho=0.8, fleet=(K, eta, math.inf))
     bound = fleet_factor((obs.own + obs.cross).sum(-1) + 1e-9, obs.nhat.sum(-1), obs.moved.sum(-1), K, eta, math.inf)
     assert 0.2 < (bound < 1.0).mean() < 0.95  # binds in some records, not all
-    hard = dict(ridge=0.0, sharpness=math.inf, smooth="all")  # (the data's; the search over them: above)
+    hard = dict(ridge=0.0, sharpness=math.inf, smooth="all", fleet=True)  # (the data's; the search over them: above)
     cal = fit(obs, domain.horizon, W, zones, **hard)
     assert cal.fleet() is not None, "the fleet stage was not kept"
     assert abs(cal.fleet_trips / K - 1) < 0.1 and abs(cal.move_time - eta) <= 0.1, cal.fleet()
-    plain = fit(obs, domain.horizon, W, zones, **hard, fleet=False)
+    plain = fit(obs, domain.horizon, W, zones, **{**hard, "fleet": False})
     assert plain.meta["fit_sse"] > 3 * cal.meta["fit_sse"]
     # the same counts served by the zones alone, in whole passengers as SUMO's (noise-free data
     # would reward any stage that takes up the grids' rounding): no stage
@@ -593,7 +593,7 @@ def test_calibrate_command_on_a_small_grid(tmp_path, capsys):
     captured = capsys.readouterr()
     printed = captured.out
     assert "largest |error|" in printed and "[calibration]" in printed
-    assert ("no fleet stage" in printed) != ("fleet stage: the city serves at most" in printed)  # says which
+    assert "fleet stage" not in printed  # (not asked for: the default)
     assert "calibrate grid3" in captured.err and "sweep" in captured.err  # bars: the SUMO runs, the fit
     # each test run's line ends with the share served by another zone's taxis, SUMO's and the model's
     report = printed[printed.index("cross SUMO"):].splitlines()[1:3]

@@ -68,6 +68,9 @@ def add_calibrate_args(p: argparse.ArgumentParser) -> None:
                    help=f"SUMO seeds of the fit report, not used for fitting (default {' '.join(map(str, DEFAULT_TEST_SEEDS))})")
     p.add_argument("--episodes", type=int, default=16,
                    help="count-model episodes per test run for the whole-episode comparison (default 16)")
+    p.add_argument("--fleet-stage", action="store_true",
+                   help="also fit the fleet stage (the city's trips bounded by the fleet's time less its moves'; "
+                        "kept where it pays for its parameters): experimental, see the README")
     add_parallel_args(p)
 
 
@@ -271,11 +274,11 @@ def collected(kind: str, policies: list[str], seeds: list[int], runs_dir: Path) 
     return pd.concat(parts, ignore_index=True) if parts else pd.DataFrame(columns=columns)
 
 
-def fit_scenario(rows: pd.DataFrame, scen, progress: bool = True):
+def fit_scenario(rows: pd.DataFrame, scen, progress: bool = True, fleet: bool = False):
     """The calibration of scenario ``scen``'s bridged runs in ``rows``, with a ``native`` one
     fitted to the runs of SUMO's own dispatch where there are any. Where the bridge dispatches
     within a zone only (``[sumo] dispatch_scope = "zone"``) no passenger gets a taxi of another
-    zone, and ``beta`` is 0."""
+    zone, and ``beta`` is 0. ``fleet``: the bridged part tries the fleet stage too."""
     from tqdm import tqdm
 
     from ..calibration import fit, fit_sweeps, neighbour_shares
@@ -290,9 +293,9 @@ def fit_scenario(rows: pd.DataFrame, scen, progress: bool = True):
         raise InputError("--policies", None, "needs at least one policy besides sumo-native")
     obs = observations(bridged, zones)
     obs_native = None if native.empty else observations(native, zones)
-    sweeps = fit_sweeps(obs) + (0 if obs_native is None else fit_sweeps(obs_native, citywide=True))
+    sweeps = fit_sweeps(obs, fleet=fleet) + (0 if obs_native is None else fit_sweeps(obs_native, citywide=True))
     with tqdm(total=sweeps, desc="fit", unit="sweep", leave=False, disable=not progress) as bar:
-        cal = fit(obs, scen.horizon, W if neighbours else np.zeros_like(W), zones, progress=bar.update)
+        cal = fit(obs, scen.horizon, W if neighbours else np.zeros_like(W), zones, progress=bar.update, fleet=fleet)
         if not neighbours:
             cal.beta = np.zeros(len(zones))  # (with no neighbours' offer, any beta served the same)
         if obs_native is not None:  # it matches city-wide
@@ -486,7 +489,7 @@ def run_calibrate(args) -> int:
     fit_rows = rows[rows["split"] == "fit"]
     if fit_rows.empty:
         raise InputError("calibrate", None, "no finished SUMO period to fit on")
-    cal = fit_scenario(fit_rows, scen, progress=not args.no_progress)
+    cal = fit_scenario(fit_rows, scen, progress=not args.no_progress, fleet=args.fleet_stage)
     cal.meta.update({"scenario": scen.name, "policies": list(args.policies), "fit_seeds": list(args.fit_seeds),
                      "test_seeds": list(args.test_seeds), "period_s": float(scen.period_s),
                      "fleet_size": int(scen.fleet_size)})
@@ -500,7 +503,8 @@ def run_calibrate(args) -> int:
             f"saturates smoothly: all, or only the taxis that moved in)"
             + ("" if cal.made is None else f", made {cal.made.min():.2f}..{cal.made.max():.2f} (the share of "
                f"a zone's moves that taxis make; the others are busy all period)")
-            + ("; no fleet stage (it did not lower the error enough to pay for its parameters)" if cal.fleet() is None
+            + ("" if not args.fleet_stage else
+               "; no fleet stage (it did not lower the error enough to pay for its parameters)" if cal.fleet() is None
                else f"; fleet stage: the city serves at most {cal.fleet_trips:.2f} trips per taxi there and period, "
                     f"less {cal.move_time:.2f} of a period ({cal.move_time * scen.period_s:.0f} s) per move made "
                     f"(sharpness {cal.fleet_sharpness:g})"))
