@@ -514,7 +514,7 @@ RHO_GRID = np.linspace(0.0, 1.0, 21)
 SHARPNESS_GRID = np.array([0.5, 0.75, 1.0, 1.5, 2.0, 3.0, 4.0, 6.0, 8.0, 16.0, math.inf])
 SCREENED = 3  # sharpness values of the screen fitted in full (see fit)
 FACTOR_GRID = np.exp(np.linspace(math.log(0.25), math.log(4.0), 81))
-FLEET_GRID = np.exp(np.linspace(math.log(0.2), math.log(20.0), 121))  # K of the fleet stage (and inf: none)
+FLEET_GRID = np.exp(np.linspace(math.log(0.2), math.log(20.0), 121))  # K of the fleet stage (fit_fleet)
 
 
 def _served_loss(obs: Observations, kappa: np.ndarray, beta: np.ndarray, W: np.ndarray,
@@ -602,11 +602,12 @@ def fit(obs: Observations, horizon: int, W: np.ndarray, zones: list[str], sweeps
     dispatch. Where the records have taxis that moved in, also ``rho`` (``RHO_GRID``), after
     the factors in each round.
 
-    ``fleet`` (not with ``citywide``; off by default, ``cdec-sumo calibrate --fleet-stage``): the whole fit is made twice, without and with the fleet
-    stage (fitted after ``rho`` in each round: its ``(K, eta, p)`` given the zones' service,
-    :func:`fit_fleet`; the zones' parameters of the next round are fitted under it), and the
-    stage kept only where it pays for its three parameters by the Bayesian information
-    criterion, ``n ln(SSE_stage / SSE) + 3 ln n < 0`` over the n records x zones (:func:`keeps_fleet`):
+    ``fleet`` (not with ``citywide``; off by default, ``cdec-sumo calibrate --fleet-stage``): the
+    whole fit is made twice, without and with the fleet stage (fitted after ``rho`` in each
+    round: its ``(K, eta, p)`` given the zones' service, :func:`fit_fleet`; the zones' parameters
+    of the next round are fitted under it), and the stage kept only where it pays for its three
+    parameters by the Bayesian information criterion, ``n ln(SSE_stage / SSE) + 3 ln n < 0`` over
+    the n records x zones (:func:`keeps_fleet`):
     on Luxembourg's runs it lowered the error by 7% (n = 1920), on grid9's by 0.7% (n = 4860:
     kept, by a small margin), and on grid4-event's the descent with it ended higher (not kept).
 
