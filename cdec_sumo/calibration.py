@@ -25,6 +25,11 @@ stays exact; every learner runs unchanged):
   passenger who finds no free taxi in time gives up): served is the smooth minimum
   ``m_p(d, c) = min(d, c) (1 + r^p)^(-1/p)``, ``r = min / max``, which is ``min`` at
   ``p = inf`` (the thesis model) and ``d c / (d + c)`` at ``p = 1``.
+- ``offer``: how a zone's spare capacity is offered to its neighbours: ``"equal"`` shares, or
+  by their unmet passengers (``"demand"``: SUMO sends a waiting passenger the nearest free
+  taxi, so a busy centre's spare taxis go where passengers wait). The same parameters either
+  way; :func:`fit` fits both and keeps the better (fitted on one SUMO seed and tested on another,
+  the better in sample was the better out of sample on all four scenarios tried).
 - the fleet stage ``(K, eta, p_f)`` (optional): the fleet's time, city-wide. A taxi drives
   passengers only while it is not moving, and the zones' capacities do not see that where
   they never bind (a busy centre's short trips): the city serves at most
@@ -43,6 +48,9 @@ One period, per zone (``nhat`` taxis arriving, ``d`` passengers, ``N(n)`` neighb
     offer[z] = sum_{n : z in N(n)} spare[n] / |N(n)|
     cross[z] = beta[z] * m_p(unmet[z], offer[z])
     used[n, z] = cross[z] * (spare[n] / |N(n)|) / offer[z]        (taxis of n serving z)
+
+With ``offer = "demand"`` zone n splits its spare among its neighbours in proportion to their
+unmet passengers instead, ``spare[n] unmet[z] / sum_{z' in N(n)} unmet[z']`` for z (:func:`offered`).
 
 SUMO's own dispatch (``[native]``) matches city-wide, not only with neighbours: a third stage
 with ``gamma[z]``, the share of what is still unmet that the spare taxis of the whole city serve
@@ -74,13 +82,13 @@ A taxi has had work with probability (its zone's taxis that drive a trip) / ``nh
 in the destination of one of its zone's driven trips (drawn in proportion). The zone's fares
 are its taxis' local rewards, shared by the capacity each brings (1 for a taxi that stayed,
 ``rho`` for one that moved in: ``TaxiDomain.local_reward``). This moves no passenger: what is served is the service's. With ``kappa = 1``, ``beta = 0`` (and
-``rho = 1``, ``p = inf``, ``made`` None, no fleet stage) this is eq. A.1 exactly; a scenario with no ``[calibration]`` does not
+``rho = 1``, ``p = inf``, ``made`` None, no fleet stage, either offer) this is eq. A.1 exactly; a scenario with no ``[calibration]`` does not
 use this module at all.
 
 The file (``calibration.toml``, written by ``cdec-sumo calibrate``, named by a scenario's
 ``[calibration] file``) holds ``zones``, ``kappa`` (one row per period) and ``beta`` (and
 optionally ``rho``, ``sharpness``, ``smooth``, ``made``, and ``fleet_trips``, ``move_time``,
-``fleet_sharpness`` together), plus how they were fitted. :func:`fit` estimates the parameters from per-period, per-zone observations.
+``fleet_sharpness`` together, and ``offer``), plus how they were fitted. :func:`fit` estimates the parameters from per-period, per-zone observations.
 Imports numpy only (and tomllib to read).
 """
 
@@ -117,6 +125,7 @@ class Calibration:
     fleet_trips: float = math.inf  # K of the fleet stage: trips per taxi there per period, city-wide (inf: no stage)
     move_time: float = 0.0  # eta of the fleet stage: the share of its period a move made takes from its taxi
     fleet_sharpness: float = math.inf  # p of the fleet stage's smooth minimum
+    offer: str = "equal"  # how a zone's spare is offered to its neighbours: "equal" shares, or "demand" (by their unmet)
 
     def fleet(self) -> tuple[float, float, float] | None:
         """``(K, eta, p)`` of the fleet stage (:func:`fleet_factor`), None where it has none."""
@@ -205,10 +214,28 @@ def smooth_min(a: np.ndarray, b: np.ndarray, p: float | np.ndarray = math.inf) -
         return lo * (1.0 + r ** p) ** (-1.0 / p)
 
 
+def offered(spare: np.ndarray, unmet: np.ndarray, W: np.ndarray, offer: str = "equal"
+            ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """The neighbours' stage's offer, ``(offered, per, u)``: the spare capacity of the neighbours
+    offered to each zone [..., z], and the terms of its split: zone n offers zone z
+    ``per[n] W[n, z] u[z]`` of its ``spare[n]``. ``"equal"``: ``u = 1`` (None), ``per = spare``,
+    each neighbour an equal share (``W``); ``"demand"``: ``u = unmet``, ``per = spare / sum_z W[n, z] u[z]``,
+    each neighbour in proportion to its passengers still waiting (SUMO sends a waiting passenger
+    the nearest free taxi: the spare taxis of a busy centre go to the neighbour whose passengers
+    wait, not in equal parts to every neighbour)."""
+    if offer == "equal":
+        return spare @ W, spare, None
+    u = np.maximum(unmet, 0.0)
+    den = u @ W.T  # [..., n]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        per = np.where(den > 0, spare / np.where(den > 0, den, 1.0), 0.0)
+    return u * (per @ W), per, u
+
+
 def service(nhat: np.ndarray, dz: np.ndarray, kappa: np.ndarray, beta: np.ndarray, W: np.ndarray,
             gamma: np.ndarray | None = None, pairs: bool = True, moved: np.ndarray | None = None,
             rho: float | np.ndarray = 1.0, sharpness: float | np.ndarray = math.inf,
-            smooth: str = "all", fleet: tuple | None = None) -> Service:
+            smooth: str = "all", fleet: tuple | None = None, offer: str = "equal") -> Service:
     """The calibrated service of one period from ``nhat`` and zone demand ``dz`` (both [B, Z]);
     ``gamma`` [Z] adds the city-wide stage (SUMO's own dispatch); ``moved`` [B, Z]: how many of
     ``nhat`` moved in this period, each with ``rho`` of a stayer's capacity; ``sharpness``: p of
@@ -216,19 +243,22 @@ def service(nhat: np.ndarray, dz: np.ndarray, kappa: np.ndarray, beta: np.ndarra
     ``"all"`` or only the taxis that moved in (``"arrivals"``: the zone's passengers are served
     first by the taxis already there, up to the hard minimum, then by those arriving through the
     period, whom a passenger may miss); ``fleet``: ``(K, eta, p)`` of the fleet stage
-    (:func:`fleet_factor`; None: none). ``pairs=False`` leaves out ``used`` (the [B, Z, Z] zone
+    (:func:`fleet_factor`; None: none); ``offer``: how a zone's spare is split among its
+    neighbours (:func:`offered`). ``pairs=False`` leaves out ``used`` (the [B, Z, Z] zone
     pairs), which the fit does not need."""
     nhat = np.asarray(nhat, float)
     dz = np.asarray(dz, float)
     own, cap = _own_service(nhat, dz, kappa, moved, rho, sharpness, smooth)
     unmet = dz - own
     spare = cap - own
-    offer = spare @ W  # [B, z]: spare of the neighbours offered to z
-    cross = beta * smooth_min(unmet, offer, sharpness)
+    offer_z, per, u = offered(spare, unmet, W, offer)  # [B, z]: spare of the neighbours offered to z
+    cross = beta * smooth_min(unmet, offer_z, sharpness)
     with np.errstate(divide="ignore", invalid="ignore"):
-        frac = np.where(offer > 0, cross / offer, 0.0)  # share of each offer taken
-    taken = spare * (frac @ W.T)  # [B, n]: trips the taxis of n serve in neighbour zones
-    used = spare[..., :, None] * W * frac[..., None, :] if pairs else None
+        frac = np.where(offer_z > 0, cross / offer_z, 0.0)  # share of each offer taken
+    if u is not None:
+        frac = frac * u  # (per[n] W[n, z] u[z] frac[z]: what n's taxis serve in z)
+    taken = per * (frac @ W.T)  # [B, n]: trips the taxis of n serve in neighbour zones
+    used = per[..., :, None] * W * frac[..., None, :] if pairs else None
     if gamma is not None:
         spare2 = np.maximum(spare - taken, 0.0)  # [B, n]
         want = gamma * (unmet - cross)  # [B, z]
@@ -359,6 +389,9 @@ def save_calibration(cal: Calibration, path: Path) -> None:
     lines.append(f"sharpness = {num(cal.sharpness)}")
     lines.append('# smooth: which capacity saturates smoothly: "all", or "arrivals" (only the taxis that moved in)')
     lines.append(f"smooth = {_toml_str(cal.smooth)}")
+    if cal.offer != "equal":
+        lines.append('# offer: how a zone offers its spare taxis to its neighbours: "demand" (by their unmet passengers)')
+        lines.append(f"offer = {_toml_str(cal.offer)}")
     if cal.fleet() is not None:
         lines.append("# the fleet stage: at most fleet_trips trips per taxi there and period, city-wide, less")
         lines.append("# move_time of a period for each move made; fleet_sharpness: p of its smooth minimum")
@@ -437,12 +470,15 @@ def load_calibration(path: Path, zone_ids: list[str], horizon: int) -> Calibrati
             fleet[key] = float(v)
     meta = {k: v for k, v in raw.items()
             if k not in ("format", "version", "zones", "kappa", "beta", "native", "rho", "sharpness", "made", "smooth",
-                         "fleet_trips", "move_time", "fleet_sharpness")}
+                         "fleet_trips", "move_time", "fleet_sharpness", "offer")}
     smooth = raw.get("smooth", "all")
     if smooth not in SMOOTH:
         raise InputError(str(path), "smooth", f"must be one of {', '.join(map(repr, SMOOTH))}")
+    offer = raw.get("offer", "equal")
+    if offer not in OFFERS:
+        raise InputError(str(path), "offer", f"must be one of {', '.join(map(repr, OFFERS))}")
     return Calibration(list(zones), kappa, beta, meta, native, rho=float(rho), sharpness=_sharpness(raw, path, ""),
-                       made=made, smooth=smooth, **fleet)
+                       made=made, smooth=smooth, offer=offer, **fleet)
 
 
 def _sharpness(raw: dict, path: Path, prefix: str) -> float:
@@ -509,6 +545,7 @@ class Observations:
 
 
 SMOOTH = ("all", "arrivals")
+OFFERS = ("equal", "demand")  # the neighbours' offer (offered)
 BETA_GRID = np.linspace(0.0, 1.0, 41)
 RHO_GRID = np.linspace(0.0, 1.0, 21)
 SHARPNESS_GRID = np.array([0.5, 0.75, 1.0, 1.5, 2.0, 3.0, 4.0, 6.0, 8.0, 16.0, math.inf])
@@ -520,12 +557,12 @@ FLEET_GRID = np.exp(np.linspace(math.log(0.2), math.log(20.0), 121))  # K of the
 def _served_loss(obs: Observations, kappa: np.ndarray, beta: np.ndarray, W: np.ndarray,
                  gamma: np.ndarray | None = None, rho: float | np.ndarray = 1.0,
                  sharpness: float | np.ndarray = math.inf, smooth: str = "all",
-                 fleet: tuple | None = None) -> np.ndarray:
+                 fleet: tuple | None = None, offer: str = "equal") -> np.ndarray:
     """Squared error of the served passengers per record and zone, for candidate parameters
     ``kappa`` [K, R, Z] (or broadcastable), ``beta`` and ``gamma`` [K, 1, Z], ``rho`` and
-    ``sharpness`` [K, 1, 1], the fleet stage ``fleet`` (held): [K]."""
+    ``sharpness`` [K, 1, 1], the fleet stage ``fleet`` and the ``offer`` (held): [K]."""
     sv = service(obs.nhat[None], obs.d[None], kappa, beta, W, gamma, pairs=False, moved=obs.movers()[None],
-                 rho=rho, sharpness=sharpness, smooth=smooth, fleet=fleet)
+                 rho=rho, sharpness=sharpness, smooth=smooth, fleet=fleet, offer=offer)
     return ((sv.served - (obs.own + obs.cross)[None]) ** 2).sum((1, 2))
 
 
@@ -535,18 +572,21 @@ class _OneZone:
     ``kappa`` changes the service of z and of the zones its spare taxis are offered to
     (``W[z] > 0``), its ``beta`` that of z alone, so only those columns are computed again
     (the fit's cost on a city of many zones; the same numbers as the whole city's, to rounding).
+    With the ``"demand"`` offer, z's unmet passengers also change how each zone offering to z
+    splits its spare, so the zones those offer to are computed again too.
     The fleet stage scales a record's every zone by one factor of the record's sum, so the error
     is kept as per-record sums (of the service, its square, its product with what was seen)
     that a change of a few columns updates."""
 
     def __init__(self, obs: Observations, kappa: np.ndarray, beta: np.ndarray, W: np.ndarray, rho: float,
-                 sharpness: float, smooth: str, fleet: tuple | None = None):
+                 sharpness: float, smooth: str, fleet: tuple | None = None, offer: str = "equal"):
         self.obs, self.beta, self.W, self.rho, self.p, self.smooth = obs, beta, W, rho, sharpness, smooth
         self.seen = obs.own + obs.cross  # [R, Z]
         self.m = obs.movers()
         self.own, cap = _own_service(obs.nhat, obs.d, kappa, self.m, rho, sharpness, smooth)
         self.unmet, self.spare = obs.d - self.own, cap - self.own
-        self.offer = self.spare @ W
+        self.offer, self.per, self.u = offered(self.spare, self.unmet, W, offer)
+        self.G = None if self.u is None else self.per @ W  # (offer = u G)
         self.bound = smooth_min(self.unmet, self.offer, sharpness)  # what cross would be at beta = 1
         self.served = self.own + beta * self.bound  # [R, Z], before the fleet stage
         self.fleet, self.taxis, self.moves = fleet, obs.nhat.sum(-1), self.m.sum(-1)
@@ -572,6 +612,8 @@ class _OneZone:
         """[K]: the error with zone z's ``kappa`` of each record ``kappa_z`` [K, R]."""
         o = self.obs
         own, cap = _own_service(o.nhat[:, z], o.d[:, z], kappa_z, self.m[:, z], self.rho, self.p, self.smooth)
+        if self.u is not None:
+            return self._kappa_demand(z, own, cap)
         nbs = np.flatnonzero(self.W[z] > 0)
         served_z = own + self.beta[z] * smooth_min(o.d[:, z] - own, self.offer[:, z], self.p)  # [K, R]
         if not len(nbs):
@@ -579,6 +621,30 @@ class _OneZone:
         offer = self.offer[:, nbs] + ((cap - own) - self.spare[:, z])[..., None] * self.W[z, nbs]  # [K, R, n]
         served = self.own[:, nbs] + self.beta[nbs] * smooth_min(self.unmet[:, nbs], offer, self.p)
         return self._swap(np.concatenate([[z], nbs]), np.concatenate([served_z[..., None], served], -1))
+
+    def _kappa_demand(self, z: int, own: np.ndarray, cap: np.ndarray) -> np.ndarray:
+        """:meth:`kappa` with the ``"demand"`` offer, given zone z's ``own`` and ``cap`` [K, R]:
+        z's spare changes what z offers, z's unmet the split of every zone offering to z
+        (``A``), and so the offer to every zone those offer to (``T``)."""
+        W = self.W
+        A = np.union1d([z], np.flatnonzero(W[:, z] > 0))  # the zones whose split changes
+        T = np.union1d([z], np.flatnonzero(W[A].sum(0) > 0))  # the zones whose offer changes
+        iz_a, iz_t = np.searchsorted(A, z), np.searchsorted(T, z)
+        u_z = np.maximum(self.obs.d[:, z] - own, 0.0)  # [K, R]
+        den = self.u @ W[A].T  # [R, |A|]
+        den = den + W[A, z] * (u_z - self.u[:, z])[..., None]  # [K, R, |A|]
+        spare = np.broadcast_to(self.spare[:, A], den.shape).copy()
+        spare[..., iz_a] = cap - own
+        with np.errstate(divide="ignore", invalid="ignore"):
+            per = np.where(den > 0, spare / np.where(den > 0, den, 1.0), 0.0)
+        u = np.broadcast_to(self.u[:, T], den.shape[:-1] + (len(T),)).copy()
+        u[..., iz_t] = u_z
+        offer = u * (self.G[:, T] + (per - self.per[:, A]) @ W[np.ix_(A, T)])
+        own_t = np.broadcast_to(self.own[:, T], u.shape).copy()
+        own_t[..., iz_t] = own
+        unmet = np.broadcast_to(self.unmet[:, T], u.shape).copy()
+        unmet[..., iz_t] = self.obs.d[:, z] - own
+        return self._swap(T, own_t + self.beta[T] * smooth_min(unmet, offer, self.p))
 
     def beta_of(self, z: int, beta_z: np.ndarray) -> np.ndarray:
         """[K]: the error with zone z's ``beta`` each of ``beta_z`` [K]."""
@@ -588,7 +654,8 @@ class _OneZone:
 
 def fit(obs: Observations, horizon: int, W: np.ndarray, zones: list[str], sweeps: int = 6,
         ridge: float = 1.0, citywide: bool = False, sharpness: float | None = None,
-        smooth: str | None = None, progress=None, fleet: bool = False, _staged: bool = False) -> Calibration:
+        smooth: str | None = None, progress=None, fleet: bool = False, _staged: bool = False,
+        offer: str | None = None) -> Calibration:
     """Least-squares fit of ``kappa[h, z] = g[h] k[z]`` and ``beta[z]`` to the passengers served
     per record and zone (own zone's taxis and neighbours' together), by coordinate descent on
     grids: each zone's ``k`` (``KAPPA_GRID``), then each zone's ``beta`` (``BETA_GRID``), then each
@@ -619,30 +686,31 @@ def fit(obs: Observations, horizon: int, W: np.ndarray, zones: list[str], sweeps
     minimum fitted in full).
     ``smooth`` ``None``: each form of ``SMOOTH`` is fitted so (where the records have taxis that
     moved in), and the one with the least squared error kept (ties: ``"all"``). ``made`` is
-    measured, not fitted (:func:`fit_made`). ``progress``: called once after each sweep of any of
-    these fits (:func:`fit_sweeps` of them in all).
+    measured, not fitted (:func:`fit_made`). ``offer`` (:func:`offered`): ``None`` fits each of
+    ``OFFERS`` so and keeps the one with the least squared error (ties: ``"equal"``; the same
+    parameters either way). ``progress``: called once after each sweep of any of these fits
+    (:func:`fit_sweeps` of them in all).
     """
+    def again(**changed) -> Calibration:  # this fit with some of its arguments changed
+        args = dict(sweeps=sweeps, ridge=ridge, citywide=citywide, sharpness=sharpness, smooth=smooth,
+                    progress=progress, fleet=fleet, _staged=_staged, offer=offer)
+        return fit(obs, horizon, W, zones, **{**args, **changed})
+
+    if offer is None:  # each offer fitted in full, the better kept
+        return _least([again(offer=o) for o in OFFERS])
     if fleet and not citywide and not _staged:  # with and without the fleet stage, each in full
-        plain = fit(obs, horizon, W, zones, sweeps, ridge, citywide, sharpness, smooth, progress, fleet=False)
-        staged = fit(obs, horizon, W, zones, sweeps, ridge, citywide, sharpness, smooth, progress, True, _staged=True)
+        plain, staged = again(fleet=False), again(_staged=True)
         return staged if keeps_fleet(plain, staged, obs.nhat.size) else plain
     movers = obs.moved is not None and obs.moved.sum() > 0
     if smooth is None:  # each form fitted in full (a short descent ranks them wrongly), the better kept
         if not movers:
             smooth = "all"
         else:
-            fits = [fit(obs, horizon, W, zones, sweeps, ridge, citywide, sharpness, sm, progress, fleet, _staged)
-                    for sm in SMOOTH]
-            sse = np.asarray([f.meta["fit_sse"] for f in fits])
-            return fits[int(np.flatnonzero(sse <= sse.min() * (1 + 1e-9))[0])]
+            return _least([again(smooth=sm) for sm in SMOOTH])
     if sharpness is None:  # a short descent screens the grid; the best SCREENED of it are fitted in full
-        sse = np.asarray([fit(obs, horizon, W, zones, 2, ridge, citywide, float(p), smooth, progress,
-                              fleet, _staged).meta["fit_sse"] for p in SHARPNESS_GRID])
+        sse = np.asarray([again(sweeps=2, sharpness=float(p)).meta["fit_sse"] for p in SHARPNESS_GRID])
         order = np.lexsort((-np.arange(len(sse)), sse))[:SCREENED]  # least error first (ties: the sharper)
-        fits = [fit(obs, horizon, W, zones, sweeps, ridge, citywide, float(SHARPNESS_GRID[i]), smooth, progress, fleet,
-                    _staged) for i in order]
-        full = np.asarray([f.meta["fit_sse"] for f in fits])
-        return fits[int(np.flatnonzero(full <= full.min() * (1 + 1e-9))[0])]
+        return _least([again(sharpness=float(SHARPNESS_GRID[i])) for i in order])
     Z = obs.nhat.shape[1]
     served = obs.own + obs.cross
     rho = 1.0
@@ -653,7 +721,7 @@ def fit(obs: Observations, horizon: int, W: np.ndarray, zones: list[str], sweeps
 
     def loss(kappa, beta_, gamma_=None, rho_=None, sharp_=None):
         return _served_loss(obs, kappa, beta_, W, gamma_, rho if rho_ is None else rho_,
-                            sharp if sharp_ is None else sharp_, smooth, stage)
+                            sharp if sharp_ is None else sharp_, smooth, stage, offer)
 
     tot_nhat = obs.nhat.sum()
     k0 = float(served.sum() / tot_nhat) if tot_nhat > 0 else 1.0
@@ -674,7 +742,7 @@ def fit(obs: Observations, horizon: int, W: np.ndarray, zones: list[str], sweeps
         return float(grid[ok[np.argmin(np.abs(np.log(grid[ok] + 1e-12) - np.log(current + 1e-12)))]])
 
     def one_zone() -> _OneZone:  # the error with the current parameters, to vary one zone's
-        return _OneZone(obs, k[None] * g[t][:, None], beta, W, rho, sharp, smooth, stage)
+        return _OneZone(obs, k[None] * g[t][:, None], beta, W, rho, sharp, smooth, stage, offer)
 
     for _ in range(sweeps):
         for z in range(Z):
@@ -709,7 +777,7 @@ def fit(obs: Observations, horizon: int, W: np.ndarray, zones: list[str], sweeps
             rho = pick(RHO_GRID, loss(kap, beta[None, None], _grid(gamma), RHO_GRID[:, None, None]), rho)
         if _staged:
             zonal = service(obs.nhat, obs.d, k[None] * g[t][:, None], beta, W, moved=obs.movers(), rho=rho,
-                            sharpness=sharp, smooth=smooth, pairs=False).served
+                            sharpness=sharp, smooth=smooth, pairs=False, offer=offer).served
             stage = fit_fleet(obs, zonal)
         if progress is not None:
             progress()
@@ -718,7 +786,14 @@ def fit(obs: Observations, horizon: int, W: np.ndarray, zones: list[str], sweeps
     meta = {"records": int(len(obs)), "fit_sse": sse, "served_per_taxi": k0}
     K, eta, p = (math.inf, 0.0, math.inf) if stage is None else stage
     return Calibration(list(zones), kappa, beta, meta, gamma=gamma, rho=float(rho), sharpness=sharp,
-                       made=fit_made(obs, horizon), smooth=smooth, fleet_trips=K, move_time=eta, fleet_sharpness=p)
+                       made=fit_made(obs, horizon), smooth=smooth, fleet_trips=K, move_time=eta, fleet_sharpness=p,
+                       offer=offer)
+
+
+def _least(fits: list[Calibration]) -> Calibration:
+    """The fit of least squared error (ties: the first)."""
+    sse = np.asarray([f.meta["fit_sse"] for f in fits])
+    return fits[int(np.flatnonzero(sse <= sse.min() * (1 + 1e-9))[0])]
 
 
 def keeps_fleet(plain: Calibration, staged: Calibration, n: int) -> bool:
@@ -766,11 +841,12 @@ def fit_fleet(obs: Observations, zonal: np.ndarray) -> tuple[float, float, float
 
 
 def fit_sweeps(obs: Observations, sweeps: int = 6, sharpness: float | None = None, smooth: str | None = None,
-               citywide: bool = False, fleet: bool = False) -> int:
+               citywide: bool = False, fleet: bool = False, offer: str | None = None) -> int:
     """How many sweeps :func:`fit` makes with these arguments (for a progress bar)."""
     forms = len(SMOOTH) if smooth is None and obs.moved is not None and obs.moved.sum() > 0 else 1
     stages = 2 if fleet and not citywide else 1
-    return stages * forms * ((2 * len(SHARPNESS_GRID) + (SCREENED - 1) * sweeps if sharpness is None else 0) + sweeps)
+    offers = len(OFFERS) if offer is None else 1
+    return offers * stages * forms * ((2 * len(SHARPNESS_GRID) + (SCREENED - 1) * sweeps if sharpness is None else 0) + sweeps)
 
 
 MADE_PRIOR = 10.0  # moves: how many a zone's own share needs to count as much as its period's
@@ -802,9 +878,9 @@ def predict(cal: Calibration, obs: Observations, W: np.ndarray) -> Service:
     """The calibrated model's service for each observation record (its ``nhat`` and ``d``)."""
     kappa = cal.kappa[np.minimum(obs.t, len(cal.kappa) - 1)]
     return service(obs.nhat, obs.d, kappa, cal.beta, W, cal.gamma, moved=obs.moved, rho=cal.rho,
-                   sharpness=cal.sharpness, smooth=cal.smooth, fleet=cal.fleet())  # (nhat: the taxis there, see Observations)
+                   sharpness=cal.sharpness, smooth=cal.smooth, fleet=cal.fleet(), offer=cal.offer)  # (nhat: the taxis there, see Observations)
 
 
-__all__ = ["Calibration", "Observations", "Service", "service", "fleet_factor", "fit_fleet", "present", "drivers", "fit_made", "neighbour_shares", "fit", "fit_sweeps", "predict",
+__all__ = ["Calibration", "Observations", "Service", "service", "offered", "OFFERS", "fleet_factor", "fit_fleet", "present", "drivers", "fit_made", "neighbour_shares", "fit", "fit_sweeps", "predict",
            "load_calibration", "save_calibration", "smooth_min", "KAPPA_GRID", "BETA_GRID", "FACTOR_GRID",
            "RHO_GRID", "SHARPNESS_GRID", "SCREENED", "FLEET_GRID"]

@@ -23,15 +23,16 @@ from test_sampler import _agreement_pvalues
 
 
 def _calibrated(tmp_path, kappa, beta, rho=1.0, sharpness=math.inf, made=None, smooth="all", fleet=None,
-                **overrides) -> TaxiDomain:
-    """The tiny scenario calibrated with these parameters (``fleet``: the fleet stage's (K, eta, p))."""
+                offer="equal", **overrides) -> TaxiDomain:
+    """The tiny scenario calibrated with these parameters (``fleet``: the fleet stage's (K, eta, p);
+    ``offer``: the neighbours' offer)."""
     scen = load_scenario("scenarios/tiny", **overrides)
     shape = (scen.horizon, scen.n_zones)
     stage = {} if fleet is None else dict(zip(("fleet_trips", "move_time", "fleet_sharpness"), fleet))
     cal = Calibration(list(scen.zone_ids), np.broadcast_to(np.asarray(kappa, float), shape).copy(),
                       np.broadcast_to(np.asarray(beta, float), (scen.n_zones,)).copy(), rho=rho, sharpness=sharpness,
                       made=None if made is None else np.broadcast_to(np.asarray(made, float), shape).copy(),
-                      smooth=smooth, **stage)
+                      smooth=smooth, offer=offer, **stage)
     path = tmp_path / "calibration.toml"
     save_calibration(cal, path)
     return TaxiDomain(dataclasses.replace(scen, calibration=path))
@@ -83,6 +84,14 @@ def test_file_round_trip_and_bad_files(tmp_path):
     assert load_calibration(tmp_path / "arr.toml", list(scen.zone_ids), scen.horizon).smooth == "arrivals"
     cal.smooth = "all"
     assert back.fleet() is None and "fleet_trips" not in text  # no fleet stage: none written
+    assert back.offer == "equal" and "offer" not in text  # the equal offer: not written (files before it read so)
+    cal.offer = "demand"
+    save_calibration(cal, tmp_path / "offer.toml")
+    assert load_calibration(tmp_path / "offer.toml", list(scen.zone_ids), scen.horizon).offer == "demand"
+    (tmp_path / "bad_offer.toml").write_text((tmp_path / "offer.toml").read_text().replace('"demand"', '"nearest"'))
+    with pytest.raises(InputError, match="offer"):
+        load_calibration(tmp_path / "bad_offer.toml", list(scen.zone_ids), scen.horizon)
+    cal.offer = "equal"
     cal.fleet_trips, cal.move_time, cal.fleet_sharpness = 1.25, 0.35, 16.0
     save_calibration(cal, tmp_path / "fleet.toml")
     assert load_calibration(tmp_path / "fleet.toml", list(scen.zone_ids), scen.horizon).fleet() == (1.25, 0.35, 16.0)
@@ -146,19 +155,22 @@ def test_calibration_changes_the_model(tmp_path):
     assert served[1] > 1.3 * served[0]
 
 
-@pytest.mark.parametrize("busy, made, fleet", [(0, False, False), (2, False, False), (0, True, False), (2, True, False),
-                                               (0, True, True)],
-                         ids=["C=0", "C=2", "C=0-made", "C=2-made", "C=0-made-fleet"])
-def test_calibrated_sampler_matches_agent_based_in_distribution(tmp_path, busy, made, fleet):
+@pytest.mark.parametrize("busy, made, fleet, offer", [(0, False, False, "equal"), (2, False, False, "equal"),
+                                                      (0, True, False, "equal"), (2, True, False, "equal"),
+                                                      (0, True, True, "equal"), (2, True, False, "demand")],
+                         ids=["C=0", "C=2", "C=0-made", "C=2-made", "C=0-made-fleet", "C=2-made-demand"])
+def test_calibrated_sampler_matches_agent_based_in_distribution(tmp_path, busy, made, fleet, offer):
     """(``made``: moves not all made, a share per period and zone; with the "arrivals" form.
-    ``fleet``: with a fleet stage that binds, 0.6 trips per taxi there less 0.4 a move.)"""
+    ``fleet``: with a fleet stage that binds, 0.6 trips per taxi there less 0.4 a move.
+    ``offer``: the neighbours' offer split by their unmet passengers.)"""
     kw = dict(max_busy_periods=2, period_s=240.0) if busy else {}
     rng = np.random.default_rng(1)
     kappa, beta = rng.uniform(0.8, 2.5, 9), rng.uniform(0.2, 0.9, 9)
     H = load_scenario("scenarios/tiny").horizon
     domain = _calibrated(tmp_path, kappa, beta, rho=0.5, sharpness=1.5, fleet_size=30,
                          made=rng.uniform(0.3, 1.0, (H, 9)) if made else None,
-                         smooth="arrivals" if made else "all", fleet=(0.6, 0.4, 4.0) if fleet else None, **kw)
+                         smooth="arrivals" if made else "all", fleet=(0.6, 0.4, 4.0) if fleet else None, offer=offer,
+                         **kw)
     if fleet:  # the stage binds: it serves less than the zones' service alone
         ro = sample_episodes(domain, Greedy(), 4, np.random.default_rng(0))
         n_sa, d_t = ro.counts.n_sa[:, 1].astype(float), ro.demand[:, 1]
@@ -174,12 +186,13 @@ def _without_fleet(domain: TaxiDomain) -> TaxiDomain:
     return other
 
 
-@pytest.mark.parametrize("fleet", [None, (0.8, 0.5, 2.0)], ids=["zones", "fleet"])
-def test_calibrated_episodes_are_in_omega(tmp_path, fleet):
+@pytest.mark.parametrize("fleet, offer", [(None, "equal"), ((0.8, 0.5, 2.0), "equal"), (None, "demand")],
+                         ids=["zones", "fleet", "demand"])
+def test_calibrated_episodes_are_in_omega(tmp_path, fleet, offer):
     rng = np.random.default_rng(2)
     kappa, beta = rng.uniform(0.5, 3.0, 9), rng.uniform(0, 1, 9)
     domain = _calibrated(tmp_path, kappa, beta, fleet_size=40, max_busy_periods=1, period_s=600.0,
-                         made=rng.uniform(0.2, 1.0, 9), fleet=fleet)
+                         made=rng.uniform(0.2, 1.0, 9), fleet=fleet, offer=offer)
     ro = sample_episodes(domain, Mixture(0.5), 8, np.random.default_rng(4))
     ro.counts.validate(40, domain.valid)
     # The transition of every (state, action) is a distribution, and the served trips never
@@ -328,12 +341,15 @@ def test_service_without_zone_pairs_serves_the_same(citywide):
     np.testing.assert_allclose(full.used.sum(-2), full.cross)
 
 
-@pytest.mark.parametrize("smooth,sharpness,fleet", [("all", 2.0, None), ("arrivals", 1.5, None), ("all", math.inf, None),
-                                                    ("all", 2.0, (0.9, 0.4, 4.0)), ("arrivals", math.inf, (1.05, 0.3, math.inf))])
-def test_one_zones_search_gives_the_whole_citys_error(smooth, sharpness, fleet):
+@pytest.mark.parametrize("smooth,sharpness,fleet,offer", [
+    ("all", 2.0, None, "equal"), ("arrivals", 1.5, None, "equal"), ("all", math.inf, None, "equal"),
+    ("all", 2.0, (0.9, 0.4, 4.0), "equal"), ("arrivals", math.inf, (1.05, 0.3, math.inf), "equal"),
+    ("all", 2.0, None, "demand"), ("arrivals", math.inf, (0.9, 0.4, 4.0), "demand")])
+def test_one_zones_search_gives_the_whole_citys_error(smooth, sharpness, fleet, offer):
     """The fit varies one zone's kappa or beta at a time and recomputes only the zones that
     changes (``_OneZone``): its errors are those of the whole city's service, candidate by
-    candidate (with a fleet stage too, which scales every zone by the record's factor)."""
+    candidate (with a fleet stage too, which scales every zone by the record's factor; with the
+    demand offer, whose split a zone's unmet passengers change two zones away)."""
     from cdec_sumo.calibration import _OneZone, _served_loss
 
     rng = np.random.default_rng(5)
@@ -345,7 +361,7 @@ def test_one_zones_search_gives_the_whole_citys_error(smooth, sharpness, fleet):
                        own=rng.poisson(3, (R, Z)).astype(float), cross=rng.poisson(1, (R, Z)).astype(float),
                        moved=np.floor(nhat * rng.uniform(0, 1, (R, Z))))
     kappa, beta, rho = rng.uniform(0.3, 3, (R, Z)), rng.uniform(0, 1, Z), 0.6
-    one = _OneZone(obs, kappa, beta, W, rho, sharpness, smooth, fleet)
+    one = _OneZone(obs, kappa, beta, W, rho, sharpness, smooth, fleet, offer)
     if fleet is not None:  # the stage binds, so the check means something
         zonal = service(obs.nhat, obs.d, kappa, beta, W, moved=obs.moved, rho=rho, sharpness=sharpness, smooth=smooth)
         f = fleet_factor(zonal.served.sum(-1), nhat.sum(-1), obs.moved.sum(-1), *fleet)
@@ -356,12 +372,12 @@ def test_one_zones_search_gives_the_whole_citys_error(smooth, sharpness, fleet):
         kk[:, :, z] = grid[:, None] * kappa[None, :, z]
         np.testing.assert_allclose(one.kappa(z, grid[:, None] * kappa[None, :, z]),
                                    _served_loss(obs, kk, beta[None, None], W, rho=rho, sharpness=sharpness, smooth=smooth,
-                                                fleet=fleet), rtol=1e-9)
+                                                fleet=fleet, offer=offer), rtol=1e-9)
         bb = np.broadcast_to(beta, (len(grid), Z)).copy()
         bb[:, z] = grid / 4
         np.testing.assert_allclose(one.beta_of(z, grid / 4),
                                    _served_loss(obs, kappa[None], bb[:, None, :], W, rho=rho, sharpness=sharpness,
-                                                smooth=smooth, fleet=fleet), rtol=1e-9)
+                                                smooth=smooth, fleet=fleet, offer=offer), rtol=1e-9)
 
 @pytest.mark.parametrize("moves", [True, False])
 def test_the_fits_progress_counts_every_sweep(moves):
@@ -378,12 +394,17 @@ def test_the_fits_progress_counts_every_sweep(moves):
     calls = []
     fit(obs, scen.horizon, neighbour_shares(scen.neighbors, Z), list(scen.zone_ids), sweeps=3,
         progress=lambda: calls.append(1))
-    # (with movers, each of the two forms; with the fleet stage tried, each without and with it)
-    assert len(calls) == fit_sweeps(obs, sweeps=3) == (2 if moves else 1) * (2 * 11 + SCREENED * 3)
+    # (each of the two offers; with movers, each of the two forms; with the fleet stage tried, each
+    # without and with it)
+    assert len(calls) == fit_sweeps(obs, sweeps=3) == 2 * (2 if moves else 1) * (2 * 11 + SCREENED * 3)
     calls.clear()
     fit(obs, scen.horizon, neighbour_shares(scen.neighbors, Z), list(scen.zone_ids), sweeps=3,
         progress=lambda: calls.append(1), fleet=True)
-    assert len(calls) == fit_sweeps(obs, sweeps=3, fleet=True) == 2 * (2 if moves else 1) * (2 * 11 + SCREENED * 3)
+    assert len(calls) == fit_sweeps(obs, sweeps=3, fleet=True) == 4 * (2 if moves else 1) * (2 * 11 + SCREENED * 3)
+    calls.clear()
+    fit(obs, scen.horizon, neighbour_shares(scen.neighbors, Z), list(scen.zone_ids), sweeps=3,
+        progress=lambda: calls.append(1), offer="demand")
+    assert len(calls) == fit_sweeps(obs, sweeps=3, offer="demand") == (2 if moves else 1) * (2 * 11 + SCREENED * 3)
 
 def test_native_calibration_with_gamma_round_trips_and_stays_exact(tmp_path):
     """A [native] part with gamma: read back as written, a bad gamma is one line, and the
@@ -439,7 +460,7 @@ def test_fit_recovers_known_parameters_from_the_models_own_data(tmp_path):
     domain = _calibrated(tmp_path, k_true, b_true, rho=rho_true, fleet_size=25)
     W = neighbour_shares(domain.scenario.neighbors, Z)
     obs = _model_data(domain, W, rng, rho=rho_true)
-    cal = fit(obs, domain.horizon, W, list(domain.scenario.zone_ids), ridge=0.0)
+    cal = fit(obs, domain.horizon, W, list(domain.scenario.zone_ids), ridge=0.0, offer="equal")
     assert abs(cal.rho - rho_true) <= 0.1
     binding = ((obs.d - obs.own) > 0.5).sum(0) >= 20
     assert binding.sum() >= 5
@@ -455,9 +476,51 @@ def test_fit_recovers_known_parameters_from_the_models_own_data(tmp_path):
                   - seen) ** 2).sum())
     thesis = float(((service(obs.nhat, obs.d, np.ones(Z), np.zeros(Z), W).served - seen) ** 2).sum())
     blind = fit(dataclasses.replace(obs, moved=None), domain.horizon, W, list(domain.scenario.zone_ids), ridge=0.0,
-                sharpness=cal.sharpness)
+                sharpness=cal.sharpness, offer="equal")
     assert blind.rho == 1.0 and thesis > 20 * sse and blind.meta["fit_sse"] > 3 * sse
     assert cal.sharpness >= 8.0  # data made with the hard minimum
+    # data made with the equal offer: the fit that tries both keeps it
+    assert fit(obs, domain.horizon, W, list(domain.scenario.zone_ids), sweeps=3, ridge=0.0, sharpness=cal.sharpness,
+               smooth=cal.smooth).offer == "equal"
+
+
+def test_fit_recovers_the_demand_offer(tmp_path):
+    """Data made with the neighbours' offer split by unmet demand give back that offer and the
+    capacities where they bind; the equal offer fits them worse."""
+    rng = np.random.default_rng(17)
+    Z = 9
+    k_true, b_true = rng.uniform(0.6, 2.5, Z), rng.uniform(0.5, 1.0, Z)
+    domain = _calibrated(tmp_path, k_true, b_true, rho=0.6, fleet_size=25, offer="demand")
+    W = neighbour_shares(domain.scenario.neighbors, Z)
+    obs = _model_data(domain, W, rng, rho=0.6, offer="demand")
+    zones = list(domain.scenario.zone_ids)
+    cal = fit(obs, domain.horizon, W, zones, ridge=0.0, sharpness=math.inf)
+    assert cal.offer == "demand"
+    binding = ((obs.d - obs.own) > 0.5).sum(0) >= 20
+    assert binding.sum() >= 5
+    err = np.abs(cal.kappa.mean(0)[binding] / k_true[binding] - 1)
+    assert err.max() < 0.15 and np.median(err) < 0.05, err
+    equal = fit(obs, domain.horizon, W, zones, ridge=0.0, sharpness=math.inf, offer="equal")
+    assert equal.meta["fit_sse"] > 2 * cal.meta["fit_sse"]
+
+
+def test_the_demand_offer_sends_spare_taxis_where_passengers_wait():
+    """Zone B (6 idle taxis) between A (4 passengers, no taxi) and C (none of either): offered
+    equally, half of B's taxis are offered to C, where no one waits, and A gets 3; offered by
+    unmet demand, A gets all 4. Either way B's taxis serve what A's passengers get."""
+    W = neighbour_shares([[1], [0, 2], [1]], 3)
+    nhat, dz = np.array([[0.0, 6.0, 0.0]]), np.array([[4.0, 0.0, 0.0]])
+    equal = service(nhat, dz, 1.0, np.ones(3), W)
+    demand = service(nhat, dz, 1.0, np.ones(3), W, offer="demand")
+    np.testing.assert_allclose(equal.cross, [[3.0, 0.0, 0.0]])
+    np.testing.assert_allclose(demand.cross, [[4.0, 0.0, 0.0]])
+    for sv in (equal, demand):
+        np.testing.assert_allclose(sv.used[0, 1, 0], sv.cross[0, 0])
+        np.testing.assert_allclose(sv.served_by, sv.own + sv.used.sum(-1))
+    # where every neighbour's passengers wait alike, the two offers are the same
+    dz = np.array([[4.0, 0.0, 4.0]])
+    np.testing.assert_allclose(service(nhat, dz, 1.0, np.ones(3), W, offer="demand").cross,
+                               service(nhat, dz, 1.0, np.ones(3), W).cross)
 
 
 def test_fit_recovers_a_smooth_saturation(tmp_path):
@@ -478,8 +541,8 @@ def test_fit_recovers_a_smooth_saturation(tmp_path):
             parts.append(Observations(np.full(len(nhat), t), nhat, dz, sv.own, sv.cross))
     obs = Observations.concat(parts)
     zones = list(domain.scenario.zone_ids)
-    cal = fit(obs, domain.horizon, W, zones, ridge=0.0)
-    hard = fit(obs, domain.horizon, W, zones, ridge=0.0, sharpness=math.inf)
+    cal = fit(obs, domain.horizon, W, zones, ridge=0.0, offer="equal")
+    hard = fit(obs, domain.horizon, W, zones, ridge=0.0, sharpness=math.inf, offer="equal")
     assert 0.75 <= cal.sharpness <= 1.5
     assert hard.meta["fit_sse"] > 3 * cal.meta["fit_sse"]
 
@@ -511,11 +574,11 @@ def test_fit_recovers_the_arrivals_form(tmp_path):
     W = neighbour_shares(domain.scenario.neighbors, Z)
     obs = _model_data(domain, W, rng, rho=0.7, sharpness=1.0, smooth="arrivals")
     zones = list(domain.scenario.zone_ids)
-    cal = fit(obs, domain.horizon, W, zones, ridge=0.0)
+    cal = fit(obs, domain.horizon, W, zones, ridge=0.0, offer="equal")
     assert cal.smooth == "arrivals" and 0.75 <= cal.sharpness <= 1.5
-    other = fit(obs, domain.horizon, W, zones, ridge=0.0, smooth="all")
+    other = fit(obs, domain.horizon, W, zones, ridge=0.0, smooth="all", offer="equal")
     assert other.meta["fit_sse"] > 2 * cal.meta["fit_sse"]
-    assert fit(dataclasses.replace(obs, moved=None), domain.horizon, W, zones, sweeps=2).smooth == "all"
+    assert fit(dataclasses.replace(obs, moved=None), domain.horizon, W, zones, sweeps=2, offer="equal").smooth == "all"
 
 
 def test_the_fleet_stage_serves_what_the_fleets_time_allows():
@@ -565,7 +628,7 @@ def test_fit_recovers_a_fleet_stage_and_adds_none_to_data_without_one(tmp_path):
     obs = _model_data(domain, W, rng, rho=0.8, fleet=(K, eta, math.inf))
     bound = fleet_factor((obs.own + obs.cross).sum(-1) + 1e-9, obs.nhat.sum(-1), obs.moved.sum(-1), K, eta, math.inf)
     assert 0.2 < (bound < 1.0).mean() < 0.95  # binds in some records, not all
-    hard = dict(ridge=0.0, sharpness=math.inf, smooth="all", fleet=True)  # (the data's; the search over them: above)
+    hard = dict(ridge=0.0, sharpness=math.inf, smooth="all", fleet=True, offer="equal")  # (the data's; the search over them: above)
     cal = fit(obs, domain.horizon, W, zones, **hard)
     assert cal.fleet() is not None, "the fleet stage was not kept"
     assert abs(cal.fleet_trips / K - 1) < 0.1 and abs(cal.move_time - eta) <= 0.1, cal.fleet()
@@ -603,6 +666,7 @@ def test_calibrate_command_on_a_small_grid(tmp_path, capsys):
     assert (cal.kappa > 0).all() and cal.meta["fit_seeds"] == [0]
     # grid3's bridge dispatches within the zone: no passenger gets another zone's taxi, in SUMO or the fit
     assert (cal.beta == 0).all()
+    assert cal.offer == "equal" and "offer equal" in printed  # (no neighbours' offer there: none to choose)
     assert all(line.endswith(("0.0%       0.0%")) for line in report)
     assert (out / "fit.png").read_bytes()[:4] == b"\x89PNG"
     import pandas as pd

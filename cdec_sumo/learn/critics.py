@@ -169,9 +169,11 @@ def drivers_t(nhat: torch.Tensor, own: torch.Tensor, spare: torch.Tensor, frac: 
     carried)`` [..., Z], the taxis of each zone n that drive a trip (its ``work``) and the same by
     their trips' zone (``sum_n work[n] trips[n, z] / sum_z trips[n, z]``: a taxi of n that works
     ends where one of its zone's driven trips ends, drawn in proportion, as the domain's
-    transitions). The service's stages come in as ``own``, ``spare`` (each zone's capacity left
-    after its own passengers) and ``frac`` (the share of each zone's offer taken by its cross
-    stage), all [..., Z]. The zone pairs [n, z] are held as n's action slots [n, a] (its own zone
+    transitions). The service's stages come in as ``own``, ``spare`` and ``frac``, all [..., Z]:
+    the taxis of n serve ``spare[n] W[n, z] frac[z]`` of zone z's passengers (equal offer: each
+    zone's capacity left after its own passengers, and the share of each zone's offer taken by
+    its cross stage; demand offer: :func:`cdec_sumo.calibration.offered`'s ``per`` and that share
+    times ``u``). The zone pairs [n, z] are held as n's action slots [n, a] (its own zone
     and its neighbours: the only zones its taxis serve or drive for without the city-wide
     stage), ``slots``: A terms per zone, not Z (on grid9, 16 episodes, a critic step with its count
     gradient took 3.4x the time of one without drivers in the [..., Z, Z] form, 1.8x so).
@@ -277,6 +279,7 @@ class TaxiGlobalCritic(nn.Module):
             self.register_buffer("origin_zone", torch.as_tensor(np.arange(S * A) // A % Z), persistent=False)
             self.rho, self.sharpness, self.smooth = float(cal.rho), float(cal.sharpness), cal.smooth
             self.fleet = cal.fleet()  # the fleet stage (K, eta, p), or None
+            self.offer = cal.offer
             self.slots = Slots(domain, cal.open_to())  # the zone pairs of drivers_t
 
     def flows(self, n_sa: torch.Tensor, dz: torch.Tensor, t: torch.Tensor | None):
@@ -306,7 +309,12 @@ class TaxiGlobalCritic(nn.Module):
         else:
             cap = kappa * (nhat - (1.0 - self.rho) * moved)
             own = smooth_min_t(dz, cap, self.sharpness)
-        offer = (cap - own) @ self.shares
+        per, u = cap - own, None  # the neighbours' offer, as the domain's (cdec_sumo.calibration.offered)
+        if self.offer == "demand":
+            u = torch.relu(dz - own)
+            den = u @ self.shares.T
+            per = torch.where(den > 0, per / den.clamp(min=1e-9), torch.zeros_like(per))
+        offer = per @ self.shares if u is None else u * (per @ self.shares)
         cross = self.beta * smooth_min_t(dz - own, offer, self.sharpness)
         if self.fleet is not None:  # every zone's service scaled by the fleet's budget, as the domain's
             K, eta, p = self.fleet
@@ -314,7 +322,8 @@ class TaxiGlobalCritic(nn.Module):
             budget = K * (nhat.sum(-1, keepdim=True) - eta * moved.sum(-1, keepdim=True)).clamp(min=0.0)
             f = smooth_min_t(total, budget, p) / total.clamp(min=1e-6)
             own, cross = own * f, cross * f
-        leaving, carried = drivers_t(nhat, own, cap - own, cross / offer.clamp(min=1e-9), self.slots)
+        frac = cross / offer.clamp(min=1e-9)
+        leaving, carried = drivers_t(nhat, own, per, frac if u is None else frac * u, self.slots)
         return nhat, own + cross, leaving, carried, stuck
 
     @torch.no_grad()

@@ -43,6 +43,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from ..calibration import OFFERS
 from ..errors import InputError
 from ..parallel import add_parallel_args, map_jobs
 
@@ -71,6 +72,9 @@ def add_calibrate_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--fleet-stage", action="store_true",
                    help="also fit the fleet stage (the city's trips bounded by the fleet's time less its moves'; "
                         "kept where it pays for its parameters): experimental, see the README")
+    p.add_argument("--offer", choices=("auto",) + OFFERS, default="auto",
+                   help="how a zone offers its spare taxis to its neighbour zones' waiting passengers: equal shares "
+                        "to each neighbour, or by their unmet demand; auto (default): each fitted, the better kept")
     add_parallel_args(p)
 
 
@@ -274,11 +278,12 @@ def collected(kind: str, policies: list[str], seeds: list[int], runs_dir: Path) 
     return pd.concat(parts, ignore_index=True) if parts else pd.DataFrame(columns=columns)
 
 
-def fit_scenario(rows: pd.DataFrame, scen, progress: bool = True, fleet: bool = False):
+def fit_scenario(rows: pd.DataFrame, scen, progress: bool = True, fleet: bool = False, offer: str | None = None):
     """The calibration of scenario ``scen``'s bridged runs in ``rows``, with a ``native`` one
     fitted to the runs of SUMO's own dispatch where there are any. Where the bridge dispatches
     within a zone only (``[sumo] dispatch_scope = "zone"``) no passenger gets a taxi of another
-    zone, and ``beta`` is 0. ``fleet``: the bridged part tries the fleet stage too."""
+    zone, and ``beta`` is 0. ``fleet``: the bridged part tries the fleet stage too; ``offer``: its
+    neighbours' offer (None: each, the better kept; the native part's is "equal")."""
     from tqdm import tqdm
 
     from ..calibration import fit, fit_sweeps, neighbour_shares
@@ -293,13 +298,15 @@ def fit_scenario(rows: pd.DataFrame, scen, progress: bool = True, fleet: bool = 
         raise InputError("--policies", None, "needs at least one policy besides sumo-native")
     obs = observations(bridged, zones)
     obs_native = None if native.empty else observations(native, zones)
-    sweeps = fit_sweeps(obs, fleet=fleet) + (0 if obs_native is None else fit_sweeps(obs_native, citywide=True))
+    sweeps = fit_sweeps(obs, fleet=fleet, offer=offer) + (0 if obs_native is None else
+                                                          fit_sweeps(obs_native, citywide=True, offer="equal"))
     with tqdm(total=sweeps, desc="fit", unit="sweep", leave=False, disable=not progress) as bar:
-        cal = fit(obs, scen.horizon, W if neighbours else np.zeros_like(W), zones, progress=bar.update, fleet=fleet)
+        cal = fit(obs, scen.horizon, W if neighbours else np.zeros_like(W), zones, progress=bar.update, fleet=fleet,
+                  offer=offer if neighbours else "equal")
         if not neighbours:
             cal.beta = np.zeros(len(zones))  # (with no neighbours' offer, any beta served the same)
         if obs_native is not None:  # it matches city-wide
-            cal.native = fit(obs_native, scen.horizon, W, zones, citywide=True, progress=bar.update)
+            cal.native = fit(obs_native, scen.horizon, W, zones, citywide=True, progress=bar.update, offer="equal")
     return cal
 
 
@@ -489,7 +496,8 @@ def run_calibrate(args) -> int:
     fit_rows = rows[rows["split"] == "fit"]
     if fit_rows.empty:
         raise InputError("calibrate", None, "no finished SUMO period to fit on")
-    cal = fit_scenario(fit_rows, scen, progress=not args.no_progress, fleet=args.fleet_stage)
+    cal = fit_scenario(fit_rows, scen, progress=not args.no_progress, fleet=args.fleet_stage,
+                       offer=None if args.offer == "auto" else args.offer)
     cal.meta.update({"scenario": scen.name, "policies": list(args.policies), "fit_seeds": list(args.fit_seeds),
                      "test_seeds": list(args.test_seeds), "period_s": float(scen.period_s),
                      "fleet_size": int(scen.fleet_size)})
@@ -500,7 +508,8 @@ def run_calibrate(args) -> int:
             f"kappa {cal.kappa.min():.2f}..{cal.kappa.max():.2f} trips per taxi and period, "
             f"beta {cal.beta.min():.2f}..{cal.beta.max():.2f}, rho {cal.rho:.2f} (a mover's share of a stayer's capacity), "
             f"sharpness {cal.sharpness:g} (inf: service saturates abruptly), smooth {cal.smooth} (the capacity that "
-            f"saturates smoothly: all, or only the taxis that moved in)"
+            f"saturates smoothly: all, or only the taxis that moved in), offer {cal.offer} (how a zone offers its spare "
+            f"taxis to its neighbours: equal shares, or by their unmet demand)"
             + ("" if cal.made is None else f", made {cal.made.min():.2f}..{cal.made.max():.2f} (the share of "
                f"a zone's moves that taxis make; the others are busy all period)")
             + ("" if not args.fleet_stage else
