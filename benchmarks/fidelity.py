@@ -162,9 +162,9 @@ def calibrate(name: str, scen, args, cache: Path) -> Path:
                            getattr(args, "fleet_stage", False))
     print(f"{name}: calibrated on {len(explore) * len(args.fit_seeds)} SUMO runs ({', '.join(explore)}): kappa "
           f"{cal.kappa.min():.2f}..{cal.kappa.max():.2f}, beta {cal.beta.min():.2f}..{cal.beta.max():.2f}, rho {cal.rho:.2f}, "
-          f"sharpness {cal.sharpness:g}, offer {cal.offer}, "
-          + ("no fleet stage" if cal.fleet() is None else
-             f"fleet stage K {cal.fleet_trips:.2f} eta {cal.move_time:.2f} p {cal.fleet_sharpness:g}")
+          f"sharpness {cal.sharpness:g}, offer {cal.offer}"
+          + ("" if not getattr(args, "fleet_stage", False) else ", no fleet stage" if cal.fleet() is None else
+             f", fleet stage K {cal.fleet_trips:.2f} eta {cal.move_time:.2f} p {cal.fleet_sharpness:g}")
           + f" ({shown(path)})", flush=True)
     return path
 

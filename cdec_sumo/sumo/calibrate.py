@@ -283,7 +283,9 @@ def fit_scenario(rows: pd.DataFrame, scen, progress: bool = True, fleet: bool = 
     fitted to the runs of SUMO's own dispatch where there are any. Where the bridge dispatches
     within a zone only (``[sumo] dispatch_scope = "zone"``) no passenger gets a taxi of another
     zone, and ``beta`` is 0. ``fleet``: the bridged part tries the fleet stage too; ``offer``: its
-    neighbours' offer (None: each, the better kept; the native part's is "equal")."""
+    neighbours' offer (None: each, the better kept; the native part's is "equal": fitted on one
+    seed and tested on the other, the demand offer erred more on SUMO's dispatch, on grid9 602
+    against 370 one way, on grid4-event 17242 against 7093, though it fitted its own seed better)."""
     from tqdm import tqdm
 
     from ..calibration import fit, fit_sweeps, neighbour_shares
