@@ -820,6 +820,9 @@ def test_the_ranking_report_says_what_any_policy_can_still_gain_and_when_the_fle
     # min-cost-flow serves nearly all, stay far fewer: the fleet is short, the rule leaves nothing
     text, _ = ranking_report(scen, path, runs({"stay": 30.0, "min-cost-flow": nearly}, 50.0), episodes=2)
     assert "not short" not in text and "note: min-cost-flow serves 99.0% of the requests" in text
+    # policies that SUMO serves alike are shown so, not in an order their tie does not have
+    text, _ = ranking_report(scen, path, runs({"stay": 40.0, "min-cost-flow": 40.0, "uniform": 30.0}, 50.0), episodes=2)
+    assert re.search(r"most served first: SUMO (min-cost-flow = stay|stay = min-cost-flow), uniform;", text), text
 
 
 def test_no_taxi_drives_another_zones_trip_where_the_calibration_never_matches_across_zones(tmp_path):

@@ -390,8 +390,15 @@ def ranking_report(scen, cal_path: Path, test: pd.DataFrame, episodes: int) -> t
         def shown(v: float) -> str:
             return "n/a (SUMO serves as many under every policy)" if math.isnan(v) else f"{v:+.2f}"
 
-        lines.append(f"most served first: SUMO {', '.join(map(policy_label, order['sumo']))}; calibrated model "
-                     f"{', '.join(map(policy_label, order['calibrated']))}; Kendall's tau against SUMO: thesis model "
+        def ranked(side: str) -> str:  # most served first; "=" between policies that serve as many
+            values = {n: round(float(mean[side][names.index(n)])) for n in order[side]}
+            text = policy_label(order[side][0])
+            for prev, n in zip(order[side], order[side][1:]):
+                text += (" = " if values[n] == values[prev] else ", ") + policy_label(n)
+            return text
+
+        lines.append(f"most served first: SUMO {ranked('sumo')}; calibrated model "
+                     f"{ranked('calibrated')}; Kendall's tau against SUMO: thesis model "
                      f"{shown(tau['thesis'])}, calibrated {shown(tau['calibrated'])}")
         top, mine = out["best_sumo"], out["best_calibrated"]
         a, b = np.array(served[top]["sumo"]), np.array(served[mine]["sumo"])
