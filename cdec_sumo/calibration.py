@@ -29,7 +29,8 @@ stays exact; every learner runs unchanged):
   by their unmet passengers (``"demand"``: SUMO sends a waiting passenger the nearest free
   taxi, so a busy centre's spare taxis go where passengers wait). The same parameters either
   way; :func:`fit` fits both and keeps the better (fitted on one SUMO seed and tested on another,
-  the better in sample was the better out of sample on all four scenarios tried).
+  the better in sample was the better out of sample on the benchmarks' four scenarios, not on a
+  small spider city: README, "Calibrating the count model").
 - the fleet stage ``(K, eta, p_f)`` (optional): the fleet's time, city-wide. A taxi drives
   passengers only while it is not moving, and the zones' capacities do not see that where
   they never bind (a busy centre's short trips): the city serves at most
@@ -587,6 +588,7 @@ class _OneZone:
         self.unmet, self.spare = obs.d - self.own, cap - self.own
         self.offer, self.per, self.u = offered(self.spare, self.unmet, W, offer)
         self.G = None if self.u is None else self.per @ W  # (offer = u G)
+        self.den = None if self.u is None else self.u @ W.T  # (per = spare / den)
         self.bound = smooth_min(self.unmet, self.offer, sharpness)  # what cross would be at beta = 1
         self.served = self.own + beta * self.bound  # [R, Z], before the fleet stage
         self.fleet, self.taxis, self.moves = fleet, obs.nhat.sum(-1), self.m.sum(-1)
@@ -631,8 +633,7 @@ class _OneZone:
         T = np.union1d([z], np.flatnonzero(W[A].sum(0) > 0))  # the zones whose offer changes
         iz_a, iz_t = np.searchsorted(A, z), np.searchsorted(T, z)
         u_z = np.maximum(self.obs.d[:, z] - own, 0.0)  # [K, R]
-        den = self.u @ W[A].T  # [R, |A|]
-        den = den + W[A, z] * (u_z - self.u[:, z])[..., None]  # [K, R, |A|]
+        den = self.den[:, A] + W[A, z] * (u_z - self.u[:, z])[..., None]  # [K, R, |A|]
         spare = np.broadcast_to(self.spare[:, A], den.shape).copy()
         spare[..., iz_a] = cap - own
         with np.errstate(divide="ignore", invalid="ignore"):
