@@ -25,12 +25,18 @@ stays exact; every learner runs unchanged):
   passenger who finds no free taxi in time gives up): served is the smooth minimum
   ``m_p(d, c) = min(d, c) (1 + r^p)^(-1/p)``, ``r = min / max``, which is ``min`` at
   ``p = inf`` (the thesis model) and ``d c / (d + c)`` at ``p = 1``.
-- ``offer``: how a zone's spare capacity is offered to its neighbours: ``"equal"`` shares, or
-  by their unmet passengers (``"demand"``: SUMO sends a waiting passenger the nearest free
-  taxi, so a busy centre's spare taxis go where passengers wait). The same parameters either
-  way; :func:`fit` fits both and keeps the better (fitted on one SUMO seed and tested on another,
-  the better in sample was the better out of sample on the benchmarks' four scenarios, not on a
-  small spider city: README, "Calibrating the count model").
+- ``offer``: how a zone's taxis serve its neighbours' passengers: its spare capacity (what its
+  own passengers leave) offered in ``"equal"`` shares, or by their unmet passengers
+  (``"demand"``: SUMO sends a waiting passenger the nearest free taxi, so a busy centre's spare
+  taxis go where passengers wait); or ``"pooled"``: each zone's capacity split over itself and
+  its neighbours in proportion to their passengers (a neighbour's weighted by its pull
+  ``beta``), every zone served in one stage from what is split to it (:func:`_pooled`). In a
+  busy city a taxi counted in a zone at the period start is where its passenger gets off, and
+  SUMO sends it to the nearest waiting passenger from there, often across the border: its own
+  zone has no first claim on it. The same parameters in each form; :func:`fit` fits each and
+  keeps the best (fitted on one SUMO seed and tested on another, the best in sample was the best
+  out of sample on the benchmarks' four scenarios, not on a small spider city: README,
+  "Calibrating the count model").
 - the fleet stage ``(K, eta, p_f)`` (optional): the fleet's time, city-wide. A taxi drives
   passengers only while it is not moving, and the zones' capacities do not see that where
   they never bind (a busy centre's short trips): the city serves at most
@@ -52,6 +58,10 @@ One period, per zone (``nhat`` taxis arriving, ``d`` passengers, ``N(n)`` neighb
 
 With ``offer = "demand"`` zone n splits its spare among its neighbours in proportion to their
 unmet passengers instead, ``spare[n] unmet[z] / sum_{z' in N(n)} unmet[z']`` for z (:func:`offered`).
+With ``offer = "pooled"`` there is one stage (``smooth`` is "all"; :func:`_pooled`)::
+
+    q[n] = cap[n] / (d[n] + sum_{z in N(n)} beta[z] d[z]);  offer[z] = d[z] (q[z] + beta[z] sum_{n : z in N(n)} q[n])
+    served[z] = m_p(d[z], offer[z]);  own[z] = served[z] d[z] q[z] / offer[z];  cross = served - own
 
 SUMO's own dispatch (``[native]``) matches city-wide, not only with neighbours: a third stage
 with ``gamma[z]``, the share of what is still unmet that the spare taxis of the whole city serve
@@ -83,7 +93,7 @@ A taxi has had work with probability (its zone's taxis that drive a trip) / ``nh
 in the destination of one of its zone's driven trips (drawn in proportion). The zone's fares
 are its taxis' local rewards, shared by the capacity each brings (1 for a taxi that stayed,
 ``rho`` for one that moved in: ``TaxiDomain.local_reward``). This moves no passenger: what is served is the service's. With ``kappa = 1``, ``beta = 0`` (and
-``rho = 1``, ``p = inf``, ``made`` None, no fleet stage, either offer) this is eq. A.1 exactly; a scenario with no ``[calibration]`` does not
+``rho = 1``, ``p = inf``, ``made`` None, no fleet stage, any offer) this is eq. A.1 exactly; a scenario with no ``[calibration]`` does not
 use this module at all.
 
 The file (``calibration.toml``, written by ``cdec-sumo calibrate``, named by a scenario's
@@ -249,17 +259,21 @@ def service(nhat: np.ndarray, dz: np.ndarray, kappa: np.ndarray, beta: np.ndarra
     pairs), which the fit does not need."""
     nhat = np.asarray(nhat, float)
     dz = np.asarray(dz, float)
-    own, cap = _own_service(nhat, dz, kappa, moved, rho, sharpness, smooth)
+    if offer == "pooled":
+        own, cap, cross, per, frac, M = _pooled(nhat, dz, kappa, beta, W, moved, rho, sharpness)
+    else:
+        own, cap = _own_service(nhat, dz, kappa, moved, rho, sharpness, smooth)
+        offer_z, per, u = offered(cap - own, dz - own, W, offer)  # [B, z]: spare of the neighbours offered to z
+        cross = beta * smooth_min(dz - own, offer_z, sharpness)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            frac = np.where(offer_z > 0, cross / offer_z, 0.0)  # share of each offer taken
+        if u is not None:
+            frac = frac * u  # (per[n] W[n, z] u[z] frac[z]: what n's taxis serve in z)
+        M = W
     unmet = dz - own
     spare = cap - own
-    offer_z, per, u = offered(spare, unmet, W, offer)  # [B, z]: spare of the neighbours offered to z
-    cross = beta * smooth_min(unmet, offer_z, sharpness)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        frac = np.where(offer_z > 0, cross / offer_z, 0.0)  # share of each offer taken
-    if u is not None:
-        frac = frac * u  # (per[n] W[n, z] u[z] frac[z]: what n's taxis serve in z)
-    taken = per * (frac @ W.T)  # [B, n]: trips the taxis of n serve in neighbour zones
-    used = per[..., :, None] * W * frac[..., None, :] if pairs else None
+    taken = per * (frac @ M.T)  # [B, n]: trips the taxis of n serve in neighbour zones
+    used = per[..., :, None] * M * frac[..., None, :] if pairs else None
     if gamma is not None:
         spare2 = np.maximum(spare - taken, 0.0)  # [B, n]
         want = gamma * (unmet - cross)  # [B, z]
@@ -298,6 +312,31 @@ def fleet_factor(total: np.ndarray, taxis: np.ndarray, moves: np.ndarray | float
     budget = np.asarray(trips, float) * np.maximum(np.asarray(taxis, float) - np.asarray(move_time, float) * moves, 0.0)
     with np.errstate(divide="ignore", invalid="ignore"):
         return np.where(total > 0, smooth_min(total, budget, p) / np.where(total > 0, total, 1.0), 1.0)
+
+
+def _pooled(nhat, dz, kappa, beta, W, moved, rho, sharpness):
+    """The pooled neighbours' stage (``offer = "pooled"``): ``(own, cap, cross, per, frac, M)``,
+    where zone n's taxis serve ``per[n] M[n, z] frac[z]`` of a neighbour z's passengers. Each
+    zone's capacity is split over itself and its neighbours in proportion to their passengers,
+    a neighbour's weighted by its pull ``beta[z]``, and every zone is served from what all of
+    them split to it, in one stage::
+
+        q[n] = cap[n] / (d[n] + sum_{z in N(n)} beta[z] d[z])
+        offer[z] = d[z] (q[z] + beta[z] sum_{n : z in N(n)} q[n]);  served[z] = m_p(d[z], offer[z])
+        own[z] = served[z] d[z] q[z] / offer[z];  used[n, z] = served[z] beta[z] d[z] q[n] / offer[z]
+
+    (``M``: the neighbour pairs, 1 or 0.)"""
+    M = (W > 0).astype(float)
+    cap = kappa * (nhat if moved is None else nhat - (1.0 - rho) * np.asarray(moved, float))
+    den = dz + (beta * dz) @ M.T  # [..., n]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        q = np.where(den > 0, cap / np.where(den > 0, den, 1.0), 0.0)
+        pull = beta * dz * (q @ M)  # [..., z]: what the neighbours split to z
+        offer = dz * q + pull
+        served = smooth_min(dz, offer, sharpness)
+        take = np.where(offer > 0, served / np.where(offer > 0, offer, 1.0), 0.0)  # share of each offer taken
+    own = take * dz * q
+    return own, cap, take * pull, q, take * beta * dz, M
 
 
 def _own_service(nhat, dz, kappa, moved, rho, sharpness, smooth: str) -> tuple[np.ndarray, np.ndarray]:
@@ -391,7 +430,8 @@ def save_calibration(cal: Calibration, path: Path) -> None:
     lines.append('# smooth: which capacity saturates smoothly: "all", or "arrivals" (only the taxis that moved in)')
     lines.append(f"smooth = {_toml_str(cal.smooth)}")
     if cal.offer != "equal":
-        lines.append('# offer: how a zone offers its spare taxis to its neighbours: "demand" (by their unmet passengers)')
+        lines.append('# offer: how a zone\'s taxis serve its neighbours: "demand" (spare taxis by their unmet passengers) '
+                     'or "pooled" (every taxi split over its zone and the neighbours by their passengers)')
         lines.append(f"offer = {_toml_str(cal.offer)}")
     if cal.fleet() is not None:
         lines.append("# the fleet stage: at most fleet_trips trips per taxi there and period, city-wide, less")
@@ -546,7 +586,7 @@ class Observations:
 
 
 SMOOTH = ("all", "arrivals")
-OFFERS = ("equal", "demand")  # the neighbours' offer (offered)
+OFFERS = ("equal", "demand", "pooled")  # the neighbours' stage (offered, _pooled)
 BETA_GRID = np.linspace(0.0, 1.0, 41)
 RHO_GRID = np.linspace(0.0, 1.0, 21)
 SHARPNESS_GRID = np.array([0.5, 0.75, 1.0, 1.5, 2.0, 3.0, 4.0, 6.0, 8.0, 16.0, math.inf])
@@ -582,8 +622,13 @@ class _OneZone:
     def __init__(self, obs: Observations, kappa: np.ndarray, beta: np.ndarray, W: np.ndarray, rho: float,
                  sharpness: float, smooth: str, fleet: tuple | None = None, offer: str = "equal"):
         self.obs, self.beta, self.W, self.rho, self.p, self.smooth = obs, beta, W, rho, sharpness, smooth
+        self.fleet = fleet
         self.seen = obs.own + obs.cross  # [R, Z]
         self.m = obs.movers()
+        self.pooled = offer == "pooled"
+        if self.pooled:
+            self._pooled_init(kappa)
+            return
         self.own, cap = _own_service(obs.nhat, obs.d, kappa, self.m, rho, sharpness, smooth)
         self.unmet, self.spare = obs.d - self.own, cap - self.own
         self.offer, self.per, self.u = offered(self.spare, self.unmet, W, offer)
@@ -591,10 +636,30 @@ class _OneZone:
         self.den = None if self.u is None else self.u @ W.T  # (per = spare / den)
         self.bound = smooth_min(self.unmet, self.offer, sharpness)  # what cross would be at beta = 1
         self.served = self.own + beta * self.bound  # [R, Z], before the fleet stage
-        self.fleet, self.taxis, self.moves = fleet, obs.nhat.sum(-1), self.m.sum(-1)
+        self._sums()
+
+    def _sums(self) -> None:
+        self.taxis, self.moves = self.obs.nhat.sum(-1), self.m.sum(-1)
         self.S, self.Q = self.served.sum(-1), (self.served ** 2).sum(-1)
         self.P, self.T2 = (self.served * self.seen).sum(-1), float((self.seen ** 2).sum())
         self.total = float(self._loss(self.S, self.Q, self.P))
+
+    def _pooled_init(self, kappa: np.ndarray) -> None:
+        """The pooled stage's terms (:func:`_pooled`): ``q`` and its denominator, and ``Qin``,
+        what the neighbours split to each zone per passenger and unit of pull."""
+        d, W = self.obs.d, self.W
+        self.M = (W > 0).astype(float)
+        self.cap = kappa * (self.obs.nhat - (1.0 - self.rho) * self.m)
+        self.den = d + (self.beta * d) @ self.M.T
+        self.q = self._q(self.cap, self.den)
+        self.Qin = self.q @ self.M
+        self.served = smooth_min(d, d * (self.q + self.beta * self.Qin), self.p)
+        self._sums()
+
+    @staticmethod
+    def _q(cap: np.ndarray, den: np.ndarray) -> np.ndarray:
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return np.where(den > 0, cap / np.where(den > 0, den, 1.0), 0.0)
 
     def _loss(self, S: np.ndarray, Q: np.ndarray, P: np.ndarray) -> np.ndarray:
         """The error of per-record sums [..., R] of the service, its square and its product with
@@ -613,6 +678,8 @@ class _OneZone:
     def kappa(self, z: int, kappa_z: np.ndarray) -> np.ndarray:
         """[K]: the error with zone z's ``kappa`` of each record ``kappa_z`` [K, R]."""
         o = self.obs
+        if self.pooled:
+            return self._kappa_pooled(z, kappa_z)
         own, cap = _own_service(o.nhat[:, z], o.d[:, z], kappa_z, self.m[:, z], self.rho, self.p, self.smooth)
         if self.u is not None:
             return self._kappa_demand(z, own, cap)
@@ -647,8 +714,39 @@ class _OneZone:
         unmet[..., iz_t] = self.obs.d[:, z] - own
         return self._swap(T, own_t + self.beta[T] * smooth_min(unmet, offer, self.p))
 
+    def _kappa_pooled(self, z: int, kappa_z: np.ndarray) -> np.ndarray:
+        """:meth:`kappa` with the pooled stage: z's capacity changes ``q[z]``, so the offer to z
+        and to the zones it splits to."""
+        o = self.obs
+        q_z = self._q(kappa_z * (o.nhat[:, z] - (1.0 - self.rho) * self.m[:, z]), self.den[:, z])  # [K, R]
+        nbs = np.flatnonzero(self.M[z] > 0)
+        served_z = smooth_min(o.d[:, z], o.d[:, z] * (q_z + self.beta[z] * self.Qin[:, z]), self.p)
+        if not len(nbs):
+            return self._swap(np.array([z]), served_z[..., None])
+        Qin = self.Qin[:, nbs] + (q_z - self.q[:, z])[..., None]  # [K, R, n]
+        served = smooth_min(o.d[:, nbs], o.d[:, nbs] * (self.q[:, nbs] + self.beta[nbs] * Qin), self.p)
+        return self._swap(np.concatenate([[z], nbs]), np.concatenate([served_z[..., None], served], -1))
+
+    def _beta_pooled(self, z: int, beta_z: np.ndarray) -> np.ndarray:
+        """:meth:`beta_of` with the pooled stage: z's pull changes the offer to z, and the split
+        (``q``) of every zone that has z as a neighbour (``A``), so the offer to the zones those
+        split to (``T``)."""
+        d, M = self.obs.d, self.M
+        A = np.flatnonzero(M[:, z] > 0)
+        T = np.union1d(np.union1d([z], A), np.flatnonzero(M[A].sum(0) > 0)).astype(int)
+        db = (beta_z - self.beta[z])[:, None, None]  # [K, 1, 1]
+        q_A = self._q(self.cap[:, A], self.den[:, A] + db * d[:, z][None, :, None])  # [K, R, |A|]
+        Qin = self.Qin[:, T] + (q_A - self.q[:, A]) @ M[np.ix_(A, T)]  # [K, R, |T|]
+        q = np.broadcast_to(self.q[:, T], Qin.shape).copy()
+        q[..., np.searchsorted(T, A)] = q_A
+        beta = np.broadcast_to(self.beta[T], (len(beta_z), len(T))).copy()
+        beta[:, np.searchsorted(T, z)] = beta_z
+        return self._swap(T, smooth_min(d[:, T], d[:, T] * (q + beta[:, None, :] * Qin), self.p))
+
     def beta_of(self, z: int, beta_z: np.ndarray) -> np.ndarray:
         """[K]: the error with zone z's ``beta`` each of ``beta_z`` [K]."""
+        if self.pooled:
+            return self._beta_pooled(z, beta_z)
         served = self.own[:, z] + beta_z[:, None] * self.bound[:, z]
         return self._swap(np.array([z]), served[..., None])
 
@@ -704,7 +802,7 @@ def fit(obs: Observations, horizon: int, W: np.ndarray, zones: list[str], sweeps
         return staged if keeps_fleet(plain, staged, obs.nhat.size) else plain
     movers = obs.moved is not None and obs.moved.sum() > 0
     if smooth is None:  # each form fitted in full (a short descent ranks them wrongly), the better kept
-        if not movers:
+        if not movers or offer == "pooled":  # (the pooled stage has one form)
             smooth = "all"
         else:
             return _least([again(smooth=sm) for sm in SMOOTH])
@@ -846,8 +944,8 @@ def fit_sweeps(obs: Observations, sweeps: int = 6, sharpness: float | None = Non
     """How many sweeps :func:`fit` makes with these arguments (for a progress bar)."""
     forms = len(SMOOTH) if smooth is None and obs.moved is not None and obs.moved.sum() > 0 else 1
     stages = 2 if fleet and not citywide else 1
-    offers = len(OFFERS) if offer is None else 1
-    return offers * stages * forms * ((2 * len(SHARPNESS_GRID) + (SCREENED - 1) * sweeps if sharpness is None else 0) + sweeps)
+    per_form = (2 * len(SHARPNESS_GRID) + (SCREENED - 1) * sweeps if sharpness is None else 0) + sweeps
+    return stages * per_form * sum(1 if o == "pooled" else forms for o in (OFFERS if offer is None else (offer,)))
 
 
 MADE_PRIOR = 10.0  # moves: how many a zone's own share needs to count as much as its period's

@@ -88,6 +88,10 @@ def test_file_round_trip_and_bad_files(tmp_path):
     cal.offer = "demand"
     save_calibration(cal, tmp_path / "offer.toml")
     assert load_calibration(tmp_path / "offer.toml", list(scen.zone_ids), scen.horizon).offer == "demand"
+    cal.offer = "pooled"
+    save_calibration(cal, tmp_path / "pooled.toml")
+    assert load_calibration(tmp_path / "pooled.toml", list(scen.zone_ids), scen.horizon).offer == "pooled"
+    cal.offer = "demand"
     (tmp_path / "bad_offer.toml").write_text((tmp_path / "offer.toml").read_text().replace('"demand"', '"nearest"'))
     with pytest.raises(InputError, match="offer"):
         load_calibration(tmp_path / "bad_offer.toml", list(scen.zone_ids), scen.horizon)
@@ -157,8 +161,10 @@ def test_calibration_changes_the_model(tmp_path):
 
 @pytest.mark.parametrize("busy, made, fleet, offer", [(0, False, False, "equal"), (2, False, False, "equal"),
                                                       (0, True, False, "equal"), (2, True, False, "equal"),
-                                                      (0, True, True, "equal"), (2, True, False, "demand")],
-                         ids=["C=0", "C=2", "C=0-made", "C=2-made", "C=0-made-fleet", "C=2-made-demand"])
+                                                      (0, True, True, "equal"), (2, True, False, "demand"),
+                                                      (2, True, True, "pooled")],
+                         ids=["C=0", "C=2", "C=0-made", "C=2-made", "C=0-made-fleet", "C=2-made-demand",
+                              "C=2-made-fleet-pooled"])
 def test_calibrated_sampler_matches_agent_based_in_distribution(tmp_path, busy, made, fleet, offer):
     """(``made``: moves not all made, a share per period and zone; with the "arrivals" form.
     ``fleet``: with a fleet stage that binds, 0.6 trips per taxi there less 0.4 a move.
@@ -186,8 +192,9 @@ def _without_fleet(domain: TaxiDomain) -> TaxiDomain:
     return other
 
 
-@pytest.mark.parametrize("fleet, offer", [(None, "equal"), ((0.8, 0.5, 2.0), "equal"), (None, "demand")],
-                         ids=["zones", "fleet", "demand"])
+@pytest.mark.parametrize("fleet, offer", [(None, "equal"), ((0.8, 0.5, 2.0), "equal"), (None, "demand"),
+                                         ((0.8, 0.5, 2.0), "pooled")],
+                         ids=["zones", "fleet", "demand", "fleet-pooled"])
 def test_calibrated_episodes_are_in_omega(tmp_path, fleet, offer):
     rng = np.random.default_rng(2)
     kappa, beta = rng.uniform(0.5, 3.0, 9), rng.uniform(0, 1, 9)
@@ -344,12 +351,14 @@ def test_service_without_zone_pairs_serves_the_same(citywide):
 @pytest.mark.parametrize("smooth,sharpness,fleet,offer", [
     ("all", 2.0, None, "equal"), ("arrivals", 1.5, None, "equal"), ("all", math.inf, None, "equal"),
     ("all", 2.0, (0.9, 0.4, 4.0), "equal"), ("arrivals", math.inf, (1.05, 0.3, math.inf), "equal"),
-    ("all", 2.0, None, "demand"), ("arrivals", math.inf, (0.9, 0.4, 4.0), "demand")])
+    ("all", 2.0, None, "demand"), ("arrivals", math.inf, (0.9, 0.4, 4.0), "demand"),
+    ("all", 2.0, None, "pooled"), ("all", math.inf, (0.9, 0.4, 4.0), "pooled")])
 def test_one_zones_search_gives_the_whole_citys_error(smooth, sharpness, fleet, offer):
     """The fit varies one zone's kappa or beta at a time and recomputes only the zones that
     changes (``_OneZone``): its errors are those of the whole city's service, candidate by
     candidate (with a fleet stage too, which scales every zone by the record's factor; with the
-    demand offer, whose split a zone's unmet passengers change two zones away)."""
+    demand offer, whose split a zone's unmet passengers change two zones away; with the pooled
+    stage, whose split a zone's pull changes two zones away)."""
     from cdec_sumo.calibration import _OneZone, _served_loss
 
     rng = np.random.default_rng(5)
@@ -394,13 +403,14 @@ def test_the_fits_progress_counts_every_sweep(moves):
     calls = []
     fit(obs, scen.horizon, neighbour_shares(scen.neighbors, Z), list(scen.zone_ids), sweeps=3,
         progress=lambda: calls.append(1))
-    # (each of the two offers; with movers, each of the two forms; with the fleet stage tried, each
-    # without and with it)
-    assert len(calls) == fit_sweeps(obs, sweeps=3) == 2 * (2 if moves else 1) * (2 * 11 + SCREENED * 3)
+    # (each of the three offers; with movers, each of the two forms, but the pooled stage has one;
+    # with the fleet stage tried, each without and with it)
+    forms = 2 * (2 if moves else 1) + 1
+    assert len(calls) == fit_sweeps(obs, sweeps=3) == forms * (2 * 11 + SCREENED * 3)
     calls.clear()
     fit(obs, scen.horizon, neighbour_shares(scen.neighbors, Z), list(scen.zone_ids), sweeps=3,
         progress=lambda: calls.append(1), fleet=True)
-    assert len(calls) == fit_sweeps(obs, sweeps=3, fleet=True) == 4 * (2 if moves else 1) * (2 * 11 + SCREENED * 3)
+    assert len(calls) == fit_sweeps(obs, sweeps=3, fleet=True) == 2 * forms * (2 * 11 + SCREENED * 3)
     calls.clear()
     fit(obs, scen.horizon, neighbour_shares(scen.neighbors, Z), list(scen.zone_ids), sweeps=3,
         progress=lambda: calls.append(1), offer="demand")
@@ -502,6 +512,44 @@ def test_fit_recovers_the_demand_offer(tmp_path):
     assert err.max() < 0.15 and np.median(err) < 0.05, err
     equal = fit(obs, domain.horizon, W, zones, ridge=0.0, sharpness=math.inf, offer="equal")
     assert equal.meta["fit_sse"] > 2 * cal.meta["fit_sse"]
+
+
+def test_fit_recovers_the_pooled_stage(tmp_path):
+    """Data made with the pooled neighbours' stage give back that stage and the capacities where
+    they bind; the equal and demand offers fit them worse."""
+    rng = np.random.default_rng(19)
+    Z = 9
+    k_true, b_true = rng.uniform(0.6, 2.5, Z), rng.uniform(0.3, 0.9, Z)
+    domain = _calibrated(tmp_path, k_true, b_true, rho=0.6, fleet_size=25, offer="pooled")
+    W = neighbour_shares(domain.scenario.neighbors, Z)
+    obs = _model_data(domain, W, rng, rho=0.6, offer="pooled")
+    zones = list(domain.scenario.zone_ids)
+    cal = fit(obs, domain.horizon, W, zones, ridge=0.0, sharpness=math.inf)
+    assert cal.offer == "pooled" and cal.smooth == "all" and abs(cal.rho - 0.6) <= 0.1
+    binding = ((obs.d - obs.own - obs.cross) > 0.5).sum(0) >= 20
+    assert binding.sum() >= 5
+    err = np.abs(cal.kappa.mean(0)[binding] / k_true[binding] - 1)
+    assert err.max() < 0.15 and np.median(err) < 0.05, err
+    for other in ("equal", "demand"):
+        assert fit(obs, domain.horizon, W, zones, ridge=0.0, sharpness=math.inf, offer=other,
+                   smooth="all").meta["fit_sse"] > 2 * cal.meta["fit_sse"]
+
+
+def test_the_pooled_stage_splits_each_zones_taxis_over_its_catchment():
+    """Zone B (6 taxis, 2 passengers) between A (4 passengers, no taxi) and C (no one): B's
+    capacity is split over B and A in proportion to their passengers (A's weighted by its pull
+    1/2: B keeps 2/(2 + 2) of it), C, where no one waits, is offered nothing; A is served 3 by
+    B's taxis, B 2 by its own; what B's taxis serve is what they were offered and taken."""
+    W = neighbour_shares([[1], [0, 2], [1]], 3)
+    nhat, dz = np.array([[0.0, 6.0, 0.0]]), np.array([[4.0, 2.0, 0.0]])
+    sv = service(nhat, dz, 1.0, np.full(3, 0.5), W, offer="pooled")
+    np.testing.assert_allclose(sv.own, [[0.0, 2.0, 0.0]])
+    np.testing.assert_allclose(sv.cross, [[3.0, 0.0, 0.0]])
+    np.testing.assert_allclose(sv.used[0, 1], [3.0, 0.0, 0.0])
+    np.testing.assert_allclose(sv.served_by, [[0.0, 5.0, 0.0]])
+    # with no pull, each zone's taxis serve their own zone only: the thesis model's min(d, nhat)
+    none = service(nhat, dz, 1.0, np.zeros(3), W, offer="pooled")
+    np.testing.assert_allclose(none.served, np.minimum(dz, nhat))
 
 
 def test_the_demand_offer_sends_spare_taxis_where_passengers_wait():

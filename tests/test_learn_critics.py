@@ -94,7 +94,8 @@ def test_global_critic_calibration_puts_parameters_at_unit_scale(write_scenario)
 
 @pytest.mark.parametrize("smooth,sharpness,fleet,offer", [("all", 0.75, None, "equal"), ("arrivals", 1.5, None, "equal"),
                                                           ("all", 1.5, (0.7, 0.4, 4.0), "equal"),
-                                                          ("arrivals", 0.75, None, "demand")])
+                                                          ("arrivals", 0.75, None, "demand"),
+                                                          ("all", 1.5, None, "pooled"), ("all", 0.75, (0.7, 0.4, 4.0), "pooled")])
 def test_a_calibrated_critic_serves_what_the_calibrated_domain_serves(tmp_path, smooth, sharpness, fleet, offer):
     """Under calibration the global critic's structure is the domain's own service (capacity per
     taxi, a moved taxi's share of it, the moves made, the smooth saturation, the neighbours'
@@ -134,7 +135,7 @@ def test_a_calibrated_critic_keeps_only_the_fitted_parameters_in_its_state(tmp_p
 
 
 @pytest.mark.parametrize("smooth,sharpness,offer", [("all", 0.75, "equal"), ("arrivals", math.inf, "equal"),
-                                                    ("all", 0.75, "demand")])
+                                                    ("all", 0.75, "demand"), ("all", 1.5, "pooled")])
 def test_a_calibrated_critics_next_counts_are_the_domains_expected_next_counts(tmp_path, smooth, sharpness, offer):
     """With its destination split set to the demand's, the global critic's next free counts are
     the calibrated domain's expected next counts ``sum n_sa P``: its taxis leave the zones the

@@ -280,6 +280,9 @@ class TaxiGlobalCritic(nn.Module):
             self.rho, self.sharpness, self.smooth = float(cal.rho), float(cal.sharpness), cal.smooth
             self.fleet = cal.fleet()  # the fleet stage (K, eta, p), or None
             self.offer = cal.offer
+            reach = (domain._shares > 0).astype(np.float32)  # the pooled stage's neighbour pairs
+            self.register_buffer("reach_m", torch.as_tensor(reach), persistent=False)
+            self.register_buffer("n_nbs", torch.as_tensor(reach.sum(1)), persistent=False)
             self.slots = Slots(domain, cal.open_to())  # the zone pairs of drivers_t
 
     def flows(self, n_sa: torch.Tensor, dz: torch.Tensor, t: torch.Tensor | None):
@@ -301,7 +304,9 @@ class TaxiGlobalCritic(nn.Module):
         moved = gone @ self.arrive
         nhat = (flat * (1.0 - self.moves)) @ self.arrive + moved
         stuck = (flat * self.moves * (1.0 - made_rows)) @ self.origin
-        if self.smooth == "arrivals":
+        if self.offer == "pooled":
+            own, cross, per, used = self._pooled(nhat, dz, kappa * (nhat - (1.0 - self.rho) * moved))
+        elif self.smooth == "arrivals":
             cap_here, cap_in = kappa * (nhat - moved), kappa * self.rho * moved
             own = torch.minimum(dz, cap_here)
             own = own + smooth_min_t(dz - own, cap_in, self.sharpness)
@@ -309,22 +314,39 @@ class TaxiGlobalCritic(nn.Module):
         else:
             cap = kappa * (nhat - (1.0 - self.rho) * moved)
             own = smooth_min_t(dz, cap, self.sharpness)
-        per, u = cap - own, None  # the neighbours' offer, as the domain's (cdec_sumo.calibration.offered)
-        if self.offer == "demand":
-            u = torch.relu(dz - own)
-            den = u @ self.shares.T
-            per = torch.where(den > 0, per / den.clamp(min=1e-9), torch.zeros_like(per))
-        offer = per @ self.shares if u is None else u * (per @ self.shares)
-        cross = self.beta * smooth_min_t(dz - own, offer, self.sharpness)
+        if self.offer != "pooled":
+            per, u = cap - own, None  # the neighbours' offer, as the domain's (cdec_sumo.calibration.offered)
+            if self.offer == "demand":
+                u = torch.relu(dz - own)
+                den = u @ self.shares.T
+                per = torch.where(den > 0, per / den.clamp(min=1e-9), torch.zeros_like(per))
+            offer = per @ self.shares if u is None else u * (per @ self.shares)
+            cross = self.beta * smooth_min_t(dz - own, offer, self.sharpness)
         if self.fleet is not None:  # every zone's service scaled by the fleet's budget, as the domain's
             K, eta, p = self.fleet
             total = (own + cross).sum(-1, keepdim=True)
             budget = K * (nhat.sum(-1, keepdim=True) - eta * moved.sum(-1, keepdim=True)).clamp(min=0.0)
             f = smooth_min_t(total, budget, p) / total.clamp(min=1e-6)
             own, cross = own * f, cross * f
-        frac = cross / offer.clamp(min=1e-9)
-        leaving, carried = drivers_t(nhat, own, per, frac if u is None else frac * u, self.slots)
+            used = used * f if self.offer == "pooled" else None
+        if self.offer == "pooled":
+            frac = used  # (per W frac: what n's taxis serve in z, as the domain's)
+        else:
+            frac = cross / offer.clamp(min=1e-9)
+            frac = frac if u is None else frac * u
+        leaving, carried = drivers_t(nhat, own, per, frac, self.slots)
         return nhat, own + cross, leaving, carried, stuck
+
+    def _pooled(self, nhat: torch.Tensor, dz: torch.Tensor, cap: torch.Tensor):
+        """The pooled stage (:func:`cdec_sumo.calibration._pooled`): ``(own, cross, per, frac)``
+        with ``per[n] W[n, z] frac[z]`` the trips of z that n's taxis serve (W's row of n holds
+        ``1 / |N(n)|`` at each neighbour, so ``per`` is ``q`` times ``|N(n)|``)."""
+        den = dz + (self.beta * dz) @ self.reach_m.T
+        q = torch.where(den > 0, cap / den.clamp(min=1e-9), torch.zeros_like(cap))
+        pull = self.beta * dz * (q @ self.reach_m)
+        offer = dz * q + pull
+        take = smooth_min_t(dz, offer, self.sharpness) / offer.clamp(min=1e-9)
+        return take * dz * q, take * pull, q * self.n_nbs, take * self.beta * dz
 
     @torch.no_grad()
     def calibrate(self, n_sa: torch.Tensor, dz: torch.Tensor, reward: torch.Tensor) -> None:

@@ -73,8 +73,9 @@ def add_calibrate_args(p: argparse.ArgumentParser) -> None:
                    help="also fit the fleet stage (the city's trips bounded by the fleet's time less its moves'; "
                         "kept where it pays for its parameters): experimental, see the README")
     p.add_argument("--offer", choices=("auto",) + OFFERS, default="auto",
-                   help="how a zone offers its spare taxis to its neighbour zones' waiting passengers: equal shares "
-                        "to each neighbour, or by their unmet demand; auto (default): each fitted, the better kept")
+                   help="how a zone's taxis serve its neighbour zones' passengers: its spare taxis offered in equal "
+                        "shares to each neighbour, or by their unmet demand, or pooled (each zone's taxis split over it "
+                        "and its neighbours by their passengers); auto (default): each fitted, the best kept")
     add_parallel_args(p)
 
 
@@ -283,7 +284,7 @@ def fit_scenario(rows: pd.DataFrame, scen, progress: bool = True, fleet: bool = 
     fitted to the runs of SUMO's own dispatch where there are any. Where the bridge dispatches
     within a zone only (``[sumo] dispatch_scope = "zone"``) no passenger gets a taxi of another
     zone, and ``beta`` is 0. ``fleet``: the bridged part tries the fleet stage too; ``offer``: its
-    neighbours' offer (None: each, the better kept; the native part's is "equal": fitted on one
+    neighbours' stage (None: each, the best kept; the native part's is "equal": fitted on one
     seed and tested on the other, the demand offer erred more on SUMO's dispatch, on grid9 602
     against 370 one way, on grid4-event 17242 against 7093, though it fitted its own seed better)."""
     from tqdm import tqdm
@@ -517,8 +518,8 @@ def run_calibrate(args) -> int:
             f"kappa {cal.kappa.min():.2f}..{cal.kappa.max():.2f} trips per taxi and period, "
             f"beta {cal.beta.min():.2f}..{cal.beta.max():.2f}, rho {cal.rho:.2f} (a mover's share of a stayer's capacity), "
             f"sharpness {cal.sharpness:g} (inf: service saturates abruptly), smooth {cal.smooth} (the capacity that "
-            f"saturates smoothly: all, or only the taxis that moved in), offer {cal.offer} (how a zone offers its spare "
-            f"taxis to its neighbours: equal shares, or by their unmet demand)"
+            f"saturates smoothly: all, or only the taxis that moved in), offer {cal.offer} (how a zone's taxis serve its "
+            f"neighbours: spare taxis in equal shares or by their unmet demand, or pooled over zone and neighbours)"
             + ("" if cal.made is None else f", made {cal.made.min():.2f}..{cal.made.max():.2f} (the share of "
                f"a zone's moves that taxis make; the others are busy all period)")
             + ("" if not args.fleet_stage else
