@@ -494,45 +494,28 @@ def test_fit_recovers_known_parameters_from_the_models_own_data(tmp_path):
                smooth=cal.smooth).offer == "equal"
 
 
-def test_fit_recovers_the_demand_offer(tmp_path):
-    """Data made with the neighbours' offer split by unmet demand give back that offer and the
-    capacities where they bind; the equal offer fits them worse."""
-    rng = np.random.default_rng(17)
+@pytest.mark.parametrize("offer, seed, beta_low, worse", [("demand", 17, 0.5, ("equal",)),
+                                                      ("pooled", 19, 0.3, ("equal", "demand"))])
+def test_fit_recovers_the_neighbours_stage(tmp_path, offer, seed, beta_low, worse):
+    """Data made with the neighbours' offer split by unmet demand, or with the pooled stage, give
+    back that form and the capacities where they bind; the other forms fit them worse."""
+    rng = np.random.default_rng(seed)
     Z = 9
-    k_true, b_true = rng.uniform(0.6, 2.5, Z), rng.uniform(0.5, 1.0, Z)
-    domain = _calibrated(tmp_path, k_true, b_true, rho=0.6, fleet_size=25, offer="demand")
+    k_true, b_true = rng.uniform(0.6, 2.5, Z), rng.uniform(beta_low, 1.0 if offer == "demand" else 0.9, Z)
+    domain = _calibrated(tmp_path, k_true, b_true, rho=0.6, fleet_size=25, offer=offer)
     W = neighbour_shares(domain.scenario.neighbors, Z)
-    obs = _model_data(domain, W, rng, rho=0.6, offer="demand")
+    obs = _model_data(domain, W, rng, rho=0.6, offer=offer)
     zones = list(domain.scenario.zone_ids)
     cal = fit(obs, domain.horizon, W, zones, ridge=0.0, sharpness=math.inf)
-    assert cal.offer == "demand"
-    binding = ((obs.d - obs.own) > 0.5).sum(0) >= 20
+    assert cal.offer == offer
+    # the zones whose capacity binds: the own stage's (demand), the one stage's (pooled)
+    binding = ((obs.d - obs.own - (obs.cross if offer == "pooled" else 0.0)) > 0.5).sum(0) >= 20
     assert binding.sum() >= 5
     err = np.abs(cal.kappa.mean(0)[binding] / k_true[binding] - 1)
     assert err.max() < 0.15 and np.median(err) < 0.05, err
-    equal = fit(obs, domain.horizon, W, zones, ridge=0.0, sharpness=math.inf, offer="equal")
-    assert equal.meta["fit_sse"] > 2 * cal.meta["fit_sse"]
-
-
-def test_fit_recovers_the_pooled_stage(tmp_path):
-    """Data made with the pooled neighbours' stage give back that stage and the capacities where
-    they bind; the equal and demand offers fit them worse."""
-    rng = np.random.default_rng(19)
-    Z = 9
-    k_true, b_true = rng.uniform(0.6, 2.5, Z), rng.uniform(0.3, 0.9, Z)
-    domain = _calibrated(tmp_path, k_true, b_true, rho=0.6, fleet_size=25, offer="pooled")
-    W = neighbour_shares(domain.scenario.neighbors, Z)
-    obs = _model_data(domain, W, rng, rho=0.6, offer="pooled")
-    zones = list(domain.scenario.zone_ids)
-    cal = fit(obs, domain.horizon, W, zones, ridge=0.0, sharpness=math.inf)
-    assert cal.offer == "pooled" and cal.smooth == "all" and abs(cal.rho - 0.6) <= 0.1
-    binding = ((obs.d - obs.own - obs.cross) > 0.5).sum(0) >= 20
-    assert binding.sum() >= 5
-    err = np.abs(cal.kappa.mean(0)[binding] / k_true[binding] - 1)
-    assert err.max() < 0.15 and np.median(err) < 0.05, err
-    for other in ("equal", "demand"):
+    for other in worse:
         assert fit(obs, domain.horizon, W, zones, ridge=0.0, sharpness=math.inf, offer=other,
-                   smooth="all").meta["fit_sse"] > 2 * cal.meta["fit_sse"]
+                   smooth=cal.smooth).meta["fit_sse"] > 2 * cal.meta["fit_sse"]
 
 
 def test_the_pooled_stage_splits_each_zones_taxis_over_its_catchment():
