@@ -614,7 +614,9 @@ class _OneZone:
     (``W[z] > 0``), its ``beta`` that of z alone, so only those columns are computed again
     (the fit's cost on a city of many zones; the same numbers as the whole city's, to rounding).
     With the ``"demand"`` offer, z's unmet passengers also change how each zone offering to z
-    splits its spare, so the zones those offer to are computed again too.
+    splits its spare, so the zones those offer to are computed again too; with the pooled stage,
+    z's ``kappa`` changes what z splits to itself and its neighbours, its ``beta`` the split of
+    every zone that has z as a neighbour, and so the zones those split to.
     The fleet stage scales a record's every zone by one factor of the record's sum, so the error
     is kept as per-record sums (of the service, its square, its product with what was seen)
     that a change of a few columns updates."""

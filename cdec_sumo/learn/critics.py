@@ -328,7 +328,8 @@ class TaxiGlobalCritic(nn.Module):
             budget = K * (nhat.sum(-1, keepdim=True) - eta * moved.sum(-1, keepdim=True)).clamp(min=0.0)
             f = smooth_min_t(total, budget, p) / total.clamp(min=1e-6)
             own, cross = own * f, cross * f
-            used = used * f if self.offer == "pooled" else None
+            if self.offer == "pooled":
+                used = used * f
         if self.offer == "pooled":
             frac = used  # (per W frac: what n's taxis serve in z, as the domain's)
         else:
