@@ -9,7 +9,15 @@ greedy, plus-one, min-cost-flow, SUMO's own dispatch (fleets of at most 500 taxi
 learned policies, all on the same passengers and initial fleet.
 
     python benchmarks/calibration_payoff.py --scenario grid9 [--seeds 2 3 4] [--train-minutes 5 | --train-iters N]
-                                            [--workers 2] [--cache benchmarks/_cache/fidelity]
+                                            [--rounds 1] [--workers 2] [--cache benchmarks/_cache/fidelity]
+
+``--rounds R`` (on-policy rounds): a learner trained on a model finds the policies that model
+over-predicts (the optimiser's curse), and the exploration policies' runs cannot show the fit
+those policies' states. So round r > 1 runs every earlier round's calibrated learners in SUMO on
+the fit seeds (kept with the calibration runs, by checkpoint digest), fits the calibration again
+on all those runs (``cache/<scenario>/calibration-round<r>.toml``) and trains fAfC, MCAC and CCAC
+afresh on it; each round's learners run in SUMO on ``--seeds`` beside the others, the model
+column of the last round is shown beside the first's, and the verdict is the last round's.
 
 Prints served passengers per seed and policy, means with 95% t-intervals over the seeds, and
 whether the best learned policy trained on the calibrated model beats every non-learned one in
@@ -32,6 +40,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -50,20 +59,53 @@ RULES = ("stay", "greedy", "plus-one", "min-cost-flow")
 LEARNERS = ("fafc", "mcac", "ccac")
 
 
-def calibrated_scenario(name: str, scen, args, cache: Path) -> Path:
-    """A copy of the scenario's TOML naming its calibration, fitted (again) to the cached runs
-    as ``benchmarks/fidelity.py`` fits it (:func:`fidelity.fit_cached`)."""
-    folder = cache / name
-    explore = list(DEFAULT_POLICIES) + ([NATIVE] if scen.fleet_size <= NATIVE_MAX_TAXIS else [])
-    _, cal_path = fidelity.fit_cached(name, scen, explore, args.fit_seeds, cache, args.workers, args.address,
-                                      args.fleet_stage)
+def explore_policies(scen) -> list[str]:
+    """The exploration policies of the first fit (fidelity.py's)."""
+    return list(DEFAULT_POLICIES) + ([NATIVE] if scen.fleet_size <= NATIVE_MAX_TAXIS else [])
+
+
+def scenario_naming(scen, cal_path: Path, out: Path) -> Path:
+    """``out``: a copy of the scenario's TOML (its network paths made absolute) naming ``cal_path``."""
     src = Path(scen.source)
     text = src.read_text()
     for rel in ("../../networks", "../networks"):
         text = text.replace(f'"{rel}', f'"{(src.parent / rel).resolve()}')
-    out = folder / f"{name}-calibrated.toml"
     out.write_text(text + f'\n[calibration]\nfile = "{cal_path.resolve()}"\n')
     return out
+
+
+def calibrated_scenario(name: str, scen, args, cache: Path) -> Path:
+    """A copy of the scenario's TOML naming its calibration, fitted (again) to the cached runs
+    as ``benchmarks/fidelity.py`` fits it (:func:`fidelity.fit_cached`)."""
+    _, cal_path = fidelity.fit_cached(name, scen, explore_policies(scen), args.fit_seeds, cache, args.workers,
+                                      args.address, args.fleet_stage)
+    return scenario_naming(scen, cal_path, cache / name / f"{name}-calibrated.toml")
+
+
+def refitted_scenario(name: str, scen, args, cache: Path, learners: list[tuple[str, str]], round_: int) -> Path:
+    """Round ``round_`` of the on-policy loop: the calibration fitted to the first fit's runs and
+    to the SUMO runs, on the fit seeds, of every earlier round's calibrated learners
+    (``learners``: (checkpoint, the scenario it was trained for)), made where missing and kept
+    with the first fit's in ``cache/<name>/calibration-runs``; a copy of the scenario naming it."""
+    from cdec_sumo.calibration import save_calibration
+    from cdec_sumo.sumo.calibrate import collect, fit_scenario
+
+    runs = cache / name / "calibration-runs"
+    explore = explore_policies(scen)
+    parts = [collect(scen, explore, list(args.fit_seeds), runs, workers=args.workers, address=args.address)]
+    for ckpt, trained_for in learners:  # run as made for its own (calibrated) scenario: its checkpoint's check
+        parts.append(collect(load_scenario(trained_for), [ckpt], list(args.fit_seeds), runs, workers=args.workers,
+                             address=args.address))
+    cal = fit_scenario(pd.concat(parts, ignore_index=True), scen, fleet=args.fleet_stage)
+    cal.meta.update({"scenario": name, "policies": explore + [Path(c).name for c, _ in learners],
+                     "fit_seeds": list(args.fit_seeds), "round": round_})
+    path = cache / name / f"calibration-round{round_}.toml"
+    save_calibration(cal, path)
+    print(f"round {round_}: calibration fitted to {len(explore)} exploration policies and {len(learners)} learned ones "
+          f"on seeds {' '.join(map(str, args.fit_seeds))}: kappa {cal.kappa.min():.2f}..{cal.kappa.max():.2f}, "
+          f"beta {cal.beta.min():.2f}..{cal.beta.max():.2f}, rho {cal.rho:.2f}, offer {cal.offer} ({sumo_validate.shown(path)})",
+          flush=True)
+    return scenario_naming(scen, path, cache / name / f"{name}-calibrated-round{round_}.toml")
 
 
 
@@ -96,12 +138,18 @@ def main(argv=None) -> int:
                     help="train each learner this many iterations instead (the same checkpoints on any machine)")
     ap.add_argument("--train-seed", type=int, default=0)
     ap.add_argument("--episodes", type=int, default=8)
+    ap.add_argument("--rounds", type=int, default=1,
+                    help="on-policy rounds (default 1): round r > 1 fits the calibration again with the SUMO runs, on "
+                         "the fit seeds, of every earlier round's calibrated learners added, and trains the learners "
+                         "afresh on it; the verdict is the last round's")
     add_parallel_args(ap, default=2)
     ap.add_argument("--cache", default=str(ROOT / "benchmarks" / "_cache" / "fidelity"))
     fidelity.add_fleet_arg(ap)
     args = ap.parse_args(argv)
     if set(args.seeds) & set(args.fit_seeds):
         ap.error("--seeds must differ from --fit-seeds")
+    if args.rounds < 1:
+        ap.error("--rounds must be at least 1")
     name = args.scenario
     cache = Path(args.cache)
     plain = load_scenario(ROOT / "scenarios" / name)
@@ -113,15 +161,29 @@ def main(argv=None) -> int:
           f"(kappa {c.kappa.min():.2f}..{c.kappa.max():.2f}, beta {c.beta.min():.2f}..{c.beta.max():.2f})")
     specs: dict[str, str] = {r: r for r in RULES}  # what make_policy reads in the job: a name or a checkpoint
     budget = f"{args.train_iters}it" if args.train_iters else f"{args.train_minutes:g}min"
-    for algo in LEARNERS:
-        for tag, scen, dom in (("", plain, dom_plain), ("-cal", cal, dom_cal)):
+    plain_path = str(ROOT / "scenarios" / name)  # the scenario the thesis-model learners were trained for
+    trained_for: dict[str, str] = {}  # each learner's own scenario (its checkpoint loads for it only)
+
+    def train(tag: str, scen, dom, scen_path: str) -> None:
+        for algo in LEARNERS:
             ckpt = cache / name / f"payoff{tag}-{algo}-{budget}-seed{args.train_seed}.pt"
             sumo_validate.cached_learner(algo, algo + tag, scen, dom, ckpt, args.train_minutes, args.train_seed,
                                          args.train_iters)
             specs[algo + tag] = str(ckpt)
-    names = list(specs) + ([NATIVE] if plain.fleet_size <= NATIVE_MAX_TAXIS else [])
-    plain_path = str(ROOT / "scenarios" / name)  # the scenario the thesis-model learners were trained for
-    jobs = [(str(cal_toml), seed, n, specs.get(n, n), args.episodes, False, plain_path if n in LEARNERS else None)
+            trained_for[algo + tag] = scen_path
+
+    train("", plain, dom_plain, plain_path)
+    train("-cal", cal, dom_cal, str(cal_toml))
+    rounds = [("-cal", cal_toml)]  # (a learner's tag, the scenario it was trained for), by round
+    for r in range(2, args.rounds + 1):
+        earlier = [(specs[a + tag], str(toml)) for tag, toml in rounds for a in LEARNERS]
+        toml = refitted_scenario(name, plain, args, cache, earlier, r)
+        scen_r = load_scenario(toml)
+        train(f"-cal{r}", scen_r, make_domain(scen_r), str(toml))
+        rounds.append((f"-cal{r}", toml))
+    order = list(RULES) + [a + tag for a in LEARNERS for tag in [""] + [t for t, _ in rounds]]
+    names = order + ([NATIVE] if plain.fleet_size <= NATIVE_MAX_TAXIS else [])
+    jobs = [(str(cal_toml), seed, n, specs.get(n, n), args.episodes, False, trained_for.get(n))
             for seed in args.seeds for n in names]
     def run_name(job: tuple) -> str:  # a learner's runs are its checkpoint's (its training time, seed, bytes)
         tag = checkpoint_tag(job[3])  # a retrained checkpoint's SUMO runs are its own
@@ -139,46 +201,65 @@ def main(argv=None) -> int:
     whole = [k for k, s in enumerate(args.seeds) if s not in {b[0] for b in broken}]  # seeds every run finished
     requests = [next(r["served"] / r["rate"] for r in rows if r["seed"] == s and r["rate"] > 0) for s in args.seeds]
 
-    modelled = {n: np.mean([model_served(cal_toml, n, specs.get(n, n), s, args.episodes,
-                                         plain_path if n in LEARNERS else None) for s in args.seeds])
-                for n in names}
+    models = [("model", cal_toml)] + ([(f"round {len(rounds)}", rounds[-1][1])] if len(rounds) > 1 else [])
+    modelled = {label: {n: np.mean([model_served(toml, n, specs.get(n, n), s, args.episodes, trained_for.get(n))
+                                    for s in args.seeds]) for n in names}
+                for label, toml in models}
 
     print()
     print(f"served passengers in SUMO ({name}, seeds {' '.join(map(str, args.seeds))}), and what the calibrated "
-          f"count model says the same policy serves there (its mean over the seeds):")
+          f"count model says the same policy serves there (its mean over the seeds"
+          + (f"; model: the first fit, round {len(rounds)}: the last round's" if len(rounds) > 1 else "") + "):")
     print(f"{'policy':<19}" + "".join(f"{'seed ' + str(s):>10}" for s in args.seeds) + f"{'mean':>10}{'95% CI':>10}"
-          f"{'model':>10}")
+          + "".join(f"{label:>10}" for label, _ in models))
+
+    def label_of(n: str) -> str:
+        for k, (tag, _) in enumerate(rounds):
+            if n.endswith(tag) and n[: -len(tag)] in LEARNERS:
+                return n[: -len(tag)] + (" (calibrated)" if k == 0 else f" (round {k + 1})")
+        return n
+
     for n in names:
         m, h = mean_ci(served[n])
-        label = n if not n.endswith("-cal") else n.replace("-cal", " (calibrated)")
-        print(f"{label:<19}" + "".join(f"{v:>10.0f}" for v in served[n]) + f"{m:>10.1f}{'±' + format(h, '.1f'):>10}"
-              f"{modelled[n]:>10.1f}")
+        print(f"{label_of(n):<19}" + "".join(f"{v:>10.0f}" for v in served[n]) + f"{m:>10.1f}{'±' + format(h, '.1f'):>10}"
+              + "".join(f"{modelled[label][n]:>10.1f}" for label, _ in models))
     peers = [n for n in names if n in RULES or n == NATIVE]
 
     def mean_of(n: str) -> float:  # over the seeds whose runs all finished
         return float(np.mean([served[n][k] for k in whole])) if whole else math.nan
 
-    best_rule = max(peers, key=mean_of)
-    best_cal = max([a + "-cal" for a in LEARNERS], key=mean_of)
-    same = best_cal.replace("-cal", "")
-    n_whole = len(whole)
-    wins = sum(served[best_cal][k] > max(served[p][k] for p in peers) for k in whole)
-    over_same = sum(served[best_cal][k] > served[same][k] for k in whole)
-    m, h = mean_ci([served[best_cal][k] - served[best_rule][k] for k in whole])
     print(f"{'requests':<19}" + "".join(f"{v:>10.0f}" for v in requests))
     left = [requests[k] - max(served[p][k] for p in peers) for k in range(len(args.seeds))]
     print(f"the best non-learned policy of each seed leaves {', '.join(f'{v:.0f}' for v in left)} passengers unserved: "
           f"the most a learned policy can gain there" + (" (none: it cannot beat it in that seed)" if min(left) < 0.5 else ""))
+    best_rule = max(peers, key=mean_of)
+    n_whole = len(whole)
     over = "" if n_whole == len(args.seeds) else f" (means over the {n_whole} seeds whose runs all finished)"
-    print(f"best learned on the calibrated model: {best_cal} ({mean_of(best_cal):.1f}); best non-learned: "
-          f"{best_rule} ({mean_of(best_rule):.1f}); gain {m:+.1f} ± {h:.1f} passengers (95% CI over seeds){over}")
-    print(f"{best_cal} beats every non-learned policy ({', '.join(peers)}) in {wins}/{n_whole} seeds, "
-          f"and {same} trained on the thesis model ({mean_of(same):.1f}) in {over_same}/{n_whole}")
-    best_model = max(names, key=lambda n: modelled[n])
-    print(f"the calibrated model ranks {best_model} first ({modelled[best_model]:.1f}); {best_cal} "
-          f"{modelled[best_cal]:.1f}, {best_rule} {modelled[best_rule]:.1f}")
+    for k, (tag, toml) in enumerate(rounds):
+        best_cal = max([a + tag for a in LEARNERS], key=mean_of)
+        same = best_cal[: -len(tag)]
+        wins = sum(served[best_cal][i] > max(served[p][i] for p in peers) for i in whole)
+        over_same = sum(served[best_cal][i] > served[same][i] for i in whole)
+        m, h = mean_ci([served[best_cal][i] - served[best_rule][i] for i in whole])
+        what = "on the calibrated model" if k == 0 else f"in round {k + 1} (the model fitted again with round {k}'s learners' runs)"
+        print(f"best learned {what}: {best_cal} ({mean_of(best_cal):.1f}); best non-learned: "
+              f"{best_rule} ({mean_of(best_rule):.1f}); gain {m:+.1f} ± {h:.1f} passengers (95% CI over seeds){over}")
+        print(f"{best_cal} beats every non-learned policy ({', '.join(peers)}) in {wins}/{n_whole} seeds, "
+              f"and {same} trained on the thesis model ({mean_of(same):.1f}) in {over_same}/{n_whole}")
+        own = models[0][0] if k == 0 else models[-1][0] if k == len(rounds) - 1 else None
+        if own is not None:
+            errs = ", ".join(f"{a + tag} {(modelled[own][a + tag] - mean_of(a + tag)) / mean_of(a + tag):+.1%}"
+                             for a in LEARNERS)
+            print(f"the model they were trained on against SUMO (its error on them, mean over the seeds): {errs}; "
+                  f"on {best_rule} {(modelled[own][best_rule] - mean_of(best_rule)) / mean_of(best_rule):+.1%}")
+    label = models[-1][0]
+    best_model = max(names, key=lambda n: modelled[label][n])
+    print(f"the {'calibrated model' if len(rounds) == 1 else 'last round' + chr(39) + 's model'} ranks {best_model} "
+          f"first ({modelled[label][best_model]:.1f}); {best_cal} {modelled[label][best_cal]:.1f}, {best_rule} "
+          f"{modelled[label][best_rule]:.1f}")
     print(f"scenario={name} cal_wins={wins}/{n_whole} best_cal={mean_of(best_cal):.1f} "
-          f"best_rule={mean_of(best_rule):.1f} uncal_same={mean_of(same):.1f}")
+          f"best_rule={mean_of(best_rule):.1f} uncal_same={mean_of(same):.1f}"
+          + (f" rounds={len(rounds)}" if len(rounds) > 1 else ""))
     return 0
 
 

@@ -754,6 +754,47 @@ def test_calibrate_command_on_a_small_grid(tmp_path, capsys):
     assert "sweep" not in capsys.readouterr().err  # no bar
 
 
+def test_calibrating_again_with_a_policy_learned_on_the_calibration(tmp_path, capsys):
+    """The on-policy round (README): calibrate, train on the calibrated scenario, calibrate that
+    scenario again with the checkpoint among the policies. Into the folder of the file it names
+    it is refused before any SUMO run (that file is an input, and the checkpoint's check);
+    into another it runs the checkpoint as trained, and its report's thesis column is the thesis
+    model's, not the scenario's older fit."""
+    from cdec_sumo.cli import main
+
+    first = tmp_path / "c1"
+    base = ["--fit-seeds", "0", "--test-seeds", "1", "--no-progress"]
+    assert main(["calibrate", "scenarios/grid3", "--out", str(first), "--policies", "stay", *base]) == 0
+    before = capsys.readouterr().out
+    toml = Path("scenarios/grid3/scenario.toml").read_text().replace("../../networks", str(Path("networks").resolve()))
+    scen = tmp_path / "s.toml"
+    scen.write_text(toml + f'\n[calibration]\nfile = "{first / "calibration.toml"}"\n')
+    ckpt = tmp_path / "t" / "checkpoint.pt"
+    assert main(["train", str(scen), "--algo", "fafc", "--iters", "3", "--batch", "2", "--out", str(ckpt.parent),
+                 "--no-progress"]) == 0
+    kept = (first / "calibration.toml").read_bytes()
+    runs = sorted(p.name for p in (first / "runs").iterdir())
+    capsys.readouterr()
+    assert main(["calibrate", str(scen), "--out", str(first), "--policies", "stay", str(ckpt), *base]) == 2
+    err = capsys.readouterr().err
+    assert "--out" in err and "calibration the scenario names" in err and "Traceback" not in err
+    assert (first / "calibration.toml").read_bytes() == kept and sorted(p.name for p in (first / "runs").iterdir()) == runs
+    second = tmp_path / "c2"
+    assert main(["calibrate", str(scen), "--out", str(second), "--policies", "stay", str(ckpt), *base]) == 0
+    after = capsys.readouterr().out
+    mine = load_scenario(scen)
+    cal = load_calibration(second / "calibration.toml", list(mine.zone_ids), mine.horizon)
+    assert cal.meta["policies"] == ["stay", str(ckpt)]
+    assert "replace the [calibration] file" in after and str(second / "calibration.toml") in after
+
+    def stay_row(text: str) -> list[str]:  # stay's whole-episode line: policy, SUMO, thesis, err, ...
+        part = text[text.index("over whole episodes"):]
+        return next(line.split() for line in part.splitlines() if line.split()[:1] == ["stay"])
+
+    assert stay_row(after)[:4] == stay_row(before)[:4]  # SUMO's and the thesis model's served, as without the fit
+    assert (first / "calibration.toml").read_bytes() == kept
+
+
 def test_a_checkpoints_exploration_runs_are_named_by_its_digest(tmp_path):
     """A learned policy explores too (a checkpoint path in --policies): its kept SUMO run is named
     by the checkpoint's stem and digest, not by its path (which made folders), and a checkpoint

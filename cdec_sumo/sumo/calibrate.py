@@ -363,6 +363,7 @@ def ranking_report(scen, cal_path: Path, test: pd.DataFrame, episodes: int) -> t
     from .validate import NATIVE, model_rollout, prepare, rollout_served
 
     calibrated = dataclasses.replace(scen, calibration=cal_path)
+    thesis = TaxiDomain(dataclasses.replace(scen, calibration=None))  # (the scenario may name an older fit)
     served: dict[str, dict[str, list[float]]] = {}
     setups = {}
     for (policy, seed), df in test.groupby(["policy", "seed"], sort=True):
@@ -374,7 +375,7 @@ def ranking_report(scen, cal_path: Path, test: pd.DataFrame, episodes: int) -> t
         row = served.setdefault(policy, {"sumo": [], "thesis": [], "calibrated": []})
         row["sumo"].append(float((df["own"] + df["cross"]).sum()))
         act = exploration_policy("stay" if native else policy, scen, setup.domain)
-        for side, dom in (("thesis", setup.domain), ("calibrated", TaxiDomain(calibrated, native=native))):
+        for side, dom in (("thesis", thesis), ("calibrated", TaxiDomain(calibrated, native=native))):
             row[side].append(rollout_served(dom, model_rollout(dataclasses.replace(setup, domain=dom), act, episodes), h))
     names = list(served)
     mean = {side: np.array([np.mean(served[n][side]) for n in names]) for side in ("sumo", "thesis", "calibrated")}
@@ -495,6 +496,11 @@ def run_calibrate(args) -> int:
     dom = TaxiDomain(scen)
     for name in args.policies:  # bad names fail before any SUMO run
         exploration_policy(name, scen, dom)
+    own = Path(scen.calibration).resolve() if scen.calibration is not None else None
+    if own is not None and (Path(args.out) / "calibration.toml").resolve() == own:
+        raise InputError("--out", None, f"{args.out} holds {own}, the calibration the scenario names: fitting again "
+                                        f"would overwrite it (and a policy trained on it would no longer load); "
+                                        f"write to another folder (copy its runs/ there to reuse its SUMO runs)")
     out = make_out_dir(args.out)
     seeds = list(dict.fromkeys(list(args.fit_seeds) + list(args.test_seeds)))
     rows = collect(scen, list(args.policies), seeds, out / "runs", workers=args.workers, address=args.address,
@@ -556,7 +562,9 @@ def run_calibrate(args) -> int:
         text += [f"served per policy over whole episodes (test seeds; each model run {args.episodes} times from "
                  f"SUMO's demand and n_s(0), as validate does; mean over the seeds):", ranks]
     rel = Path(out / "calibration.toml").resolve()
-    text.append(f"use it: add to {scen.source}\n[calibration]\nfile = \"{rel}\"")
+    text.append(f"use it: add to {scen.source}\n[calibration]\nfile = \"{rel}\"" if own is None else
+                f"use it: in {scen.source}, replace the [calibration] file {own} (what its policies were trained "
+                f"on, and what ran them here) with\n[calibration]\nfile = \"{rel}\"\nand train again")
     from ..outputs import atomic_write
 
     atomic_write(out / "fit_report.txt", lambda tmp: Path(tmp).write_text("\n".join(text) + "\n"))
