@@ -755,11 +755,11 @@ def test_calibrate_command_on_a_small_grid(tmp_path, capsys):
 
 
 def test_calibrating_again_with_a_policy_learned_on_the_calibration(tmp_path, capsys):
-    """The on-policy round (README): calibrate, train on the calibrated scenario, calibrate that
-    scenario again with the checkpoint among the policies. Into the folder of the file it names
-    it is refused before any SUMO run (that file is an input, and the checkpoint's check);
-    into another it runs the checkpoint as trained, and its report's thesis column is the thesis
-    model's, not the scenario's older fit."""
+    """The on-policy round (README): calibrate, train on the calibrated scenario, calibrate again
+    with the checkpoint among the policies. The calibrated scenario into the folder of the file
+    it names is refused before any SUMO run (that file is an input); into another folder it runs,
+    and its report's thesis column is the thesis model's, not the scenario's older fit; a
+    scenario naming the new fit runs the checkpoint too."""
     from cdec_sumo.cli import main
 
     first = tmp_path / "c1"
@@ -793,6 +793,20 @@ def test_calibrating_again_with_a_policy_learned_on_the_calibration(tmp_path, ca
 
     assert stay_row(after)[:4] == stay_row(before)[:4]  # SUMO's and the thesis model's served, as without the fit
     assert (first / "calibration.toml").read_bytes() == kept
+    # The scenario calibrated again explores with it too (its moves read counts, not the model's
+    # service: trained on another calibration of the city), and its SUMO runs are the same.
+    again = tmp_path / "s2.toml"
+    again.write_text(toml + f'\n[calibration]\nfile = "{second / "calibration.toml"}"\n')
+    third = tmp_path / "c3"
+    assert main(["calibrate", str(again), "--out", str(third), "--policies", "stay", str(ckpt), *base]) == 0
+    plain = capsys.readouterr().out
+    label = "t/checkpoint.pt"  # its folder and file: train names every checkpoint checkpoint.pt
+
+    def sumo_served(text: str) -> str:
+        part = text[text.index("over whole episodes"):]
+        return next(line.split()[1] for line in part.splitlines() if line.split()[:1] == [label])
+
+    assert sumo_served(plain) == sumo_served(after)
 
 
 def test_a_checkpoints_exploration_runs_are_named_by_its_digest(tmp_path):
@@ -831,7 +845,7 @@ def test_a_checkpoints_exploration_runs_are_named_by_its_digest(tmp_path):
     assert collect(scen, [str(ckpt)], [0], runs, progress=False).equals(kept)  # resumed: no new run
     cal = Calibration.thesis(list(scen.zone_ids), scen.horizon)
     text, _ = fit_report(cal, rows, list(scen.zone_ids), neighbour_shares(scen.neighbors, len(scen.zone_ids)))
-    assert f"mine.pt    0" in text and str(tmp_path) not in text  # the report names it by its file, not its path
+    assert "models/mine.pt    0" in text and str(tmp_path) not in text  # the report names it by its folder and file, not its path
     second = train(1)
     assert second != first
     collect(scen, [str(ckpt)], [0], runs, progress=False)

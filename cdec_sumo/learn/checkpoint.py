@@ -114,12 +114,19 @@ def _brief(value: Any) -> str:
 HINTS = {"calibration_sha256": " (the calibration file changed after training: train again on it)"}
 
 
-def check_compatible(meta: dict, scenario, domain, path: str | os.PathLike) -> None:
-    """Raise an InputError naming the first field where the checkpoint and scenario differ."""
+# What a policy's moves do not depend on, only what it was trained on: the count model's service
+# (the observation is the counts and demand either way). A run that only gathers data, such as
+# calibrate's exploration, may act with a policy trained on another calibration of the city.
+TRAINED_ON = ("calibration", "calibration_sha256")
+
+
+def check_compatible(meta: dict, scenario, domain, path: str | os.PathLike, ignore: tuple[str, ...] = ()) -> None:
+    """Raise an InputError naming the first field where the checkpoint and scenario differ
+    (``ignore``: fingerprint fields not checked, e.g. :data:`TRAINED_ON`)."""
     want = domain.fingerprint()
     have = meta.get("scenario", {})
     for key, value in want.items():
-        if have.get(key) != value:
+        if key not in ignore and have.get(key) != value:
             trained = (f"checkpoint was trained for {_brief(have[key])}" if key in have
                        else "checkpoint does not record it (made before checkpoints did)")
             raise InputError(path, f"scenario.{key}",
@@ -132,10 +139,11 @@ def check_compatible(meta: dict, scenario, domain, path: str | os.PathLike) -> N
         raise InputError(path, "n_states/n_actions", "do not match the scenario's domain")
 
 
-def load_learner(path: str | os.PathLike, scenario, domain) -> tuple[Learner, dict]:
-    """The learner of a checkpoint, restored to its saved iteration, and the metadata."""
+def load_learner(path: str | os.PathLike, scenario, domain, ignore: tuple[str, ...] = ()) -> tuple[Learner, dict]:
+    """The learner of a checkpoint, restored to its saved iteration, and the metadata
+    (``ignore``: as :func:`check_compatible`)."""
     meta, state = read_checkpoint(path)
-    check_compatible(meta, scenario, domain, path)
+    check_compatible(meta, scenario, domain, path, ignore)
     hp = HyperParams.from_dict(meta["hparams"], source=str(path), prefix="hparams.")
     with torch.random.fork_rng():  # building the networks must not reseed the caller's torch
         learner = make_learner(meta["algo"], domain, hp, int(meta.get("seed", 0)))
@@ -152,8 +160,9 @@ def load_learner(path: str | os.PathLike, scenario, domain) -> tuple[Learner, di
     return learner, meta
 
 
-def load_policy(path: str | os.PathLike, scenario, domain) -> TorchPolicy:
-    """The trained policy of a checkpoint, ready for the sampler or the SUMO bridge."""
-    learner, meta = load_learner(path, scenario, domain)
+def load_policy(path: str | os.PathLike, scenario, domain, ignore: tuple[str, ...] = ()) -> TorchPolicy:
+    """The trained policy of a checkpoint, ready for the sampler or the SUMO bridge (``ignore``:
+    as :func:`check_compatible`)."""
+    learner, meta = load_learner(path, scenario, domain, ignore)
     return TorchPolicy(learner.policy, f"{meta['algo']}@{Path(path).name}")
 

@@ -60,7 +60,7 @@ def add_calibrate_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, help="output folder (calibration.toml, fit report, runs)")
     p.add_argument("--policies", nargs="+", default=None,
                    help=f"exploration policies: stay|uniform|greedy|plus-one|min-cost-flow|oaa|mix<eps> "
-                        f"(stay with 1-eps, uniform with eps)|a checkpoint path (its learned policy)|"
+                        f"(stay with 1-eps, uniform with eps)|a checkpoint path (its learned policy, trained on any calibration of this city)|"
                         f"sumo-native (fitted apart: the model's stand-in for SUMO's dispatch) (default "
                         f"{' '.join(DEFAULT_POLICIES)}, and sumo-native for fleets of at most {NATIVE_MAX_TAXIS} taxis)")
     p.add_argument("--fit-seeds", nargs="+", type=int, default=list(DEFAULT_FIT_SEEDS),
@@ -80,7 +80,9 @@ def add_calibrate_args(p: argparse.ArgumentParser) -> None:
 
 
 def exploration_policy(name: str, scenario, domain):
-    """A policy for ``name``: a registry name or ``mix<eps>``; None for SUMO's own dispatch."""
+    """A policy for ``name``: a registry name, ``mix<eps>`` or a checkpoint of this city, whichever
+    calibration it was trained on (it only gathers data here: its moves read the counts, not the
+    model's service); None for SUMO's own dispatch."""
     from ..policies import Mixture
     from ..registry import make_policy
     from .validate import NATIVE
@@ -92,6 +94,10 @@ def exploration_policy(name: str, scenario, domain):
             return Mixture(float(name[3:]))
         except ValueError:
             raise InputError("--policies", None, f"{name!r}: mix<eps> needs eps in [0, 1], e.g. mix0.3") from None
+    if Path(name).suffix == ".pt" and Path(name).exists():  # trained on any calibration of this city, or none
+        from ..learn.checkpoint import TRAINED_ON, load_policy
+
+        return load_policy(name, scenario, domain, ignore=TRAINED_ON)
     if Path(name).suffix == ".pt" or name in ("stay", "uniform", "greedy", "plus-one", "min-cost-flow", "oaa"):
         return make_policy(name, scenario, domain)
     raise InputError("--policies", None, f"unknown policy {name!r}")
@@ -228,9 +234,12 @@ def checkpoint_tag(spec: str) -> str:
 
 
 def policy_label(spec: str) -> str:
-    """How a report names policy ``spec``: a checkpoint by its file name (its path can fill a
-    line), any other policy as it is."""
-    return Path(spec).name if Path(spec).suffix == ".pt" else spec
+    """How a report names policy ``spec``: a checkpoint by its folder and file name (its path can
+    fill a line; ``train`` writes every run's as ``<out>/checkpoint.pt``), any other policy as it is."""
+    if Path(spec).suffix != ".pt":
+        return spec
+    folder = Path(spec).parent.name
+    return f"{folder}/{Path(spec).name}" if folder else Path(spec).name
 
 
 def run_file(runs_dir: Path, name: str, seed: int, kind: str = "") -> Path:
@@ -321,7 +330,8 @@ def fit_report(cal, test: pd.DataFrame, zones: list[str], W: np.ndarray) -> tupl
     from ..calibration import Calibration, drivers, predict
 
     thesis = Calibration.thesis(zones, len(cal.kappa))
-    lines = [f"{'policy':>14} {'seed':>4} {'served':>8} {'thesis':>8} {'err':>7} {'calibrated':>10} {'err':>7}"
+    w = max([14] + [len(policy_label(p)) for p in test["policy"].unique()])
+    lines = [f"{'policy':>{w}} {'seed':>4} {'served':>8} {'thesis':>8} {'err':>7} {'calibrated':>10} {'err':>7}"
              f" {'cross SUMO':>10} {'calibrated':>10}"]
     worst = {"thesis": 0.0, "calibrated": 0.0}
     from .validate import NATIVE
@@ -340,7 +350,7 @@ def fit_report(cal, test: pd.DataFrame, zones: list[str], W: np.ndarray) -> tupl
         ea, eb = (a - sumo) / sumo if sumo else math.nan, (b - sumo) / sumo if sumo else math.nan
         worst["thesis"] = max(worst["thesis"], abs(ea))
         worst["calibrated"] = max(worst["calibrated"], abs(eb))
-        lines.append(f"{policy_label(policy):>14} {seed:>4d} {sumo:>8.0f} {a:>8.0f} {ea:>+7.1%} {b:>10.0f} {eb:>+7.1%}"
+        lines.append(f"{policy_label(policy):>{w}} {seed:>4d} {sumo:>8.0f} {a:>8.0f} {ea:>+7.1%} {b:>10.0f} {eb:>+7.1%}"
                      + "".join(f" {'-' if math.isnan(v) else format(v, '.1%'):>10}" for v in (cross_s, cross_m)))
     lines.append(f"largest |error|: thesis model {worst['thesis']:.1%}, calibrated {worst['calibrated']:.1%}")
     return "\n".join(lines), worst
@@ -379,10 +389,11 @@ def ranking_report(scen, cal_path: Path, test: pd.DataFrame, episodes: int) -> t
             row[side].append(rollout_served(dom, model_rollout(dataclasses.replace(setup, domain=dom), act, episodes), h))
     names = list(served)
     mean = {side: np.array([np.mean(served[n][side]) for n in names]) for side in ("sumo", "thesis", "calibrated")}
-    lines = [f"{'policy':>14} {'SUMO':>8} {'thesis':>8} {'err':>7} {'calibrated':>10} {'err':>7}"]
+    w = max([14] + [len(policy_label(n)) for n in names])
+    lines = [f"{'policy':>{w}} {'SUMO':>8} {'thesis':>8} {'err':>7} {'calibrated':>10} {'err':>7}"]
     for k, n in enumerate(names):
         s0, a, b = mean["sumo"][k], mean["thesis"][k], mean["calibrated"][k]
-        lines.append(f"{policy_label(n):>14} {s0:>8.0f} {a:>8.0f} {(a - s0) / s0 if s0 else math.nan:>+7.1%} "
+        lines.append(f"{policy_label(n):>{w}} {s0:>8.0f} {a:>8.0f} {(a - s0) / s0 if s0 else math.nan:>+7.1%} "
                      f"{b:>10.0f} {(b - s0) / s0 if s0 else math.nan:>+7.1%}")
     tau = {side: kendall_tau(mean[side], mean["sumo"]) for side in ("thesis", "calibrated")}
     order = {side: [names[k] for k in np.argsort(-mean[side], kind="stable")] for side in mean}
