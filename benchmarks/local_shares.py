@@ -67,22 +67,29 @@ class EqualShares(TaxiDomain):
         return np.where(self._free_valid, gain, 0.0) - self.slot_cost
 
 
-def make_city(name: str, cache: Path) -> Path:
-    """The city's folder: network, zones, and ``scenario.toml`` with its demand raised."""
-    options, zones, trips = CITIES[name]
-    folder = cache / name
+def build_city(folder: Path, options: list[str], zones: int, trips: int, fleet: int | None = None) -> Path:
+    """``folder/city/scenario.toml`` (made where missing): ``netgenerate options`` partitioned into
+    ``zones`` zones, with ``trips`` trips per period and, where given, ``fleet`` taxis (else the
+    partitioner's starter fleet)."""
     scen = folder / "city" / "scenario.toml"
     if scen.exists():
         return scen
     folder.mkdir(parents=True, exist_ok=True)
-    net = folder / f"{name}.net.xml"
+    net = folder / f"{folder.name}.net.xml"
     subprocess.run([str(sumo_binary("netgenerate")), *options, "-o", str(net)], check=True, capture_output=True)
     subprocess.run([sys.executable, "-m", "cdec_sumo.sumo.partition", str(net), "--zones", str(zones),
                     "--out", str(folder / "city")], check=True, capture_output=True)
-    text = scen.read_text()
-    lines = [f"trips_per_period = {trips}" if ln.startswith("trips_per_period") else ln for ln in text.splitlines()]
+    set_to = {"trips_per_period": trips, "fleet_size": fleet}
+    lines = [f"{key} = {set_to[key]}" if (key := ln.split("=")[0].strip()) in set_to and set_to[key] is not None
+             else ln for ln in scen.read_text().splitlines()]
     scen.write_text("\n".join(lines) + "\n")
     return scen
+
+
+def make_city(name: str, cache: Path) -> Path:
+    """The city's folder: network, zones, and ``scenario.toml`` with its demand raised."""
+    options, zones, trips = CITIES[name]
+    return build_city(cache / name, options, zones, trips)
 
 
 def calibrated(scen: Path, seeds: list[int], cache: Path) -> tuple[Path, pd.DataFrame]:
