@@ -31,6 +31,11 @@ Writes to ``DIR``:
 
 Each SUMO run takes what one ``validate`` run takes (Luxembourg: ~2 minutes); ``--workers N``
 runs N at once on a local Ray (``--address``: a Ray cluster), each SUMO in its own process.
+
+Calibrating again with a learned policy among the exploration policies (the on-policy round,
+README) takes a checkpoint trained on any calibration of the city; the scenario may name a
+calibration already (its policies are made for it), but ``DIR`` may not be the folder that holds
+that file, an input.
 """
 
 from __future__ import annotations
