@@ -11,7 +11,9 @@ and every earlier round's learner (``cdec-sumo calibrate``'s runs and fit, fit s
 the fit and test seeds. Per round it prints, on the test seeds: the learner's served passengers
 in SUMO and in the model it was trained on (run from the SUMO run's demand and initial counts,
 as ``validate`` does), stay's in both, the share of the taxis the learner moved, and where its
-moves went against the fitted trips per taxi (``kappa``, its mean over the periods) of each zone.
+moves went against the fitted trips per taxi (``kappa``, its mean over the periods) of each zone;
+then, one period at a time (the model given SUMO's own counts and demand), where the model's
+error on the learner sits: in the zone it sent its moves to, or in the others.
 
     python benchmarks/on_policy_rounds.py [--rounds 3] [--minutes 1.5] [--algo fafc]
                                           [--fit-seeds 0 1] [--test-seeds 2] [--workers 2]
@@ -37,11 +39,11 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-from cdec_sumo.calibration import save_calibration  # noqa: E402
+from cdec_sumo.calibration import neighbour_shares, predict, save_calibration  # noqa: E402
 from cdec_sumo.domains.taxi import TaxiDomain  # noqa: E402
 from cdec_sumo.parallel import add_parallel_args  # noqa: E402
 from cdec_sumo.scenario import load_scenario  # noqa: E402
-from cdec_sumo.sumo.calibrate import collect, collected, exploration_policy, fit_scenario  # noqa: E402
+from cdec_sumo.sumo.calibrate import collect, collected, exploration_policy, fit_scenario, observations  # noqa: E402
 from cdec_sumo.sumo.validate import model_rollout, prepare, rollout_served  # noqa: E402
 import local_shares  # noqa: E402
 import sumo_validate  # noqa: E402
@@ -68,6 +70,18 @@ def modelled(scen_path: Path, policy: str, seeds: list[int], episodes: int) -> f
         act = exploration_policy(policy, scen, setup.domain)
         vals.append(rollout_served(setup.domain, model_rollout(setup, act, episodes)))
     return float(np.mean(vals))
+
+
+def one_step(cal, rows: pd.DataFrame, zones: list[str], W: np.ndarray, zone: int) -> dict:
+    """The calibrated service given each period's own SUMO counts and demand (``rows``: runs x
+    periods x zones), in zone ``zone`` and in the others: SUMO's served and the model's, and the
+    taxis there per period."""
+    obs = observations(rows, zones)
+    model = predict(cal, obs, W).served
+    sumo = obs.own + obs.cross
+    return dict(taxis=float(obs.nhat[:, zone].mean()), sumo_there=float(sumo[:, zone].sum()),
+                model_there=float(model[:, zone].sum()), sumo_else=float(np.delete(sumo, zone, 1).sum()),
+                model_else=float(np.delete(model, zone, 1).sum()))
 
 
 def main(argv=None) -> int:
@@ -100,7 +114,9 @@ def main(argv=None) -> int:
     print(f"{plain.name}: {plain.n_zones} zones, {plain.fleet_size} taxis, {plain.horizon} periods, "
           f"{np.asarray(plain.demand_mean).sum() / plain.horizon:.0f} trips per period", flush=True)
     zones = list(plain.zone_ids)
+    W = neighbour_shares(plain.neighbors, len(zones))
     learners: list[str] = []
+    steps = []
     table = []
     for r in range(1, args.rounds + 1):
         rows = collect(plain, EXPLORE + learners, seeds, runs, workers=args.workers, address=args.address)
@@ -132,6 +148,9 @@ def main(argv=None) -> int:
                           kappa_rank=int((kappa > kappa[top]).sum()) + 1, kappa_lo=float(kappa.min()),
                           kappa_hi=float(kappa.max()), rho=float(cal.rho)))
         t = table[-1]
+        steps.append({who: one_step(cal, frame[(frame["policy"] == name) & frame["seed"].isin(args.test_seeds)],
+                                    zones, W, top)
+                      for who, name, frame in (("stay", "stay", rows), (args.algo, str(ckpt), mine))})
         print(f"round {r}: fitted on {len(EXPLORE) + r - 1} policies (rho {t['rho']:.2f}, mean kappa per zone "
               f"{t['kappa_lo']:.2f}..{t['kappa_hi']:.2f}); {args.algo} serves {t['sumo']:.0f} in SUMO, its model says "
               f"{t['model']:.0f} ({(t['model'] - t['sumo']) / t['sumo']:+.1%}); stay {t['stay_sumo']:.0f} in SUMO, "
@@ -144,6 +163,14 @@ def main(argv=None) -> int:
         print(f"{t['round']:>5} {t['sumo']:>13.0f} {t['model']:>10.0f} {(t['model'] - t['sumo']) / t['sumo']:>+7.1%} "
               f"{t['stay_sumo']:>10.0f} {t['stay_model']:>11.0f} {t['moved']:>6.0%} "
               f"{t['top'] + ' ' + format(t['top_share'], '.0%'):>11} {t['kappa_rank']:>15}")
+    print("one period at a time (the model given SUMO's own counts and demand of each period, test seeds): "
+          "the zone the learner sent its moves to, and the others")
+    print(f"{'round':>5} {'policy':>8} {'taxis there':>12} {'served there: SUMO':>19} {'model':>7} "
+          f"{'elsewhere: SUMO':>16} {'model':>7}")
+    for t, step in zip(table, steps):
+        for who, v in step.items():
+            print(f"{t['round']:>5} {who:>8} {v['taxis']:>12.1f} {v['sumo_there']:>19.0f} {v['model_there']:>7.0f} "
+                  f"{v['sumo_else']:>16.0f} {v['model_else']:>7.0f}")
     later = collect(plain, learners, list(args.test_seeds), runs, progress=False)  # every learner, the last fit
     print("the last round's fit on every learner (test seeds): " + ", ".join(
         f"round {k + 1} {modelled(scen_path, c, args.test_seeds, args.episodes) / served_by(later, c, args.test_seeds) - 1:+.1%}"
