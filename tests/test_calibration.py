@@ -809,6 +809,51 @@ def test_calibrating_again_with_a_policy_learned_on_the_calibration(tmp_path, ca
     assert sumo_served(plain) == sumo_served(after)
 
 
+def test_calibrating_from_an_earlier_folder_reuses_its_runs_and_refuses_another_citys(tmp_path, capsys, monkeypatch):
+    """``calibrate --from DIR`` takes the SUMO runs an earlier calibration kept instead of running
+    them again (copied into --out; DIR is only read), runs what it lacks, and fits the same
+    calibration from the same runs; a runs folder of another fleet is refused, as --out or as
+    --from, with a one-line error and nothing written."""
+    import cdec_sumo.sumo.calibrate as calibrate_mod
+    from cdec_sumo.cli import main
+
+    base = ["--fit-seeds", "0", "--test-seeds", "1", "--no-progress"]
+    first = tmp_path / "c1"
+    assert main(["calibrate", "scenarios/grid3", "--out", str(first), "--policies", "stay", "greedy", *base]) == 0
+    kept = {p.name: p.read_bytes() for p in (first / "runs").iterdir()}
+    assert "city.json" in kept
+    real = calibrate_mod.one_run
+    ran = []
+    monkeypatch.setattr(calibrate_mod, "one_run", lambda name, *a: ran.append(name) or real(name, *a))
+    second = tmp_path / "c2"
+    capsys.readouterr()
+    assert main(["calibrate", "scenarios/grid3", "--out", str(second), "--from", str(first),
+                 "--policies", "stay", "greedy", "uniform", *base]) == 0
+    assert ran == ["uniform", "uniform"]  # stay and greedy were copied, on both seeds
+    assert {p.name: p.read_bytes() for p in (first / "runs").iterdir()} == kept  # the source untouched
+    for name, data in kept.items():
+        if name != "city.json":
+            assert (second / "runs" / name).read_bytes() == data
+    ran.clear()
+    third = tmp_path / "c3"
+    assert main(["calibrate", "scenarios/grid3", "--out", str(third), "--from", str(first),
+                 "--policies", "stay", "greedy", *base]) == 0
+    assert ran == [] and (third / "calibration.toml").read_bytes() == (first / "calibration.toml").read_bytes()
+    # Another fleet: its SUMO runs differ, so c1's may not stand for them.
+    other = tmp_path / "bigger.toml"
+    other.write_text(Path("scenarios/grid3/scenario.toml").read_text().replace("fleet_size = 60", "fleet_size = 70")
+                     .replace("../../networks", str(Path("networks").resolve())))
+    capsys.readouterr()
+    for args, flag in ((["--out", str(first)], "--out"), (["--out", str(tmp_path / "c4"), "--from", str(first)], "--from")):
+        assert main(["calibrate", str(other), *args, "--policies", "stay", *base]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and flag in err and "another city" in err and "Traceback" not in err
+    assert ran == [] and {p.name: p.read_bytes() for p in (first / "runs").iterdir()} == kept
+    assert main(["calibrate", "scenarios/grid3", "--out", str(tmp_path / "c5"), "--from", str(tmp_path),
+                 "--policies", "stay", *base]) == 2
+    assert "no runs/ folder" in capsys.readouterr().err
+
+
 def test_a_checkpoints_exploration_runs_are_named_by_its_digest(tmp_path):
     """A learned policy explores too (a checkpoint path in --policies): its kept SUMO run is named
     by the checkpoint's stem and digest, not by its path (which made folders), and a checkpoint
@@ -838,7 +883,8 @@ def test_a_checkpoints_exploration_runs_are_named_by_its_digest(tmp_path):
     assert run_file(tmp_path, "mix0.3", 1, "moves").name == "mix0.3-1.moves.parquet"
     runs = tmp_path / "runs"
     rows = collect(scen, [str(ckpt)], [0], runs, progress=False)
-    assert sorted(p.name for p in runs.iterdir()) == sorted(f"mine-{first}-0.{k}parquet" for k in ("", "moves.", "rides."))
+    assert sorted(p.name for p in runs.iterdir()) == sorted([f"mine-{first}-0.{k}parquet" for k in ("", "moves.", "rides.")]
+                                                          + ["city.json"])
     assert set(rows["policy"]) == {str(ckpt)} and rows["own"].sum() > 0
     assert len(collected("rides", [str(ckpt)], [0], runs)) == (rows["own"] + rows["cross"]).sum()
     kept = pd.read_parquet(runs / f"mine-{first}-0.parquet")

@@ -35,7 +35,12 @@ runs N at once on a local Ray (``--address``: a Ray cluster), each SUMO in its o
 Calibrating again with a learned policy among the exploration policies (the on-policy round,
 README) takes a checkpoint trained on any calibration of the city; the scenario may name a
 calibration already (its policies are made for it), but ``DIR`` may not be the folder that holds
-that file, an input.
+that file, an input; ``--from`` that folder (one or more) takes the runs it keeps instead of
+running them again (copied into ``DIR``, so that it holds every run its fit used).
+
+``runs/city.json`` stamps a runs folder with a digest of what its SUMO runs depend on (network
+files, zones, fleet, periods, demand, fares, costs, ``[sumo]``; not the calibration): a folder of
+another city, demand or fleet is refused as ``--out`` or ``--from`` instead of fitted as this one.
 """
 
 from __future__ import annotations
@@ -68,6 +73,10 @@ def add_calibrate_args(p: argparse.ArgumentParser) -> None:
                         f"(stay with 1-eps, uniform with eps)|a checkpoint path (its learned policy, trained on any calibration of this city)|"
                         f"sumo-native (fitted apart: the model's stand-in for SUMO's dispatch) (default "
                         f"{' '.join(DEFAULT_POLICIES)}, and sumo-native for fleets of at most {NATIVE_MAX_TAXIS} taxis)")
+    p.add_argument("--from", dest="reuse", nargs="+", default=[], metavar="DIR",
+                   help="earlier calibrations' --out folders: their SUMO runs (runs/) of the policies and seeds "
+                        "asked for are copied into --out instead of run again (the on-policy round); "
+                        "they are only read")
     p.add_argument("--fit-seeds", nargs="+", type=int, default=list(DEFAULT_FIT_SEEDS),
                    help=f"SUMO seeds the parameters are fitted on (default {' '.join(map(str, DEFAULT_FIT_SEEDS))})")
     p.add_argument("--test-seeds", nargs="+", type=int, default=list(DEFAULT_TEST_SEEDS),
@@ -255,18 +264,82 @@ def run_file(runs_dir: Path, name: str, seed: int, kind: str = "") -> Path:
     return runs_dir / f"{stem}-{seed}{'.' + kind if kind else ''}.parquet"
 
 
+RUNS_STAMP = "city.json"  # in a runs folder: the digest of the city its SUMO runs were made for
+
+
+def runs_identity(scen) -> str:
+    """The SHA-256 of what a SUMO run of ``scen`` depends on besides its policy and seed: the
+    network's files, zones, fleet, periods, demand, fares and costs, initial counts and the
+    ``[sumo]`` settings; not the name, the learning settings or the calibration (a policy made for
+    a calibration is named by its checkpoint's digest, :func:`run_file`)."""
+    import hashlib
+    import json
+
+    from ..scenario import file_digest
+
+    h = hashlib.sha256()
+    for key in ("fleet_size", "horizon", "period_s", "start_hour", "max_var", "demand_sampling"):
+        h.update(f"{key}={getattr(scen, key)!r};".encode())
+    h.update(json.dumps([list(scen.zone_ids), [list(map(int, n)) for n in scen.neighbors], scen.sumo],
+                        sort_keys=True, default=str).encode())
+    for key in ("initial", "demand_mean", "sigma", "fare", "move_cost", "time_s", "dist_km"):
+        a = np.ascontiguousarray(np.asarray(getattr(scen, key), float))
+        h.update(f"{key}{a.shape};".encode() + a.tobytes())
+    for key in sorted(scen.network):
+        path = Path(scen.network[key])
+        h.update(f"{key}=".encode() + (file_digest(path).encode() if path.is_file() else b"-"))
+    return h.hexdigest()
+
+
+def check_runs(runs_dir: Path, identity: str, flag: str) -> None:
+    """Refuse a runs folder kept for another city (its :data:`RUNS_STAMP` differs from
+    ``identity``): its runs would be fitted as this city's. A folder without one (kept before
+    stamps) is taken as it is."""
+    import json
+
+    stamp = runs_dir / RUNS_STAMP
+    if not stamp.exists():
+        return
+    try:
+        kept = json.loads(stamp.read_text()).get("identity")
+    except (OSError, ValueError, AttributeError):
+        raise InputError(flag, None, f"{stamp} cannot be read: not the JSON cdec-sumo calibrate writes") from None
+    if kept != identity:
+        raise InputError(flag, None, f"{runs_dir} holds SUMO runs of another city, demand, fleet or [sumo] settings "
+                                     f"({stamp} differs): they would be fitted as this scenario's; use another folder")
+
+
 def collect(scen, policies: list[str], seeds: list[int], runs_dir: Path, workers: int = 1,
-            address: str | None = None, progress: bool = True) -> pd.DataFrame:
-    """Every (policy, seed) run's rows, from ``runs_dir`` where a run is there already."""
-    from ..outputs import write_table
+            address: str | None = None, progress: bool = True, reuse: tuple[Path, ...] = (),
+            flag: str = "--out") -> pd.DataFrame:
+    """Every (policy, seed) run's rows, from ``runs_dir`` where a run is there already, else
+    copied from the first runs folder of ``reuse`` (earlier calibrations' ``runs/``, read only)
+    that has it, else run in SUMO. Every folder must hold runs of this city (:func:`check_runs`;
+    ``flag`` names ``runs_dir`` in the error, ``--from`` the others); ``runs_dir`` is stamped."""
+    import json
+    import shutil
+
+    from ..outputs import atomic_write, write_table
     from .validate import prepare
 
+    identity = runs_identity(scen)
+    for folder in reuse:
+        check_runs(Path(folder), identity, "--from")
+    check_runs(runs_dir, identity, flag)
     runs_dir.mkdir(parents=True, exist_ok=True)
+    if not (runs_dir / RUNS_STAMP).exists():
+        atomic_write(runs_dir / RUNS_STAMP, lambda tmp: Path(tmp).write_text(
+            json.dumps({"identity": identity, "scenario": scen.name, "source": str(scen.source)}, indent=1) + "\n"))
     setups = {s: prepare(scen, s) for s in seeds}
     todo, frames = [], []
     for seed in seeds:
         for name in policies:
             path = run_file(runs_dir, name, seed)
+            kept = next((Path(f) for f in reuse if run_file(Path(f), name, seed).exists()), None)
+            if not path.exists() and kept is not None:
+                for kind in ("rides", "moves", ""):  # the rows last: their presence marks the run done
+                    if (src := run_file(kept, name, seed, kind)).exists():
+                        atomic_write(run_file(runs_dir, name, seed, kind), lambda tmp, src=src: shutil.copyfile(src, tmp))
             if path.exists():
                 frames.append(pd.read_parquet(path))
                 continue
@@ -516,11 +589,18 @@ def run_calibrate(args) -> int:
     if own is not None and (Path(args.out) / "calibration.toml").resolve() == own:
         raise InputError("--out", None, f"{args.out} holds {own}, the calibration the scenario names: fitting again "
                                         f"would overwrite it (and a policy trained on it would no longer load); "
-                                        f"write to another folder (copy its runs/ there to reuse its SUMO runs)")
+                                        f"write to another folder (--from {args.out} reuses its SUMO runs)")
+    reuse = []
+    for folder in args.reuse:
+        if not (Path(folder) / "runs").is_dir():
+            raise InputError("--from", None, f"{folder} has no runs/ folder: not an --out folder of cdec-sumo calibrate")
+        if Path(folder).resolve() == Path(args.out).resolve():
+            raise InputError("--from", None, f"{folder} is --out itself (its runs are reused anyway)")
+        reuse.append(Path(folder) / "runs")
     out = make_out_dir(args.out)
     seeds = list(dict.fromkeys(list(args.fit_seeds) + list(args.test_seeds)))
     rows = collect(scen, list(args.policies), seeds, out / "runs", workers=args.workers, address=args.address,
-                   progress=not args.no_progress)
+                   progress=not args.no_progress, reuse=tuple(reuse))
     rows = rows[rows["policy"].isin(args.policies) & rows["seed"].isin(seeds)]
     rows["split"] = np.where(rows["seed"].isin(args.fit_seeds), "fit", "test")
     write_table(rows, out / "observations.parquet")
@@ -591,4 +671,4 @@ def run_calibrate(args) -> int:
 
 __all__ = ["add_calibrate_args", "run_calibrate", "run_rows", "ride_rows", "ride_times", "observations", "collect",
            "collected", "move_rows", "move_times", "exploration_policy", "run_file", "checkpoint_tag", "policy_label",
-           "fit_scenario", "DEFAULT_POLICIES", "NATIVE_MAX_TAXIS"]
+           "fit_scenario", "runs_identity", "check_runs", "DEFAULT_POLICIES", "NATIVE_MAX_TAXIS"]
