@@ -40,7 +40,6 @@ import sys
 from pathlib import Path
 
 import numpy as np
-import pandas as pd
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -64,40 +63,29 @@ def explore_policies(scen) -> list[str]:
     return list(DEFAULT_POLICIES) + ([NATIVE] if scen.fleet_size <= NATIVE_MAX_TAXIS else [])
 
 
-def scenario_naming(scen, cal_path: Path, out: Path) -> Path:
-    """``out``: a copy of the scenario's TOML (its network paths made absolute) naming ``cal_path``."""
-    src = Path(scen.source)
-    text = src.read_text()
-    for rel in ("../../networks", "../networks"):
-        text = text.replace(f'"{rel}', f'"{(src.parent / rel).resolve()}')
-    out.write_text(text + f'\n[calibration]\nfile = "{cal_path.resolve()}"\n')
-    return out
-
-
 def calibrated_scenario(name: str, scen, args, cache: Path) -> Path:
     """A copy of the scenario's TOML naming its calibration, fitted (again) to the cached runs
     as ``benchmarks/fidelity.py`` fits it (:func:`fidelity.fit_cached`)."""
     _, cal_path = fidelity.fit_cached(name, scen, explore_policies(scen), args.fit_seeds, cache, args.workers,
                                       args.address, args.fleet_stage)
-    return scenario_naming(scen, cal_path, cache / name / f"{name}-calibrated.toml")
+    return sumo_validate.scenario_naming(scen, cal_path, cache / name / f"{name}-calibrated.toml")
 
 
-def refitted_scenario(name: str, scen, args, cache: Path, learners: list[tuple[str, str]], round_: int) -> Path:
+def refitted_scenario(name: str, scen, args, cache: Path, learners: list[str], round_: int) -> Path:
     """Round ``round_`` of the on-policy loop: the calibration fitted to the first fit's runs and
     to the SUMO runs, on the fit seeds, of every earlier round's calibrated learners
-    (``learners``: (checkpoint, the scenario it was trained for)), made where missing and kept
-    with the first fit's in ``cache/<name>/calibration-runs``; a copy of the scenario naming it."""
+    (``learners``: their checkpoints), made where missing and kept
+    with the first fit's in ``cache/<name>/calibration-runs``; a copy of the scenario naming it.
+    A checkpoint explores whichever calibration it was trained on (its moves read the counts and
+    demand), so every run is made for the plain scenario, as ``cdec-sumo calibrate`` makes it."""
     from cdec_sumo.calibration import save_calibration
     from cdec_sumo.sumo.calibrate import collect, fit_scenario
 
     runs = cache / name / "calibration-runs"
     explore = explore_policies(scen)
-    parts = [collect(scen, explore, list(args.fit_seeds), runs, workers=args.workers, address=args.address)]
-    for ckpt, trained_for in learners:  # run as made for its own (calibrated) scenario: its checkpoint's check
-        parts.append(collect(load_scenario(trained_for), [ckpt], list(args.fit_seeds), runs, workers=args.workers,
-                             address=args.address))
-    cal = fit_scenario(pd.concat(parts, ignore_index=True), scen, fleet=args.fleet_stage)
-    cal.meta.update({"scenario": name, "policies": explore + [Path(c).name for c, _ in learners],
+    rows = collect(scen, explore + list(learners), list(args.fit_seeds), runs, workers=args.workers, address=args.address)
+    cal = fit_scenario(rows, scen, fleet=args.fleet_stage)
+    cal.meta.update({"scenario": name, "policies": explore + [Path(c).name for c in learners],
                      "fit_seeds": list(args.fit_seeds), "round": round_})
     path = cache / name / f"calibration-round{round_}.toml"
     save_calibration(cal, path)
@@ -105,27 +93,18 @@ def refitted_scenario(name: str, scen, args, cache: Path, learners: list[tuple[s
           f"on seeds {' '.join(map(str, args.fit_seeds))}: kappa {cal.kappa.min():.2f}..{cal.kappa.max():.2f}, "
           f"beta {cal.beta.min():.2f}..{cal.beta.max():.2f}, rho {cal.rho:.2f}, offer {cal.offer} ({sumo_validate.shown(path)})",
           flush=True)
-    return scenario_naming(scen, path, cache / name / f"{name}-calibrated-round{round_}.toml")
+    return sumo_validate.scenario_naming(scen, path, cache / name / f"{name}-calibrated-round{round_}.toml")
 
 
-
-
-def model_served(cal_toml: Path, name: str, spec: str, seed: int, episodes: int,
-                 policy_scenario: str | None = None) -> float:
-    """What the calibrated count model says ``name`` (a policy; ``spec``: what make_policy
-    reads, made for ``policy_scenario``, default the calibrated one) serves on seed ``seed``'s
-    demand and initial fleet: the mean over ``episodes``."""
-    import dataclasses
-
-    from cdec_sumo.domains.taxi import TaxiDomain
-    from cdec_sumo.sumo.validate import model_rollout, prepare, rollout_served
+def model_served(cal_toml: Path, spec: str, seed: int, episodes: int) -> float:
+    """What the calibrated count model says policy ``spec`` (a name, a checkpoint of any
+    calibration of the city, or sumo-native: its stand-in) serves on seed ``seed``'s demand and
+    initial fleet: the mean over ``episodes`` (:func:`~cdec_sumo.sumo.calibrate.modelled_served`)."""
+    from cdec_sumo.sumo.calibrate import modelled_served
+    from cdec_sumo.sumo.validate import prepare
 
     scen = load_scenario(cal_toml)
-    setup = prepare(scen, seed)
-    native = name == NATIVE
-    dom = TaxiDomain(scen, native=native) if native else setup.domain
-    policy = sumo_validate.policy_for("stay" if native else spec, scen, dom, policy_scenario)  # native: stay
-    return rollout_served(dom, model_rollout(dataclasses.replace(setup, domain=dom), policy, episodes))
+    return modelled_served(scen, spec, prepare(scen, seed), episodes)
 
 
 def main(argv=None) -> int:
@@ -176,7 +155,7 @@ def main(argv=None) -> int:
     train("-cal", cal, dom_cal, str(cal_toml))
     rounds = [("-cal", cal_toml)]  # (a learner's tag, the scenario it was trained for), by round
     for r in range(2, args.rounds + 1):
-        earlier = [(specs[a + tag], str(toml)) for tag, toml in rounds for a in LEARNERS]
+        earlier = [specs[a + tag] for tag, _ in rounds for a in LEARNERS]
         toml = refitted_scenario(name, plain, args, cache, earlier, r)
         scen_r = load_scenario(toml)
         train(f"-cal{r}", scen_r, make_domain(scen_r), str(toml))
@@ -202,7 +181,7 @@ def main(argv=None) -> int:
     requests = [next(r["served"] / r["rate"] for r in rows if r["seed"] == s and r["rate"] > 0) for s in args.seeds]
 
     models = [("model", cal_toml)] + ([(f"round {len(rounds)}", rounds[-1][1])] if len(rounds) > 1 else [])
-    modelled = {label: {n: np.mean([model_served(toml, n, specs.get(n, n), s, args.episodes, trained_for.get(n))
+    modelled = {label: {n: np.mean([model_served(toml, specs.get(n, n), s, args.episodes)
                                     for s in args.seeds]) for n in names}
                 for label, toml in models}
 

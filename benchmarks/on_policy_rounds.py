@@ -43,8 +43,8 @@ from cdec_sumo.calibration import neighbour_shares, predict, save_calibration  #
 from cdec_sumo.domains.taxi import TaxiDomain  # noqa: E402
 from cdec_sumo.parallel import add_parallel_args  # noqa: E402
 from cdec_sumo.scenario import load_scenario  # noqa: E402
-from cdec_sumo.sumo.calibrate import collect, collected, exploration_policy, fit_scenario, observations  # noqa: E402
-from cdec_sumo.sumo.validate import model_rollout, prepare, rollout_served  # noqa: E402
+from cdec_sumo.sumo.calibrate import collect, collected, fit_scenario, modelled_served, observations  # noqa: E402
+from cdec_sumo.sumo.validate import prepare  # noqa: E402
 import local_shares  # noqa: E402
 import sumo_validate  # noqa: E402
 
@@ -64,12 +64,7 @@ def modelled(scen_path: Path, policy: str, seeds: list[int], episodes: int) -> f
     """What the calibrated scenario's model says ``policy`` serves, from each seed's demand and
     initial counts (the mean of ``episodes`` episodes, then over the seeds)."""
     scen = load_scenario(scen_path)
-    vals = []
-    for seed in seeds:
-        setup = prepare(scen, seed)
-        act = exploration_policy(policy, scen, setup.domain)
-        vals.append(rollout_served(setup.domain, model_rollout(setup, act, episodes)))
-    return float(np.mean(vals))
+    return float(np.mean([modelled_served(scen, policy, prepare(scen, seed), episodes) for seed in seeds]))
 
 
 def one_step(cal, rows: pd.DataFrame, zones: list[str], W: np.ndarray, zone: int) -> dict:
@@ -127,8 +122,7 @@ def main(argv=None) -> int:
                          "fit_seeds": list(args.fit_seeds), "round": r})
         cal_path = folder / f"calibration-round{r}.toml"
         save_calibration(cal, cal_path)
-        scen_path = plain_path.with_name(f"round{r}.toml")
-        scen_path.write_text(plain_path.read_text() + f'\n[calibration]\nfile = "{cal_path.resolve()}"\n')
+        scen_path = sumo_validate.scenario_naming(plain, cal_path, plain_path.with_name(f"round{r}.toml"))
         scen = load_scenario(scen_path)
         ckpt = folder / f"{args.algo}-round{r}-{args.minutes:g}min.pt"
         sumo_validate.cached_learner(args.algo, f"round {r}: {args.algo}", scen, TaxiDomain(scen), ckpt, args.minutes)

@@ -127,6 +127,18 @@ def cached_learner(algo: str, label: str, scenario, domain, ckpt: Path, minutes:
     return policy
 
 
+def scenario_naming(scen, cal_path: Path, out: Path) -> Path:
+    """``out``: a copy of the scenario's TOML naming ``cal_path`` as its ``[calibration]`` (its
+    relative paths, ``"../..."``, made absolute, so that the copy may live anywhere)."""
+    import re
+
+    src = Path(scen.source)
+    src = src / "scenario.toml" if src.is_dir() else src
+    text = re.sub(r'"(\.\./[^"]*)"', lambda m: f'"{(src.parent / m.group(1)).resolve().as_posix()}"', src.read_text())
+    out.write_text(text + f'\n[calibration]\nfile = "{Path(cal_path).resolve().as_posix()}"\n')
+    return out
+
+
 def policy_for(spec: str, scen, domain, policy_scenario: str | None = None):
     """The policy ``spec`` (a name or checkpoint) made for ``policy_scenario`` (default ``scen``,
     whose domain is ``domain``), to run on ``scen``."""

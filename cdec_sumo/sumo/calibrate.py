@@ -117,6 +117,24 @@ def exploration_policy(name: str, scenario, domain):
     raise InputError("--policies", None, f"unknown policy {name!r}")
 
 
+def modelled_served(scen, policy: str, setup, episodes: int, periods: int | None = None, act=None) -> float:
+    """What the count model of ``scen`` (as its ``[calibration]`` makes it) says ``policy`` (an
+    exploration policy's name, :func:`exploration_policy`; sumo-native: its stand-in, stay on the
+    ``[native]`` service) serves from ``setup``'s demand and ``n_s(0)``, as ``validate`` compares:
+    the mean over ``episodes`` episodes of the first ``periods`` periods (default all). ``act``:
+    the policy, made already (a policy reads counts and demand, not the model's service)."""
+    import dataclasses
+
+    from ..domains.taxi import TaxiDomain
+    from .validate import NATIVE, model_rollout, rollout_served
+
+    native = policy == NATIVE
+    dom = TaxiDomain(scen, native=native)
+    if act is None:
+        act = exploration_policy("stay" if native else policy, scen, dom)
+    return rollout_served(dom, model_rollout(dataclasses.replace(setup, domain=dom), act, episodes), periods)
+
+
 # ---------------------------------------------------------------------- one run's observations
 def run_rows(domain, result, policy: str, seed: int) -> pd.DataFrame:
     """Per finished period and zone of one bridged SUMO run: nhat, requests, own, cross, lost,
@@ -446,12 +464,11 @@ def ranking_report(scen, cal_path: Path, test: pd.DataFrame, episodes: int) -> t
     against its stand-in: stay on the ``[native]`` service."""
     import dataclasses
 
-    from ..domains.taxi import TaxiDomain
     from ..stats import kendall_tau
-    from .validate import NATIVE, model_rollout, prepare, rollout_served
+    from .validate import NATIVE, prepare
 
-    calibrated = dataclasses.replace(scen, calibration=cal_path)
-    thesis = TaxiDomain(dataclasses.replace(scen, calibration=None))  # (the scenario may name an older fit)
+    models = {"thesis": dataclasses.replace(scen, calibration=None),  # (the scenario may name an older fit)
+              "calibrated": dataclasses.replace(scen, calibration=cal_path)}
     served: dict[str, dict[str, list[float]]] = {}
     setups = {}
     for (policy, seed), df in test.groupby(["policy", "seed"], sort=True):
@@ -463,8 +480,8 @@ def ranking_report(scen, cal_path: Path, test: pd.DataFrame, episodes: int) -> t
         row = served.setdefault(policy, {"sumo": [], "thesis": [], "calibrated": []})
         row["sumo"].append(float((df["own"] + df["cross"]).sum()))
         act = exploration_policy("stay" if native else policy, scen, setup.domain)
-        for side, dom in (("thesis", thesis), ("calibrated", TaxiDomain(calibrated, native=native))):
-            row[side].append(rollout_served(dom, model_rollout(dataclasses.replace(setup, domain=dom), act, episodes), h))
+        for side, model in models.items():
+            row[side].append(modelled_served(model, policy, setup, episodes, h, act))
     names = list(served)
     mean = {side: np.array([np.mean(served[n][side]) for n in names]) for side in ("sumo", "thesis", "calibrated")}
     w = max([14] + [len(policy_label(n)) for n in names])
@@ -533,7 +550,7 @@ def fit_plot(cal, test: pd.DataFrame, zones: list[str], W: np.ndarray, path: Pat
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from ..calibration import Calibration, drivers, predict
+    from ..calibration import Calibration, predict
 
     from .validate import NATIVE
 
@@ -671,4 +688,4 @@ def run_calibrate(args) -> int:
 
 __all__ = ["add_calibrate_args", "run_calibrate", "run_rows", "ride_rows", "ride_times", "observations", "collect",
            "collected", "move_rows", "move_times", "exploration_policy", "run_file", "checkpoint_tag", "policy_label",
-           "fit_scenario", "runs_identity", "check_runs", "DEFAULT_POLICIES", "NATIVE_MAX_TAXIS"]
+           "fit_scenario", "modelled_served", "runs_identity", "check_runs", "DEFAULT_POLICIES", "NATIVE_MAX_TAXIS"]
