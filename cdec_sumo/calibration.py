@@ -137,6 +137,22 @@ class Calibration:
     move_time: float = 0.0  # eta of the fleet stage: the share of its period a move made takes from its taxi
     fleet_sharpness: float = math.inf  # p of the fleet stage's smooth minimum
     offer: str = "equal"  # how a zone's spare is offered to its neighbours: "equal" shares, or "demand" (by their unmet)
+    explored: np.ndarray | None = None  # [Z] the most taxis the fit's runs had in a zone; None: no bound
+
+    def trusted(self, nhat: np.ndarray, moved: np.ndarray | None) -> tuple[np.ndarray, np.ndarray | None]:
+        """The taxis whose capacity the model credits, and of them those that moved in: in zone z
+        at most ``explored[z]``, the most the runs it was fitted to had there (of a crowd beyond
+        it, the fit has seen nothing: SUMO's crowds served less than ``kappa`` times more taxis
+        says, README), the movers in the same share. Who ends where still counts every taxi."""
+        if self.explored is None:
+            return nhat, moved
+        nhat = np.asarray(nhat, float)
+        kept = np.minimum(nhat, self.explored)
+        if moved is None:
+            return kept, None
+        with np.errstate(divide="ignore", invalid="ignore"):
+            share = np.where(nhat > 0, kept / np.where(nhat > 0, nhat, 1.0), 1.0)
+        return kept, np.asarray(moved, float) * share
 
     def fleet(self) -> tuple[float, float, float] | None:
         """``(K, eta, p)`` of the fleet stage (:func:`fleet_factor`), None where it has none."""
@@ -444,6 +460,9 @@ def save_calibration(cal: Calibration, path: Path) -> None:
         lines.append("made = [")
         lines += [f"  [{', '.join(num(v) for v in row)}]," for row in cal.made]
         lines.append("]")
+    if cal.explored is not None:
+        lines.append(_EXPLORED_NOTE)
+        lines.append(f"explored = [{', '.join(num(v) for v in cal.explored)}]")
     if cal.native is not None:
         lines.append("")
         lines.append("[native]  # fitted to runs of SUMO's own dispatch: the model's stand-in for it (stay)")
@@ -455,10 +474,29 @@ def save_calibration(cal: Calibration, path: Path) -> None:
         if cal.native.gamma is not None:
             lines.append("# gamma: share of what is still unmet that the spare taxis of the whole city serve")
             lines.append(f"gamma = [{', '.join(num(v) for v in cal.native.gamma)}]")
+        if cal.native.explored is not None:
+            lines.append(_EXPLORED_NOTE)
+            lines.append(f"explored = [{', '.join(num(v) for v in cal.native.explored)}]")
     from .outputs import atomic_write
 
     text = "\n".join(lines) + "\n"
     atomic_write(Path(path), lambda tmp: Path(tmp).write_text(text))
+
+
+_EXPLORED_NOTE = "# explored: the most taxis the fit's runs had in each zone; the model credits no capacity beyond it"
+
+
+def _explored(raw: dict, path: Path, prefix: str, Z: int) -> np.ndarray | None:
+    """``explored`` [Z] of a calibration table (files without one: None, no bound)."""
+    if "explored" not in raw:
+        return None
+    try:
+        v = np.asarray(raw["explored"], float)
+    except (TypeError, ValueError):
+        v = np.full(0, np.nan)
+    if v.shape != (Z,) or not (np.isfinite(v).all() and (v >= 0).all()):
+        raise InputError(str(path), f"{prefix}explored", f"must be {Z} non-negative numbers (taxis per zone)")
+    return v
 
 
 def _toml_str(s: str) -> str:
@@ -490,6 +528,7 @@ def load_calibration(path: Path, zone_ids: list[str], horizon: int) -> Calibrati
                 raise InputError(str(path), "native.gamma", f"must be {len(zone_ids)} numbers in [0, 1]")
             native.gamma = gamma
         native.sharpness = _sharpness(raw["native"], path, "native.")
+        native.explored = _explored(raw["native"], path, "native.", len(zone_ids))
     rho = raw.get("rho", 1.0)
     if isinstance(rho, bool) or not isinstance(rho, (int, float)) or not 0.0 <= rho <= 1.0:
         raise InputError(str(path), "rho", "must be a number in [0, 1]")
@@ -511,7 +550,7 @@ def load_calibration(path: Path, zone_ids: list[str], horizon: int) -> Calibrati
             fleet[key] = float(v)
     meta = {k: v for k, v in raw.items()
             if k not in ("format", "version", "zones", "kappa", "beta", "native", "rho", "sharpness", "made", "smooth",
-                         "fleet_trips", "move_time", "fleet_sharpness", "offer")}
+                         "fleet_trips", "move_time", "fleet_sharpness", "offer", "explored")}
     smooth = raw.get("smooth", "all")
     if smooth not in SMOOTH:
         raise InputError(str(path), "smooth", f"must be one of {', '.join(map(repr, SMOOTH))}")
@@ -519,7 +558,7 @@ def load_calibration(path: Path, zone_ids: list[str], horizon: int) -> Calibrati
     if offer not in OFFERS:
         raise InputError(str(path), "offer", f"must be one of {', '.join(map(repr, OFFERS))}")
     return Calibration(list(zones), kappa, beta, meta, native, rho=float(rho), sharpness=_sharpness(raw, path, ""),
-                       made=made, smooth=smooth, offer=offer, **fleet)
+                       made=made, smooth=smooth, offer=offer, explored=_explored(raw, path, "", len(zone_ids)), **fleet)
 
 
 def _sharpness(raw: dict, path: Path, prefix: str) -> float:
@@ -888,7 +927,7 @@ def fit(obs: Observations, horizon: int, W: np.ndarray, zones: list[str], sweeps
     K, eta, p = (math.inf, 0.0, math.inf) if stage is None else stage
     return Calibration(list(zones), kappa, beta, meta, gamma=gamma, rho=float(rho), sharpness=sharp,
                        made=fit_made(obs, horizon), smooth=smooth, fleet_trips=K, move_time=eta, fleet_sharpness=p,
-                       offer=offer)
+                       offer=offer, explored=obs.nhat.max(0) if len(obs) else None)
 
 
 def _least(fits: list[Calibration]) -> Calibration:
@@ -978,7 +1017,8 @@ def _grid(gamma: np.ndarray | None) -> np.ndarray | None:
 def predict(cal: Calibration, obs: Observations, W: np.ndarray) -> Service:
     """The calibrated model's service for each observation record (its ``nhat`` and ``d``)."""
     kappa = cal.kappa[np.minimum(obs.t, len(cal.kappa) - 1)]
-    return service(obs.nhat, obs.d, kappa, cal.beta, W, cal.gamma, moved=obs.moved, rho=cal.rho,
+    nhat, moved = cal.trusted(obs.nhat, obs.moved)
+    return service(nhat, obs.d, kappa, cal.beta, W, cal.gamma, moved=moved, rho=cal.rho,
                    sharpness=cal.sharpness, smooth=cal.smooth, fleet=cal.fleet(), offer=cal.offer)  # (nhat: the taxis there, see Observations)
 
 

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from cdec_sumo.calibration import (Calibration, Observations, drivers, fit, fit_made, fleet_factor, load_calibration,
-                                   neighbour_shares, present, save_calibration, service, smooth_min)
+                                   neighbour_shares, predict, present, save_calibration, service, smooth_min)
 from cdec_sumo.domains.taxi import TaxiDomain
 from cdec_sumo.errors import InputError
 from cdec_sumo.policies import Greedy, Mixture, Uniform
@@ -23,16 +23,18 @@ from test_sampler import _agreement_pvalues
 
 
 def _calibrated(tmp_path, kappa, beta, rho=1.0, sharpness=math.inf, made=None, smooth="all", fleet=None,
-                offer="equal", **overrides) -> TaxiDomain:
+                offer="equal", explored=None, **overrides) -> TaxiDomain:
     """The tiny scenario calibrated with these parameters (``fleet``: the fleet stage's (K, eta, p);
-    ``offer``: the neighbours' offer)."""
+    ``offer``: the neighbours' offer; ``explored``: the most taxis per zone it credits)."""
     scen = load_scenario("scenarios/tiny", **overrides)
     shape = (scen.horizon, scen.n_zones)
     stage = {} if fleet is None else dict(zip(("fleet_trips", "move_time", "fleet_sharpness"), fleet))
     cal = Calibration(list(scen.zone_ids), np.broadcast_to(np.asarray(kappa, float), shape).copy(),
                       np.broadcast_to(np.asarray(beta, float), (scen.n_zones,)).copy(), rho=rho, sharpness=sharpness,
                       made=None if made is None else np.broadcast_to(np.asarray(made, float), shape).copy(),
-                      smooth=smooth, offer=offer, **stage)
+                      smooth=smooth, offer=offer, **stage,
+                      explored=None if explored is None else np.broadcast_to(np.asarray(explored, float),
+                                                                             (scen.n_zones,)).copy())
     path = tmp_path / "calibration.toml"
     save_calibration(cal, path)
     return TaxiDomain(dataclasses.replace(scen, calibration=path))
@@ -108,6 +110,15 @@ def test_file_round_trip_and_bad_files(tmp_path):
         (tmp_path / "bad_fleet.toml").write_text(fleet_text.replace(old, new))
         with pytest.raises(InputError, match=key):
             load_calibration(tmp_path / "bad_fleet.toml", list(scen.zone_ids), scen.horizon)
+    assert back.explored is None and "explored" not in text  # files before it: no bound
+    cal.explored = rng.uniform(1, 9, scen.n_zones)
+    save_calibration(cal, tmp_path / "explored.toml")
+    np.testing.assert_allclose(load_calibration(tmp_path / "explored.toml", list(scen.zone_ids), scen.horizon).explored,
+                               cal.explored, rtol=1e-5)
+    (tmp_path / "bad_explored.toml").write_text((tmp_path / "explored.toml").read_text().replace("explored = [",
+                                                                                               "explored = [-2, "))
+    with pytest.raises(InputError, match="explored"):
+        load_calibration(tmp_path / "bad_explored.toml", list(scen.zone_ids), scen.horizon)
     (tmp_path / "junk.toml").write_text("kappa = [")
     with pytest.raises(InputError, match="cannot read"):
         load_calibration(tmp_path / "junk.toml", list(scen.zone_ids), scen.horizon)
@@ -159,16 +170,21 @@ def test_calibration_changes_the_model(tmp_path):
     assert served[1] > 1.3 * served[0]
 
 
-@pytest.mark.parametrize("busy, made, fleet, offer", [(0, False, False, "equal"), (2, False, False, "equal"),
-                                                      (0, True, False, "equal"), (2, True, False, "equal"),
-                                                      (0, True, True, "equal"), (2, True, False, "demand"),
-                                                      (2, True, True, "pooled")],
+@pytest.mark.parametrize("busy, made, fleet, offer, explored", [(0, False, False, "equal", False),
+                                                                (2, False, False, "equal", False),
+                                                                (0, True, False, "equal", False),
+                                                                (2, True, False, "equal", False),
+                                                                (0, True, True, "equal", False),
+                                                                (2, True, False, "demand", False),
+                                                                (2, True, True, "pooled", False),
+                                                                (0, True, False, "pooled", True)],
                          ids=["C=0", "C=2", "C=0-made", "C=2-made", "C=0-made-fleet", "C=2-made-demand",
-                              "C=2-made-fleet-pooled"])
-def test_calibrated_sampler_matches_agent_based_in_distribution(tmp_path, busy, made, fleet, offer):
+                              "C=2-made-fleet-pooled", "C=0-made-pooled-explored"])
+def test_calibrated_sampler_matches_agent_based_in_distribution(tmp_path, busy, made, fleet, offer, explored):
     """(``made``: moves not all made, a share per period and zone; with the "arrivals" form.
     ``fleet``: with a fleet stage that binds, 0.6 trips per taxi there less 0.4 a move.
-    ``offer``: the neighbours' offer split by their unmet passengers.)"""
+    ``offer``: the neighbours' offer split by their unmet passengers. ``explored``: no capacity
+    credited beyond 4 taxis a zone, which binds.)"""
     kw = dict(max_busy_periods=2, period_s=240.0) if busy else {}
     rng = np.random.default_rng(1)
     kappa, beta = rng.uniform(0.8, 2.5, 9), rng.uniform(0.2, 0.9, 9)
@@ -176,7 +192,14 @@ def test_calibrated_sampler_matches_agent_based_in_distribution(tmp_path, busy, 
     domain = _calibrated(tmp_path, kappa, beta, rho=0.5, sharpness=1.5, fleet_size=30,
                          made=rng.uniform(0.3, 1.0, (H, 9)) if made else None,
                          smooth="arrivals" if made else "all", fleet=(0.6, 0.4, 4.0) if fleet else None, offer=offer,
-                         **kw)
+                         explored=4.0 if explored else None, **kw)
+    if explored:  # the bound binds: crowds of more than 4 taxis, and less served than without it
+        ro = sample_episodes(domain, Greedy(), 4, np.random.default_rng(0))
+        n_sa, d_t = ro.counts.n_sa[:, 1].astype(float), ro.demand[:, 1]
+        assert (domain.incoming(n_sa) > 4).any()
+        free = TaxiDomain(domain.scenario)
+        free.calibration = dataclasses.replace(domain.calibration, explored=None)
+        assert domain._pickup(n_sa, d_t, 1)[4].sum() < free._pickup(n_sa, d_t, 1)[4].sum()
     if fleet:  # the stage binds: it serves less than the zones' service alone
         ro = sample_episodes(domain, Greedy(), 4, np.random.default_rng(0))
         n_sa, d_t = ro.counts.n_sa[:, 1].astype(float), ro.demand[:, 1]
@@ -192,14 +215,15 @@ def _without_fleet(domain: TaxiDomain) -> TaxiDomain:
     return other
 
 
-@pytest.mark.parametrize("fleet, offer", [(None, "equal"), ((0.8, 0.5, 2.0), "equal"), (None, "demand"),
-                                         ((0.8, 0.5, 2.0), "pooled")],
-                         ids=["zones", "fleet", "demand", "fleet-pooled"])
-def test_calibrated_episodes_are_in_omega(tmp_path, fleet, offer):
+@pytest.mark.parametrize("fleet, offer, explored", [(None, "equal", None), ((0.8, 0.5, 2.0), "equal", None),
+                                                   (None, "demand", None), ((0.8, 0.5, 2.0), "pooled", None),
+                                                   (None, "pooled", 3.0)],
+                         ids=["zones", "fleet", "demand", "fleet-pooled", "pooled-explored"])
+def test_calibrated_episodes_are_in_omega(tmp_path, fleet, offer, explored):
     rng = np.random.default_rng(2)
     kappa, beta = rng.uniform(0.5, 3.0, 9), rng.uniform(0, 1, 9)
     domain = _calibrated(tmp_path, kappa, beta, fleet_size=40, max_busy_periods=1, period_s=600.0,
-                         made=rng.uniform(0.2, 1.0, 9), fleet=fleet, offer=offer)
+                         made=rng.uniform(0.2, 1.0, 9), fleet=fleet, offer=offer, explored=explored)
     ro = sample_episodes(domain, Mixture(0.5), 8, np.random.default_rng(4))
     ro.counts.validate(40, domain.valid)
     # The transition of every (state, action) is a distribution, and the served trips never
@@ -492,6 +516,30 @@ def test_fit_recovers_known_parameters_from_the_models_own_data(tmp_path):
     # data made with the equal offer: the fit that tries both keeps it
     assert fit(obs, domain.horizon, W, list(domain.scenario.zone_ids), sweeps=3, ridge=0.0, sharpness=cal.sharpness,
                smooth=cal.smooth).offer == "equal"
+
+
+def test_the_fit_credits_no_capacity_beyond_the_crowds_its_runs_had(tmp_path):
+    """``explored`` is the most taxis the fit's records had in each zone: within it the fitted
+    service is the unbounded one (the fit's own records never reach past it), beyond it a zone
+    serves what that many taxis serve, however many more crowd in; its movers in the same share."""
+    rng = np.random.default_rng(7)
+    Z = 9
+    domain = _calibrated(tmp_path, rng.uniform(0.6, 2.5, Z), rng.uniform(0.2, 0.9, Z), rho=0.6, fleet_size=25)
+    W = neighbour_shares(domain.scenario.neighbors, Z)
+    obs = _model_data(domain, W, rng, rho=0.6)
+    cal = fit(obs, domain.horizon, W, list(domain.scenario.zone_ids), sweeps=2, ridge=0.0, sharpness=math.inf,
+              offer="pooled")
+    np.testing.assert_array_equal(cal.explored, obs.nhat.max(0))
+    free = dataclasses.replace(cal, explored=None)
+    np.testing.assert_allclose(predict(cal, obs, W).served, predict(free, obs, W).served)
+    crowd = dataclasses.replace(obs, nhat=obs.nhat.copy(), d=obs.d + 50.0, moved=obs.movers().copy())
+    z = int(np.argmax(cal.kappa.mean(0)))
+    crowd.nhat[:, z] = 3 * cal.explored[z]
+    crowd.moved[:, z] = 2 * cal.explored[z]  # two thirds of them moved in
+    at_edge = dataclasses.replace(crowd, nhat=crowd.nhat.copy(), moved=crowd.moved.copy())
+    at_edge.nhat[:, z], at_edge.moved[:, z] = cal.explored[z], 2 * cal.explored[z] / 3
+    np.testing.assert_allclose(predict(cal, crowd, W).served, predict(cal, at_edge, W).served)
+    assert predict(free, crowd, W).served.sum() > predict(cal, crowd, W).served.sum() + 1.0
 
 
 @pytest.mark.parametrize("offer, seed, beta_low, worse", [("demand", 17, 0.5, ("equal",)),

@@ -92,22 +92,25 @@ def test_global_critic_calibration_puts_parameters_at_unit_scale(write_scenario)
     assert float(critic.value_scale) == pytest.approx(90.0 / domain.n_zones)
 
 
-@pytest.mark.parametrize("smooth,sharpness,fleet,offer", [("all", 0.75, None, "equal"), ("arrivals", 1.5, None, "equal"),
-                                                          ("all", 1.5, (0.7, 0.4, 4.0), "equal"),
-                                                          ("arrivals", 0.75, None, "demand"),
-                                                          ("all", 1.5, None, "pooled"), ("all", 0.75, (0.7, 0.4, 4.0), "pooled")])
-def test_a_calibrated_critic_serves_what_the_calibrated_domain_serves(tmp_path, smooth, sharpness, fleet, offer):
+@pytest.mark.parametrize("smooth,sharpness,fleet,offer,explored",
+                         [("all", 0.75, None, "equal", None), ("arrivals", 1.5, None, "equal", None),
+                          ("all", 1.5, (0.7, 0.4, 4.0), "equal", None), ("arrivals", 0.75, None, "demand", None),
+                          ("all", 1.5, None, "pooled", None), ("all", 0.75, (0.7, 0.4, 4.0), "pooled", None),
+                          ("arrivals", 1.5, (0.7, 0.4, 4.0), "pooled", 5.0), ("all", 0.75, None, "demand", 5.0)])
+def test_a_calibrated_critic_serves_what_the_calibrated_domain_serves(tmp_path, smooth, sharpness, fleet, offer,
+                                                                      explored):
     """Under calibration the global critic's structure is the domain's own service (capacity per
     taxi, a moved taxi's share of it, the moves made, the smooth saturation, the neighbours'
-    stage), so MCAC's and CCAC's count gradients follow the model they learn on; its slopes stay
-    finite where counts are 0."""
+    stage, no capacity beyond the explored crowds), so MCAC's and CCAC's count gradients follow
+    the model they learn on; its slopes stay finite where counts are 0."""
     from test_calibration import _calibrated
 
     rng = np.random.default_rng(4)
     probe = _calibrated(tmp_path, 1.0, 0.0)
     Z, S, A, H = probe.n_zones, probe.n_states, probe.n_actions, probe.horizon
     domain = _calibrated(tmp_path, rng.uniform(0.8, 2.5, Z), rng.uniform(0.2, 0.9, Z), rho=0.4,
-                         sharpness=sharpness, made=rng.uniform(0.3, 1.0, Z), smooth=smooth, fleet=fleet, offer=offer)
+                         sharpness=sharpness, made=rng.uniform(0.3, 1.0, Z), smooth=smooth, fleet=fleet, offer=offer,
+                         explored=explored)
     critic = TaxiGlobalCritic(domain).double()
     B = 6
     d = domain.sample_global(rng, B)  # [B, H, Z, Z]
@@ -134,9 +137,12 @@ def test_a_calibrated_critic_keeps_only_the_fitted_parameters_in_its_state(tmp_p
     assert plain == thesis | {"kappa", "beta", "shares"}
 
 
-@pytest.mark.parametrize("smooth,sharpness,offer", [("all", 0.75, "equal"), ("arrivals", math.inf, "equal"),
-                                                    ("all", 0.75, "demand"), ("all", 1.5, "pooled")])
-def test_a_calibrated_critics_next_counts_are_the_domains_expected_next_counts(tmp_path, smooth, sharpness, offer):
+@pytest.mark.parametrize("smooth,sharpness,offer,explored", [("all", 0.75, "equal", None),
+                                                             ("arrivals", math.inf, "equal", None),
+                                                             ("all", 0.75, "demand", None), ("all", 1.5, "pooled", None),
+                                                             ("all", 1.5, "pooled", 6.0)])
+def test_a_calibrated_critics_next_counts_are_the_domains_expected_next_counts(tmp_path, smooth, sharpness, offer,
+                                                                               explored):
     """With its destination split set to the demand's, the global critic's next free counts are
     the calibrated domain's expected next counts ``sum n_sa P``: its taxis leave the zones the
     domain's drivers leave (idle neighbours drive trips a zone has no taxis for; several trips
@@ -148,7 +154,8 @@ def test_a_calibrated_critics_next_counts_are_the_domains_expected_next_counts(t
     probe = _calibrated(tmp_path, 1.0, 0.0)
     Z, H = probe.n_zones, probe.horizon
     domain = _calibrated(tmp_path, rng.uniform(1.2, 3.0, Z), rng.uniform(0.3, 0.9, Z), rho=0.5,
-                         sharpness=sharpness, made=rng.uniform(0.4, 1.0, Z), smooth=smooth, offer=offer)
+                         sharpness=sharpness, made=rng.uniform(0.4, 1.0, Z), smooth=smooth, offer=offer,
+                         explored=explored)
     assert domain.max_busy == 0
     critic = TaxiGlobalCritic(domain).double()
     B = 8

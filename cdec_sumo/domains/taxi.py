@@ -147,7 +147,8 @@ class TaxiDomain(Domain):
             if cal is None:
                 p_pick = np.where(nhat > 0, np.minimum(dz / nhat, 1.0), (dz > 0).astype(float))  # eq. A.1
                 return dz, nhat, p_pick, q, np.minimum(dz, nhat), None
-            sv = service(nhat, dz, cal.kappa_at(t), cal.beta, self._shares, cal.gamma, moved=moved, rho=cal.rho,
+            able, moved = cal.trusted(nhat, moved)  # (a crowd beyond what the fit saw: no more capacity)
+            sv = service(able, dz, cal.kappa_at(t), cal.beta, self._shares, cal.gamma, moved=moved, rho=cal.rho,
                          sharpness=cal.sharpness, smooth=cal.smooth, fleet=cal.fleet(), offer=cal.offer)
             # Who drives which trip (one trip per taxi where there are taxis for it): a taxi with
             # work ends where its trip, or one of its trips, ends.

@@ -271,6 +271,8 @@ class TaxiGlobalCritic(nn.Module):
             # (made from the domain, not kept in checkpoints: those of earlier versions still load)
             made = np.ones((H, Z)) if cal.made is None else cal.made
             self.register_buffer("made", torch.as_tensor(made, dtype=torch.float32), persistent=False)  # [H, Z]
+            explored = np.full(Z, np.inf) if cal.explored is None else cal.explored  # (as made)
+            self.register_buffer("explored", torch.as_tensor(explored, dtype=torch.float32), persistent=False)
             moves = free & (np.arange(A)[None, :] > 0)  # (state, slot) rows that move a free taxi
             self.register_buffer("moves", torch.as_tensor(moves.ravel(), dtype=torch.float32), persistent=False)
             origin = np.zeros((S * A, Z), np.float32)  # a move not made: its taxi stays in its zone
@@ -304,15 +306,18 @@ class TaxiGlobalCritic(nn.Module):
         moved = gone @ self.arrive
         nhat = (flat * (1.0 - self.moves)) @ self.arrive + moved
         stuck = (flat * self.moves * (1.0 - made_rows)) @ self.origin
+        # the taxis whose capacity the model credits (cdec_sumo.calibration.Calibration.trusted)
+        able = torch.minimum(nhat, self.explored)
+        able_in = moved * torch.where(nhat > 0, able / nhat.clamp(min=1e-9), torch.ones_like(nhat))
         if self.offer == "pooled":
-            own, cross, per, used = self._pooled(nhat, dz, kappa * (nhat - (1.0 - self.rho) * moved))
+            own, cross, per, used = self._pooled(nhat, dz, kappa * (able - (1.0 - self.rho) * able_in))
         elif self.smooth == "arrivals":
-            cap_here, cap_in = kappa * (nhat - moved), kappa * self.rho * moved
+            cap_here, cap_in = kappa * (able - able_in), kappa * self.rho * able_in
             own = torch.minimum(dz, cap_here)
             own = own + smooth_min_t(dz - own, cap_in, self.sharpness)
             cap = cap_here + cap_in
         else:
-            cap = kappa * (nhat - (1.0 - self.rho) * moved)
+            cap = kappa * (able - (1.0 - self.rho) * able_in)
             own = smooth_min_t(dz, cap, self.sharpness)
         if self.offer != "pooled":
             per, u = cap - own, None  # the neighbours' offer, as the domain's (cdec_sumo.calibration.offered)
@@ -325,7 +330,7 @@ class TaxiGlobalCritic(nn.Module):
         if self.fleet is not None:  # every zone's service scaled by the fleet's budget, as the domain's
             K, eta, p = self.fleet
             total = (own + cross).sum(-1, keepdim=True)
-            budget = K * (nhat.sum(-1, keepdim=True) - eta * moved.sum(-1, keepdim=True)).clamp(min=0.0)
+            budget = K * (able.sum(-1, keepdim=True) - eta * able_in.sum(-1, keepdim=True)).clamp(min=0.0)
             f = smooth_min_t(total, budget, p) / total.clamp(min=1e-6)
             own, cross = own * f, cross * f
             if self.offer == "pooled":
