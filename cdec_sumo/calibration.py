@@ -48,6 +48,12 @@ stays exact; every learner runs unchanged):
   10 minutes), -0.2% and -1.6%. Fitted on request only (``fit(..., fleet=True)``, ``calibrate
   --fleet-stage``), and then kept only where it pays for its parameters: out of sample it has
   not paid yet (README, "Calibrating the count model").
+- ``explored[z]``: the most taxis the fit's records had in zone z (measured, not fitted). Every
+  stage sees at most that many taxis of a zone (``nhat`` clipped, its movers in the same share:
+  :meth:`Calibration.trusted`); who ends where still counts every taxi. The fit's own records
+  never exceed it, so the fit is the same with it; a crowd no exploration run made is credited
+  with no more than the largest the fit saw: a learner maximises the model, and ``kappa`` times a
+  crowd over-predicted every such learner on a spider city by 19-30% (with it: 3-4%; README).
 
 One period, per zone (``nhat`` taxis arriving, ``d`` passengers, ``N(n)`` neighbours of n)::
 
@@ -93,13 +99,13 @@ A taxi has had work with probability (its zone's taxis that drive a trip) / ``nh
 in the destination of one of its zone's driven trips (drawn in proportion). The zone's fares
 are its taxis' local rewards, shared by the capacity each brings (1 for a taxi that stayed,
 ``rho`` for one that moved in: ``TaxiDomain.local_reward``). This moves no passenger: what is served is the service's. With ``kappa = 1``, ``beta = 0`` (and
-``rho = 1``, ``p = inf``, ``made`` None, no fleet stage, any offer) this is eq. A.1 exactly; a scenario with no ``[calibration]`` does not
+``rho = 1``, ``p = inf``, ``made`` None, no fleet stage, no ``explored``, any offer) this is eq. A.1 exactly; a scenario with no ``[calibration]`` does not
 use this module at all.
 
 The file (``calibration.toml``, written by ``cdec-sumo calibrate``, named by a scenario's
 ``[calibration] file``) holds ``zones``, ``kappa`` (one row per period) and ``beta`` (and
 optionally ``rho``, ``sharpness``, ``smooth``, ``made``, and ``fleet_trips``, ``move_time``,
-``fleet_sharpness`` together, and ``offer``), plus how they were fitted. :func:`fit` estimates the parameters from per-period, per-zone observations.
+``fleet_sharpness`` together, ``offer`` and ``explored``), plus how they were fitted. :func:`fit` estimates the parameters from per-period, per-zone observations.
 Imports numpy only (and tomllib to read).
 """
 

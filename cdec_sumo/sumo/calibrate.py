@@ -641,6 +641,9 @@ def run_calibrate(args) -> int:
             f"neighbours: spare taxis in equal shares or by their unmet demand, or pooled over zone and neighbours)"
             + ("" if cal.made is None else f", made {cal.made.min():.2f}..{cal.made.max():.2f} (the share of "
                f"a zone's moves that taxis make; the others are busy all period)")
+            + ("" if cal.explored is None else f", explored {cal.explored.min():.0f}..{cal.explored.max():.0f} taxis "
+               f"(the most a zone had in the fit runs: the model credits no capacity to more; a policy that crowds "
+               f"a zone beyond it is told so only by its own runs, the on-policy round)")
             + ("" if not args.fleet_stage else
                "; no fleet stage (it did not lower the error enough to pay for its parameters)" if cal.fleet() is None
                else f"; fleet stage: the city serves at most {cal.fleet_trips:.2f} trips per taxi there and period, "
