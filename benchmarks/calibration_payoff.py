@@ -78,17 +78,14 @@ def refitted_scenario(name: str, scen, args, cache: Path, learners: list[str], r
     with the first fit's in ``cache/<name>/calibration-runs``; a copy of the scenario naming it.
     A checkpoint explores whichever calibration it was trained on (its moves read the counts and
     demand), so every run is made for the plain scenario, as ``cdec-sumo calibrate`` makes it."""
-    from cdec_sumo.calibration import save_calibration
-    from cdec_sumo.sumo.calibrate import collect, fit_scenario
+    from cdec_sumo.sumo.calibrate import collect
 
     runs = cache / name / "calibration-runs"
     explore = explore_policies(scen)
     rows = collect(scen, explore + list(learners), list(args.fit_seeds), runs, workers=args.workers, address=args.address)
-    cal = fit_scenario(rows, scen, fleet=args.fleet_stage)
-    cal.meta.update({"scenario": name, "policies": explore + [Path(c).name for c in learners],
-                     "fit_seeds": list(args.fit_seeds), "round": round_})
     path = cache / name / f"calibration-round{round_}.toml"
-    save_calibration(cal, path)
+    cal = fidelity.fitted(path, rows, scen, args.fleet_stage, {"scenario": name, "policies": explore + [
+        Path(c).name for c in learners], "fit_seeds": list(args.fit_seeds), "round": round_})
     print(f"round {round_}: calibration fitted to {len(explore)} exploration policies and {len(learners)} learned ones "
           f"on seeds {' '.join(map(str, args.fit_seeds))}: kappa {cal.kappa.min():.2f}..{cal.kappa.max():.2f}, "
           f"beta {cal.beta.min():.2f}..{cal.beta.max():.2f}, rho {cal.rho:.2f}, offer {cal.offer} ({sumo_validate.shown(path)})",

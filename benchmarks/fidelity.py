@@ -137,19 +137,54 @@ def model_errors(row: dict, spec: str, calibration: Path, episodes: int) -> dict
     return out
 
 
+def fit_key(rows: pd.DataFrame, fleet: bool) -> str:
+    """A digest of what a fit of ``rows`` depends on: the rows, the fleet-stage flag and the
+    fitting code's source (``cdec_sumo/calibration.py``, ``cdec_sumo/sumo/calibrate.py``)."""
+    import hashlib
+
+    h = hashlib.sha256(pd.util.hash_pandas_object(rows, index=False).to_numpy().tobytes())
+    h.update(f"fleet={bool(fleet)}".encode())
+    for src in ("cdec_sumo/calibration.py", "cdec_sumo/sumo/calibrate.py"):
+        h.update((ROOT / src).read_bytes())
+    return h.hexdigest()
+
+
+def fitted(path: Path, rows: pd.DataFrame, scen, fleet: bool, meta: dict):
+    """The calibration of ``rows`` (:func:`~cdec_sumo.sumo.calibrate.fit_scenario`) written to
+    ``path``, or the one there already where the same code fitted it to the same rows (the
+    digest beside it, ``<path>.fitkey``, :func:`fit_key`): a rerun skips a fit of minutes (grid9:
+    ~7). A fit that gives the file's very bytes leaves it as it is, so the checkpoints trained on
+    it (their check hashes it) still load."""
+    import os
+
+    from cdec_sumo.calibration import load_calibration
+
+    key, stamp = fit_key(rows, fleet), path.with_name(path.name + ".fitkey")
+    if path.exists() and stamp.exists() and stamp.read_text() == key:
+        return load_calibration(path, list(scen.zone_ids), scen.horizon)
+    cal = fit_scenario(rows, scen, fleet=fleet)  # (fleet: --fleet-stage)
+    cal.meta.update(meta)
+    new = path.with_name(path.name + ".new")
+    save_calibration(cal, new)
+    if path.exists() and path.read_bytes() == new.read_bytes():
+        new.unlink()
+    else:
+        os.replace(new, path)
+    stamp.write_text(key)
+    return cal
+
+
 def fit_cached(name: str, scen, explore: list[str], fit_seeds: list[int], cache: Path, workers: int = 1,
                address: str | None = None, fleet: bool = False):
     """``(calibration, path)``: the scenario's calibration fitted to the runs of ``explore`` on
     ``fit_seeds`` (made where missing and kept as ``cdec-sumo calibrate`` keeps them, in
-    ``cache/<name>/calibration-runs``), written to ``cache/<name>/calibration.toml``. Fitted
-    again every time (seconds to minutes), so the file is always the current code's fit of the
-    cached runs; a learner trained on an older fit is trained again (its checkpoint's check)."""
+    ``cache/<name>/calibration-runs``), written to ``cache/<name>/calibration.toml``, always the
+    current code's fit of the cached runs (:func:`fitted`: fitted again where the code or the
+    runs changed); a learner trained on an older fit is trained again (its checkpoint's check)."""
     rows = collect(scen, explore, list(fit_seeds), cache / name / "calibration-runs", workers=workers,
                    address=address)
-    cal = fit_scenario(rows, scen, fleet=fleet)  # (fleet: --fleet-stage)
-    cal.meta.update({"scenario": name, "policies": list(explore), "fit_seeds": list(fit_seeds)})
     path = cache / name / "calibration.toml"
-    save_calibration(cal, path)
+    cal = fitted(path, rows, scen, fleet, {"scenario": name, "policies": list(explore), "fit_seeds": list(fit_seeds)})
     return cal, path
 
 
