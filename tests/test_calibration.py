@@ -902,6 +902,35 @@ def test_calibrating_from_an_earlier_folder_reuses_its_runs_and_refuses_another_
     assert "no runs/ folder" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("algo", ["mcac", "ccac"])
+def test_a_policy_learned_on_a_calibrated_model_explores_for_the_plain_scenario(tmp_path, algo):
+    """MCAC's and CCAC's global critic keeps the calibration in its state, but acting needs the
+    actor alone: their checkpoint, trained on a calibrated scenario, explores for the scenario
+    without it (the benchmarks' on-policy round) and moves as it does for its own."""
+    from cdec_sumo.cli import main
+    from cdec_sumo.learn.checkpoint import TRAINED_ON, load_policy
+    from cdec_sumo.sumo.calibrate import exploration_policy
+
+    rng = np.random.default_rng(3)
+    _calibrated(tmp_path, rng.uniform(0.8, 2.5, 9), rng.uniform(0.2, 0.9, 9), rho=0.5, offer="pooled", explored=5.0)
+    scen_file = tmp_path / "tiny.toml"
+    scen_file.write_text(Path("scenarios/tiny/scenario.toml").read_text()
+                         + f'\n[calibration]\nfile = "{tmp_path / "calibration.toml"}"\n')
+    out = tmp_path / "t"
+    assert main(["train", str(scen_file), "--algo", algo, "--iters", "2", "--batch", "2", "--out", str(out),
+                 "--no-progress"]) == 0
+    ckpt = out / "checkpoint.pt"
+    plain = load_scenario("scenarios/tiny")
+    dom = TaxiDomain(plain)
+    mine = exploration_policy(str(ckpt), plain, dom)
+    trained_for = load_scenario(scen_file)
+    own = load_policy(ckpt, trained_for, TaxiDomain(trained_for))
+    ro = sample_episodes(dom, mine, 3, np.random.default_rng(5))
+    again = sample_episodes(dom, own, 3, np.random.default_rng(5))
+    np.testing.assert_array_equal(ro.counts.n_sa, again.counts.n_sa)
+    assert load_policy(ckpt, plain, dom, ignore=TRAINED_ON) is not None
+
+
 def test_a_checkpoints_exploration_runs_are_named_by_its_digest(tmp_path):
     """A learned policy explores too (a checkpoint path in --policies): its kept SUMO run is named
     by the checkpoint's stem and digest, not by its path (which made folders), and a checkpoint

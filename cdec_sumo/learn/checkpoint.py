@@ -139,19 +139,29 @@ def check_compatible(meta: dict, scenario, domain, path: str | os.PathLike, igno
         raise InputError(path, "n_states/n_actions", "do not match the scenario's domain")
 
 
-def load_learner(path: str | os.PathLike, scenario, domain, ignore: tuple[str, ...] = ()) -> tuple[Learner, dict]:
-    """The learner of a checkpoint, restored to its saved iteration, and the metadata
-    (``ignore``: as :func:`check_compatible`)."""
+def _restored(path, scenario, domain, ignore: tuple[str, ...], actor_only: bool) -> tuple[Learner, dict]:
+    """``(learner, meta)``: the checkpoint's learner built for ``domain`` with its saved state
+    (``actor_only``: the actor's alone)."""
     meta, state = read_checkpoint(path)
     check_compatible(meta, scenario, domain, path, ignore)
     hp = HyperParams.from_dict(meta["hparams"], source=str(path), prefix="hparams.")
     with torch.random.fork_rng():  # building the networks must not reseed the caller's torch
         learner = make_learner(meta["algo"], domain, hp, int(meta.get("seed", 0)))
     try:
-        learner.load_state_dict(state)
+        if actor_only:
+            learner.policy.load_state_dict(state["policy"])
+        else:
+            learner.load_state_dict(state)
     except (KeyError, RuntimeError, ValueError, TypeError, AttributeError, IndexError) as err:
         reason = str(err).splitlines()[0] if str(err) else type(err).__name__
         raise InputError(path, "state", f"does not fit {meta['algo']}'s networks ({reason})") from None
+    return learner, meta
+
+
+def load_learner(path: str | os.PathLike, scenario, domain, ignore: tuple[str, ...] = ()) -> tuple[Learner, dict]:
+    """The learner of a checkpoint, restored to its saved iteration, and the metadata
+    (``ignore``: as :func:`check_compatible`)."""
+    learner, meta = _restored(path, scenario, domain, ignore, actor_only=False)
     learner.iteration = int(meta["iteration"])
     try:
         learner.set_rng_state(meta["rng"])
@@ -162,7 +172,9 @@ def load_learner(path: str | os.PathLike, scenario, domain, ignore: tuple[str, .
 
 def load_policy(path: str | os.PathLike, scenario, domain, ignore: tuple[str, ...] = ()) -> TorchPolicy:
     """The trained policy of a checkpoint, ready for the sampler or the SUMO bridge (``ignore``:
-    as :func:`check_compatible`)."""
-    learner, meta = load_learner(path, scenario, domain, ignore)
+    as :func:`check_compatible`). Only the actor is restored: acting needs nothing else, and a
+    global critic's state holds the calibration it was trained on (MCAC's, CCAC's), so a policy
+    trained on a calibrated model may act where the model is another (``ignore=TRAINED_ON``)."""
+    learner, meta = _restored(path, scenario, domain, ignore, actor_only=True)
     return TorchPolicy(learner.policy, f"{meta['algo']}@{Path(path).name}")
 
