@@ -141,7 +141,7 @@ def check_compatible(meta: dict, scenario, domain, path: str | os.PathLike, igno
 
 def _restored(path, scenario, domain, ignore: tuple[str, ...], actor_only: bool) -> tuple[Learner, dict]:
     """``(learner, meta)``: the checkpoint's learner built for ``domain`` with its saved state
-    (``actor_only``: the actor's alone)."""
+    (``actor_only``: the actor's alone), iteration and random state."""
     meta, state = read_checkpoint(path)
     check_compatible(meta, scenario, domain, path, ignore)
     hp = HyperParams.from_dict(meta["hparams"], source=str(path), prefix="hparams.")
@@ -155,19 +155,18 @@ def _restored(path, scenario, domain, ignore: tuple[str, ...], actor_only: bool)
     except (KeyError, RuntimeError, ValueError, TypeError, AttributeError, IndexError) as err:
         reason = str(err).splitlines()[0] if str(err) else type(err).__name__
         raise InputError(path, "state", f"does not fit {meta['algo']}'s networks ({reason})") from None
-    return learner, meta
-
-
-def load_learner(path: str | os.PathLike, scenario, domain, ignore: tuple[str, ...] = ()) -> tuple[Learner, dict]:
-    """The learner of a checkpoint, restored to its saved iteration, and the metadata
-    (``ignore``: as :func:`check_compatible`)."""
-    learner, meta = _restored(path, scenario, domain, ignore, actor_only=False)
     learner.iteration = int(meta["iteration"])
     try:
         learner.set_rng_state(meta["rng"])
     except (KeyError, TypeError, ValueError) as err:
         raise InputError(path, "meta.rng", f"not a numpy generator state ({err})") from None
     return learner, meta
+
+
+def load_learner(path: str | os.PathLike, scenario, domain, ignore: tuple[str, ...] = ()) -> tuple[Learner, dict]:
+    """The learner of a checkpoint, restored to its saved iteration, and the metadata
+    (``ignore``: as :func:`check_compatible`)."""
+    return _restored(path, scenario, domain, ignore, actor_only=False)
 
 
 def load_policy(path: str | os.PathLike, scenario, domain, ignore: tuple[str, ...] = ()) -> TorchPolicy:
