@@ -896,6 +896,7 @@ def test_calibrating_from_an_earlier_folder_reuses_its_runs_and_refuses_another_
         assert main(["calibrate", str(other), *args, "--policies", "stay", *base]) == 2
         err = capsys.readouterr().err
         assert err.count("\n") == 1 and flag in err and "another city" in err and "Traceback" not in err
+    assert not (tmp_path / "c4").exists()  # refused before --out was made
     assert ran == [] and {p.name: p.read_bytes() for p in (first / "runs").iterdir()} == kept
     assert main(["calibrate", "scenarios/grid3", "--out", str(tmp_path / "c5"), "--from", str(tmp_path),
                  "--policies", "stay", *base]) == 2

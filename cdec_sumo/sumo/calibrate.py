@@ -614,6 +614,10 @@ def run_calibrate(args) -> int:
         if Path(folder).resolve() == Path(args.out).resolve():
             raise InputError("--from", None, f"{folder} is --out itself (its runs are reused anyway)")
         reuse.append(Path(folder) / "runs")
+    identity = runs_identity(scen)  # another city's runs are refused before anything is written
+    for folder in reuse:
+        check_runs(folder, identity, "--from")
+    check_runs(Path(args.out) / "runs", identity, "--out")
     out = make_out_dir(args.out)
     seeds = list(dict.fromkeys(list(args.fit_seeds) + list(args.test_seeds)))
     rows = collect(scen, list(args.policies), seeds, out / "runs", workers=args.workers, address=args.address,
