@@ -329,18 +329,19 @@ def check_runs(runs_dir: Path, identity: str, flag: str) -> None:
 
 def collect(scen, policies: list[str], seeds: list[int], runs_dir: Path, workers: int = 1,
             address: str | None = None, progress: bool = True, reuse: tuple[Path, ...] = (),
-            flag: str = "--out") -> pd.DataFrame:
+            flag: str = "--out", identity: str | None = None) -> pd.DataFrame:
     """Every (policy, seed) run's rows, from ``runs_dir`` where a run is there already, else
     copied from the first runs folder of ``reuse`` (earlier calibrations' ``runs/``, read only)
     that has it, else run in SUMO. Every folder must hold runs of this city (:func:`check_runs`;
-    ``flag`` names ``runs_dir`` in the error, ``--from`` the others); ``runs_dir`` is stamped."""
+    ``flag`` names ``runs_dir`` in the error, ``--from`` the others); ``runs_dir`` is stamped.
+    ``identity``: the scenario's :func:`runs_identity`, where the caller has it already."""
     import json
     import shutil
 
     from ..outputs import atomic_write, write_table
     from .validate import prepare
 
-    identity = runs_identity(scen)
+    identity = identity or runs_identity(scen)
     for folder in reuse:
         check_runs(Path(folder), identity, "--from")
     check_runs(runs_dir, identity, flag)
@@ -621,7 +622,7 @@ def run_calibrate(args) -> int:
     out = make_out_dir(args.out)
     seeds = list(dict.fromkeys(list(args.fit_seeds) + list(args.test_seeds)))
     rows = collect(scen, list(args.policies), seeds, out / "runs", workers=args.workers, address=args.address,
-                   progress=not args.no_progress, reuse=tuple(reuse))
+                   progress=not args.no_progress, reuse=tuple(reuse), identity=identity)
     rows = rows[rows["policy"].isin(args.policies) & rows["seed"].isin(seeds)]
     rows["split"] = np.where(rows["seed"].isin(args.fit_seeds), "fit", "test")
     write_table(rows, out / "observations.parquet")
