@@ -509,8 +509,14 @@ def _toml_str(s: str) -> str:
     return '"' + s.replace("\\", "\\\\").replace('"', '\\"') + '"'
 
 
-def load_calibration(path: Path, zone_ids: list[str], horizon: int) -> Calibration:
-    """Read a calibration file for a scenario with ``zone_ids`` and ``horizon`` periods."""
+CLOCK = {"period_s": "periods of {:g} s", "start_hour": "a day that starts at hour {:g}"}  # what kappa's rows mean
+
+
+def load_calibration(path: Path, zone_ids: list[str], horizon: int, period_s: float | None = None,
+                     start_hour: float | None = None) -> Calibration:
+    """Read a calibration file for a scenario with ``zone_ids`` and ``horizon`` periods (of
+    ``period_s`` seconds from ``start_hour``: a file fitted to another clock is refused, since its
+    ``kappa`` counts trips per period of that clock; files that do not say are taken as they are)."""
     path = Path(path)
     try:
         raw = tomllib.loads(path.read_text())
@@ -521,6 +527,16 @@ def load_calibration(path: Path, zone_ids: list[str], horizon: int) -> Calibrati
     zones = raw.get("zones")
     if zones != list(zone_ids):
         raise InputError(str(path), "zones", "the zones differ from the scenario's (recalibrate for this scenario)")
+    for key, have in (("period_s", period_s), ("start_hour", start_hour)):
+        fitted = raw.get(key)
+        if have is None or key not in raw:
+            continue
+        if isinstance(fitted, bool) or not isinstance(fitted, (int, float)) or not math.isfinite(fitted):
+            raise InputError(str(path), key, "must be a number (the scenario's, as cdec-sumo calibrate writes it)")
+        if abs(float(fitted) - float(have)) > 1e-9:
+            raise InputError(str(path), key, f"fitted to {CLOCK[key].format(fitted)}, the scenario has "
+                                             f"{CLOCK[key].format(have)}: its trips per period do not hold there "
+                                             f"(recalibrate for this scenario)")
     kappa, beta = _parameters(raw, path, "", len(zone_ids), horizon)
     native = None
     if "native" in raw:
@@ -565,6 +581,27 @@ def load_calibration(path: Path, zone_ids: list[str], horizon: int) -> Calibrati
         raise InputError(str(path), "offer", f"must be one of {', '.join(map(repr, OFFERS))}")
     return Calibration(list(zones), kappa, beta, meta, native, rho=float(rho), sharpness=_sharpness(raw, path, ""),
                        made=made, smooth=smooth, offer=offer, explored=_explored(raw, path, "", len(zone_ids)), **fleet)
+
+
+def recalibration_notes(cal: Calibration, fleet_size: int, requests_per_period: float) -> list[str]:
+    """What differs between the SUMO runs ``cal`` was fitted to and a scenario of ``fleet_size``
+    taxis and ``requests_per_period`` expected requests (from the file's ``fleet_size`` and
+    ``requests_per_period``, as ``cdec-sumo calibrate`` writes them): trips per taxi and the
+    neighbours' shares are measured at one fleet and demand level and need not hold at another
+    (README, "When to recalibrate"). Empty where nothing differs or the file does not say."""
+    notes = []
+    fitted = cal.meta.get("fleet_size")
+    if isinstance(fitted, int) and not isinstance(fitted, bool) and fitted != fleet_size:
+        notes.append(f"the calibration was fitted to SUMO runs of {fitted} taxis, this run has {fleet_size}")
+    fitted = cal.meta.get("requests_per_period")
+    if (isinstance(fitted, (int, float)) and not isinstance(fitted, bool) and fitted > 0
+            and abs(requests_per_period / fitted - 1.0) > DEMAND_TOLERANCE):
+        notes.append(f"the calibration was fitted to SUMO runs of {fitted:.0f} requests per period, this run expects "
+                     f"{requests_per_period:.0f}")
+    return notes
+
+
+DEMAND_TOLERANCE = 0.1  # a demand level further than this from the fitted one is worth a note
 
 
 def _sharpness(raw: dict, path: Path, prefix: str) -> float:
@@ -1028,6 +1065,6 @@ def predict(cal: Calibration, obs: Observations, W: np.ndarray) -> Service:
                    sharpness=cal.sharpness, smooth=cal.smooth, fleet=cal.fleet(), offer=cal.offer)  # (nhat: the taxis there, see Observations)
 
 
-__all__ = ["Calibration", "Observations", "Service", "service", "offered", "OFFERS", "fleet_factor", "fit_fleet", "present", "drivers", "fit_made", "neighbour_shares", "fit", "fit_sweeps", "predict",
+__all__ = ["Calibration", "Observations", "recalibration_notes", "CLOCK", "Service", "service", "offered", "OFFERS", "fleet_factor", "fit_fleet", "present", "drivers", "fit_made", "neighbour_shares", "fit", "fit_sweeps", "predict",
            "load_calibration", "save_calibration", "smooth_min", "KAPPA_GRID", "BETA_GRID", "FACTOR_GRID",
            "RHO_GRID", "SHARPNESS_GRID", "SCREENED", "FLEET_GRID"]

@@ -61,6 +61,15 @@ def load_with_overrides(args):
     scen = load_scenario(args.scenario, **overrides)
     from_scenario(scen)
     SumoSettings.from_scenario(scen)
+    if scen.calibration is not None:
+        import numpy as np
+
+        from .calibration import load_calibration, recalibration_notes
+
+        cal = load_calibration(scen.calibration, list(scen.zone_ids), scen.horizon, scen.period_s, scen.start_hour)
+        for note in recalibration_notes(cal, scen.fleet_size, float(np.asarray(scen.demand_mean).sum()) / scen.horizon):
+            print(f"cdec-sumo {args.command}: note: {note}: trips per taxi and the neighbours' shares are measured at "
+                  f"one fleet and demand level (recalibrate: README, \"Calibrating the count model\")", file=sys.stderr)
     seed = scen.seed if getattr(args, "seed", None) is None else args.seed
     return scen, seed
 

@@ -1199,3 +1199,41 @@ def test_made_is_the_share_of_moves_sent_shrunk_to_the_periods():
     period0 = got[t == 0].sum() / out[t == 0].sum()
     assert abs(a[0, 3] - period0) < abs(a[0, 3] - got[0, 3] / 2) + 1e-9 and abs(a[0, 3] - period0) < 0.1
     assert fit_made(dataclasses.replace(obs, out=None, sent_out=None), H) is None
+
+
+def test_a_calibration_is_refused_on_another_clock_and_noted_at_another_fleet_or_demand(tmp_path, capsys):
+    """The file says the periods, the day's start, the fleet and the demand level it was fitted
+    at. Its trips per period do not hold for periods of another length or another hour of the
+    day: refused, one line naming the file and the field, exit 2. At another fleet or demand
+    level the model extrapolates: a one-line note on stderr, and the command goes on."""
+    from cdec_sumo.cli import main
+
+    out = tmp_path / "c"
+    assert main(["calibrate", "scenarios/grid3", "--out", str(out), "--policies", "stay", "--fit-seeds", "0",
+                 "--test-seeds", "1", "--no-progress"]) == 0
+    plain = load_scenario("scenarios/grid3")
+    cal = load_calibration(out / "calibration.toml", list(plain.zone_ids), plain.horizon)
+    assert cal.meta["period_s"] == 600 and cal.meta["start_hour"] == 7.5 and cal.meta["fleet_size"] == 60
+    assert cal.meta["requests_per_period"] == pytest.approx(plain.demand_mean.sum() / plain.horizon, rel=1e-3)
+    toml = Path("scenarios/grid3/scenario.toml").read_text().replace("../../networks", str(Path("networks").resolve()))
+    toml += f'\n[calibration]\nfile = "{out / "calibration.toml"}"\n'
+    evaluate = ["evaluate", "--policy", "stay", "--episodes", "2", "--batch", "2", "--no-progress"]
+    cases = {"same": toml, "period": toml.replace("period_s = 600", "period_s = 300"),
+             "hour": toml.replace("start_hour = 7.5", "start_hour = 17.5"),
+             "demand": toml.replace("trips_per_period = 70", "trips_per_period = 140")}
+    for name, text in cases.items():
+        (tmp_path / f"{name}.toml").write_text(text)
+    capsys.readouterr()
+    assert main([evaluate[0], str(tmp_path / "same.toml"), *evaluate[1:]]) == 0
+    assert "note" not in capsys.readouterr().err
+    for name, field in (("period", "period_s"), ("hour", "start_hour")):
+        assert main([evaluate[0], str(tmp_path / f"{name}.toml"), *evaluate[1:]]) == 2
+        err = capsys.readouterr().err
+        assert len(err.strip().splitlines()) == 1 and field in err and "calibration.toml" in err
+        assert "Traceback" not in err and "recalibrate" in err
+    assert main([evaluate[0], str(tmp_path / "same.toml"), *evaluate[1:], "--fleet-size", "90"]) == 0
+    err = capsys.readouterr().err
+    assert "fitted to SUMO runs of 60 taxis, this run has 90" in err and len(err.strip().splitlines()) == 1
+    assert main([evaluate[0], str(tmp_path / "demand.toml"), *evaluate[1:]]) == 0
+    err = capsys.readouterr().err
+    assert "requests per period" in err and "taxis" not in err

@@ -97,7 +97,8 @@ class TaxiDomain(Domain):
         self.obs_dim = Z + (C + 1 if C else 0) + 2 * A + self.horizon
         self.calibration = None  # the thesis model; else the fitted service (cdec_sumo.calibration)
         if scen.calibration is not None:
-            self.calibration = load_calibration(scen.calibration, list(scen.zone_ids), scen.horizon)
+            self.calibration = load_calibration(scen.calibration, list(scen.zone_ids), scen.horizon,
+                                                period_s=scen.period_s, start_hour=scen.start_hour)
             if native and self.calibration.native is not None:
                 self.calibration = self.calibration.native
             self._shares = neighbour_shares(scen.neighbors, Z)

@@ -634,7 +634,8 @@ def run_calibrate(args) -> int:
                        offer=None if args.offer == "auto" else args.offer)
     cal.meta.update({"scenario": scen.name, "policies": list(args.policies), "fit_seeds": list(args.fit_seeds),
                      "test_seeds": list(args.test_seeds), "period_s": float(scen.period_s),
-                     "fleet_size": int(scen.fleet_size)})
+                     "start_hour": float(scen.start_hour), "fleet_size": int(scen.fleet_size),
+                     "requests_per_period": round(float(np.asarray(scen.demand_mean).sum()) / scen.horizon, 3)})
     save_calibration(cal, out / "calibration.toml")
     test = rows[rows["split"] == "test"]
     head = (f"{scen.name}: calibrated on {fit_rows.groupby(['policy', 'seed']).ngroups} SUMO runs "
