@@ -61,7 +61,7 @@ def load_with_overrides(args):
     scen = load_scenario(args.scenario, **overrides)
     from_scenario(scen)
     SumoSettings.from_scenario(scen)
-    if scen.calibration is not None:
+    if getattr(scen, "calibration", None) is not None:  # (the taxi domain's; other domains have none)
         import numpy as np
 
         from .calibration import load_calibration, recalibration_notes
