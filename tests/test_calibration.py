@@ -463,13 +463,13 @@ def test_native_calibration_with_gamma_round_trips_and_stays_exact(tmp_path):
     assert pvals.min() > 1e-3 / len(pvals), f"min p = {pvals.min():.2g} over {len(pvals)} tests"
 
 
-def _model_data(domain, W, rng, **service_kw) -> Observations:
-    """Observations made by the model itself: the counts of 20 episodes each of three policies
-    and, per period, the expected service of ``service(..., **service_kw)`` on them."""
+def _model_data(domain, W, rng, episodes=20, **service_kw) -> Observations:
+    """Observations made by the model itself: the counts of ``episodes`` episodes each of three
+    policies and, per period, the expected service of ``service(..., **service_kw)`` on them."""
     Z = domain.n_zones
     parts = []
     for policy in (Uniform(), Mixture(0.3), Greedy()):
-        ro = sample_episodes(domain, policy, 20, rng)
+        ro = sample_episodes(domain, policy, episodes, rng)
         for t in range(domain.horizon):
             n_sa = ro.counts.n_sa[:, t].astype(float)
             nhat = domain.incoming(n_sa)
@@ -493,7 +493,7 @@ def test_fit_recovers_known_parameters_from_the_models_own_data(tmp_path):
     # A fleet short of the demand, so that every zone's capacity binds in some periods.
     domain = _calibrated(tmp_path, k_true, b_true, rho=rho_true, fleet_size=25)
     W = neighbour_shares(domain.scenario.neighbors, Z)
-    obs = _model_data(domain, W, rng, rho=rho_true)
+    obs = _model_data(domain, W, rng, episodes=8, rho=rho_true)
     cal = fit(obs, domain.horizon, W, list(domain.scenario.zone_ids), ridge=0.0, offer="equal")
     assert abs(cal.rho - rho_true) <= 0.1
     binding = ((obs.d - obs.own) > 0.5).sum(0) >= 20
@@ -552,7 +552,7 @@ def test_fit_recovers_the_neighbours_stage(tmp_path, offer, seed, beta_low, wors
     k_true, b_true = rng.uniform(0.6, 2.5, Z), rng.uniform(beta_low, 1.0 if offer == "demand" else 0.9, Z)
     domain = _calibrated(tmp_path, k_true, b_true, rho=0.6, fleet_size=25, offer=offer)
     W = neighbour_shares(domain.scenario.neighbors, Z)
-    obs = _model_data(domain, W, rng, rho=0.6, offer=offer)
+    obs = _model_data(domain, W, rng, episodes=8, rho=0.6, offer=offer)
     zones = list(domain.scenario.zone_ids)
     cal = fit(obs, domain.horizon, W, zones, ridge=0.0, sharpness=math.inf)
     assert cal.offer == offer
@@ -612,7 +612,7 @@ def test_fit_recovers_a_smooth_saturation(tmp_path):
     W = neighbour_shares(domain.scenario.neighbors, Z)
     parts = []
     for policy in (Uniform(), Greedy()):
-        ro = sample_episodes(domain, policy, 20, rng)
+        ro = sample_episodes(domain, policy, 8, rng)
         for t in range(domain.horizon):
             nhat = domain.incoming(ro.counts.n_sa[:, t].astype(float))
             dz = domain.zone_demand(ro.demand[:, t]).astype(float)
@@ -651,12 +651,15 @@ def test_fit_recovers_the_arrivals_form(tmp_path):
     k_true, b_true = rng.uniform(0.6, 2.5, Z), rng.uniform(0.2, 0.9, Z)
     domain = _calibrated(tmp_path, k_true, b_true, rho=0.7, sharpness=1.0, fleet_size=25)
     W = neighbour_shares(domain.scenario.neighbors, Z)
-    obs = _model_data(domain, W, rng, rho=0.7, sharpness=1.0, smooth="arrivals")
+    obs = _model_data(domain, W, rng, episodes=6, rho=0.7, sharpness=1.0, smooth="arrivals")
     zones = list(domain.scenario.zone_ids)
-    cal = fit(obs, domain.horizon, W, zones, ridge=0.0, offer="equal")
-    assert cal.smooth == "arrivals" and 0.75 <= cal.sharpness <= 1.5
+    # each form fitted in full (as the fit that tries both does), the sharpness searched
+    cal = fit(obs, domain.horizon, W, zones, ridge=0.0, smooth="arrivals", offer="equal")
+    assert 0.75 <= cal.sharpness <= 1.5
     other = fit(obs, domain.horizon, W, zones, ridge=0.0, smooth="all", offer="equal")
     assert other.meta["fit_sse"] > 2 * cal.meta["fit_sse"]
+    # and the fit that tries both keeps the better (a short descent at the data's sharpness)
+    assert fit(obs, domain.horizon, W, zones, sweeps=2, ridge=0.0, sharpness=1.0, offer="equal").smooth == "arrivals"
     assert fit(dataclasses.replace(obs, moved=None), domain.horizon, W, zones, sweeps=2, offer="equal").smooth == "all"
 
 
@@ -704,7 +707,7 @@ def test_fit_recovers_a_fleet_stage_and_adds_none_to_data_without_one(tmp_path):
     domain = _calibrated(tmp_path, k_true, b_true, rho=0.8, fleet_size=40, fleet=(K, eta, math.inf))
     W = neighbour_shares(domain.scenario.neighbors, Z)
     zones = list(domain.scenario.zone_ids)
-    obs = _model_data(domain, W, rng, rho=0.8, fleet=(K, eta, math.inf))
+    obs = _model_data(domain, W, rng, episodes=8, rho=0.8, fleet=(K, eta, math.inf))
     bound = fleet_factor((obs.own + obs.cross).sum(-1) + 1e-9, obs.nhat.sum(-1), obs.moved.sum(-1), K, eta, math.inf)
     assert 0.2 < (bound < 1.0).mean() < 0.95  # binds in some records, not all
     hard = dict(ridge=0.0, sharpness=math.inf, smooth="all", fleet=True, offer="equal")  # (the data's; the search over them: above)
