@@ -24,7 +24,8 @@ whether the best learned policy trained on the calibrated model beats every non-
 every seed and the same learner trained on the thesis model, and how many passengers the best
 non-learned policy leaves unserved in each seed (the most any policy can gain over it), and
 beside SUMO's figures what the calibrated count model says each policy serves on the same
-demand (is it the learner that falls short, or the model that misleads it?). Last line:
+demand (is it the learner that falls short, or the model that misleads it?), and the same verdict
+on the objective the learners maximise (fares less empty driving, from SUMO's runs). Last line:
 ``scenario=<s> cal_wins=<k>/<n> best_cal=<x> best_rule=<y> uncal_same=<z>`` (x: mean served of
 the best calibrated learner; y: of the best non-learned policy; z: the same learner trained on
 the thesis model).
@@ -48,6 +49,7 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 from cdec_sumo.domains import make_domain  # noqa: E402
 from cdec_sumo.scenario import load_scenario  # noqa: E402
 from cdec_sumo.sumo.calibrate import DEFAULT_POLICIES, NATIVE_MAX_TAXIS, checkpoint_tag  # noqa: E402
+from cdec_sumo.sumo.bridge import move_cost_per_km  # noqa: E402
 from cdec_sumo.sumo.validate import NATIVE  # noqa: E402
 import fidelity  # noqa: E402
 import sumo_validate  # noqa: E402
@@ -228,6 +230,18 @@ def main(argv=None) -> int:
                              for a in LEARNERS)
             print(f"the model they were trained on against SUMO (its error on them, mean over the seeds): {errs}; "
                   f"on {best_rule} {(modelled[own][best_rule] - mean_of(best_rule)) / mean_of(best_rule):+.1%}")
+    # the objective the learners maximise (fares less empty driving), as SUMO's runs earned it
+    per_km = move_cost_per_km(plain)
+    earned = {n: [next(r["revenue"] - per_km * r["empty_km"] for r in rows if r["policy"] == n and r["seed"] == s)
+                  for s in args.seeds] for n in names}
+    top_rule = max(peers, key=lambda n: np.mean([earned[n][k] for k in whole]) if whole else -math.inf)
+    top_cal = max([a + rounds[-1][0] for a in LEARNERS],
+                  key=lambda n: np.mean([earned[n][k] for k in whole]) if whole else -math.inf)
+    richer = sum(earned[top_cal][i] > max(earned[p][i] for p in peers) for i in whole)
+    print(f"on the objective the learners maximise (fares less empty driving at {per_km:g} a km; SUMO's runs, mean "
+          f"over the seeds): best learned {top_cal} {np.mean([earned[top_cal][k] for k in whole]):.1f}, best "
+          f"non-learned {top_rule} {np.mean([earned[top_rule][k] for k in whole]):.1f}; it earns more than every "
+          f"non-learned policy in {richer}/{n_whole} seeds")
     label = models[-1][0]
     best_model = max(names, key=lambda n: modelled[label][n])
     print(f"the {'calibrated model' if len(rounds) == 1 else 'last round' + chr(39) + 's model'} ranks {best_model} "
