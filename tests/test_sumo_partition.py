@@ -330,3 +330,18 @@ def test_cli_says_at_once_what_check_finds_in_the_network(tmp_path, capsys):
     assert sum(line.startswith("check: ") for line in capsys.readouterr().out.splitlines()) == 1
     assert main([str(REPO / "networks" / "grid3.net.xml"), "--zones", "4", "--out", str(tmp_path / "clean")]) == 0
     assert "check: " not in capsys.readouterr().out
+
+
+def test_cli_notes_zones_far_smaller_than_the_largest(tmp_path, capsys):
+    """SUMO's A10KW game network is mostly motorway (no zone's): its 4.7 km of other road cut
+    into 8 zones leaves zones of 60 m beside one of 2.7 km; the CLI says so in one line, naming
+    the smallest zone; an even partition (grid3 into 4) prints no such note."""
+    net = Path(sumo.SUMO_HOME) / "tools" / "game" / "A10KW" / "osm.net.xml"
+    assert main([str(net), "--zones", "8", "--out", str(tmp_path / "a10")]) == 0
+    notes = [line for line in capsys.readouterr().out.splitlines() if line.startswith("note: ")]
+    report = partition_network_report(load_net(net), 8, 0)
+    small = min(report.per_zone, key=lambda r: r.length_km)
+    assert report.largest_km > 10 * report.smallest_km
+    assert len(notes) == 1 and f"zone {small.zone_id} has {small.length_km:.2f} km" in notes[0] and "--zones" in notes[0]
+    assert main([str(REPO / "networks" / "grid3.net.xml"), "--zones", "4", "--out", str(tmp_path / "g3")]) == 0
+    assert not any(line.startswith("note: ") for line in capsys.readouterr().out.splitlines())

@@ -69,6 +69,9 @@ __all__ = ["PartitionReport", "partition_network", "partition_network_report", "
 _SEED_TRIES = 4
 # Rebalancing stops once the largest zone has at most this many times the road of the smallest.
 _GOOD_RATIO = 1.5
+# Above this largest/smallest km ratio the CLI notes the uneven zones (the starter fleet puts at
+# least 5 taxis in a zone, and on a few hundred metres of road they have nowhere to circulate).
+_UNEVEN_RATIO = 10.0
 # Seed draws tried at most (each a whole partition; the most even one is kept).
 _DRAWS = 6
 # The starter scenario's fleet density. SUMO's Braunschweig game network (11 km of road, 6
@@ -603,6 +606,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {err}", file=sys.stderr)
         return 2
     print(report.summary())
+    if report.largest_km > _UNEVEN_RATIO * report.smallest_km:
+        small = min(report.per_zone, key=lambda r: r.length_km)
+        print(f"note: zone {small.zone_id} has {small.length_km:.2f} km of road, 1/{report.largest_km / small.length_km:.0f} "
+              f"of the largest zone's: its taxis have little road to wait and circulate on; fewer zones (--zones) or "
+              f"a larger extract give more even ones")
     print(report.table())
     for path in written:
         print(f"wrote {path}")
