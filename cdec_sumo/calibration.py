@@ -583,21 +583,27 @@ def load_calibration(path: Path, zone_ids: list[str], horizon: int, period_s: fl
                        made=made, smooth=smooth, offer=offer, explored=_explored(raw, path, "", len(zone_ids)), **fleet)
 
 
-def recalibration_notes(cal: Calibration, fleet_size: int, requests_per_period: float) -> list[str]:
+def requests_per_period(demand_mean: np.ndarray) -> float:
+    """The expected requests per period of a scenario's ``demand_mean`` [H, Z, Z]."""
+    return float(np.asarray(demand_mean).sum()) / len(demand_mean)
+
+
+def recalibration_notes(cal: Calibration, fleet_size: int, demand_mean: np.ndarray) -> list[str]:
     """What differs between the SUMO runs ``cal`` was fitted to and a scenario of ``fleet_size``
-    taxis and ``requests_per_period`` expected requests (from the file's ``fleet_size`` and
+    taxis and expected demand ``demand_mean`` (from the file's ``fleet_size`` and
     ``requests_per_period``, as ``cdec-sumo calibrate`` writes them): trips per taxi and the
     neighbours' shares are measured at one fleet and demand level and need not hold at another
-    (README, "When to recalibrate"). Empty where nothing differs or the file does not say."""
+    (README, "Calibrating the count model"). Empty where nothing differs or the file does not say."""
     notes = []
+    requests = requests_per_period(demand_mean)
     fitted = cal.meta.get("fleet_size")
     if isinstance(fitted, int) and not isinstance(fitted, bool) and fitted != fleet_size:
         notes.append(f"the calibration was fitted to SUMO runs of {fitted} taxis, this run has {fleet_size}")
     fitted = cal.meta.get("requests_per_period")
     if (isinstance(fitted, (int, float)) and not isinstance(fitted, bool) and fitted > 0
-            and abs(requests_per_period / fitted - 1.0) > DEMAND_TOLERANCE):
+            and abs(requests / fitted - 1.0) > DEMAND_TOLERANCE):
         notes.append(f"the calibration was fitted to SUMO runs of {fitted:.0f} requests per period, this run expects "
-                     f"{requests_per_period:.0f}")
+                     f"{requests:.0f}")
     return notes
 
 
@@ -1065,6 +1071,6 @@ def predict(cal: Calibration, obs: Observations, W: np.ndarray) -> Service:
                    sharpness=cal.sharpness, smooth=cal.smooth, fleet=cal.fleet(), offer=cal.offer)  # (nhat: the taxis there, see Observations)
 
 
-__all__ = ["Calibration", "Observations", "recalibration_notes", "CLOCK", "Service", "service", "offered", "OFFERS", "fleet_factor", "fit_fleet", "present", "drivers", "fit_made", "neighbour_shares", "fit", "fit_sweeps", "predict",
+__all__ = ["Calibration", "Observations", "recalibration_notes", "requests_per_period", "CLOCK", "Service", "service", "offered", "OFFERS", "fleet_factor", "fit_fleet", "present", "drivers", "fit_made", "neighbour_shares", "fit", "fit_sweeps", "predict",
            "load_calibration", "save_calibration", "smooth_min", "KAPPA_GRID", "BETA_GRID", "FACTOR_GRID",
            "RHO_GRID", "SHARPNESS_GRID", "SCREENED", "FLEET_GRID"]

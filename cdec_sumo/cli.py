@@ -62,12 +62,10 @@ def load_with_overrides(args):
     from_scenario(scen)
     SumoSettings.from_scenario(scen)
     if getattr(scen, "calibration", None) is not None:  # (the taxi domain's; other domains have none)
-        import numpy as np
-
         from .calibration import load_calibration, recalibration_notes
 
         cal = load_calibration(scen.calibration, list(scen.zone_ids), scen.horizon, scen.period_s, scen.start_hour)
-        for note in recalibration_notes(cal, scen.fleet_size, float(np.asarray(scen.demand_mean).sum()) / scen.horizon):
+        for note in recalibration_notes(cal, scen.fleet_size, scen.demand_mean):
             print(f"cdec-sumo {args.command}: note: {note}: trips per taxi and the neighbours' shares are measured at "
                   f"one fleet and demand level (recalibrate: README, \"Calibrating the count model\")", file=sys.stderr)
     seed = scen.seed if getattr(args, "seed", None) is None else args.seed

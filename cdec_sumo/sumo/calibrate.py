@@ -579,7 +579,7 @@ def fit_plot(cal, test: pd.DataFrame, zones: list[str], W: np.ndarray, path: Pat
 
 # ---------------------------------------------------------------------- command
 def run_calibrate(args) -> int:
-    from ..calibration import neighbour_shares, save_calibration
+    from ..calibration import neighbour_shares, requests_per_period, save_calibration
     from ..outputs import make_out_dir, write_table
     from ..scenario import load_scenario
     from .commands import _preflight
@@ -635,7 +635,7 @@ def run_calibrate(args) -> int:
     cal.meta.update({"scenario": scen.name, "policies": list(args.policies), "fit_seeds": list(args.fit_seeds),
                      "test_seeds": list(args.test_seeds), "period_s": float(scen.period_s),
                      "start_hour": float(scen.start_hour), "fleet_size": int(scen.fleet_size),
-                     "requests_per_period": round(float(np.asarray(scen.demand_mean).sum()) / scen.horizon, 3)})
+                     "requests_per_period": round(requests_per_period(scen.demand_mean), 3)})
     save_calibration(cal, out / "calibration.toml")
     test = rows[rows["split"] == "test"]
     head = (f"{scen.name}: calibrated on {fit_rows.groupby(['policy', 'seed']).ngroups} SUMO runs "
